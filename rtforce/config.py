@@ -1,0 +1,290 @@
+"""Configuration: one TOML file, sections of frozen dataclasses, every value validated.
+
+Defaults are documented in ``rtforce/default.toml`` (the file ``rtforce config --defaults``
+prints). Loading is strict: an unknown section or key, a wrong type or a value out of range
+raises :class:`ConfigError` naming the field, e.g. ``[pso] particles: must be >= 2, got 1``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+import types
+import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from rtforce.errors import ConfigError
+
+__all__ = ["Config", "ConfigError", "load_config", "parse_config"]
+
+Check = Callable[[Any], str | None]
+
+
+def _range(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False) -> Check:
+    def check(value: Any) -> str | None:
+        if isinstance(value, float) and not math.isfinite(value):
+            return "must be finite"
+        if lo is not None and (value <= lo if open_lo else value < lo):
+            return f"must be {'>' if open_lo else '>='} {lo}"
+        if hi is not None and value > hi:
+            return f"must be <= {hi}"
+        return None
+
+    return check
+
+
+def _choice(*options: str) -> Check:
+    return lambda value: None if value in options else f"must be one of {list(options)}"
+
+
+def _spec(default: Any, check: Check | None = None, doc: str = "") -> Any:
+    return field(default=default, metadata={"check": check, "doc": doc})
+
+
+def _interval(value: tuple[float, float]) -> str | None:
+    lo, hi = value
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        return "must be [low, high] with 0 < low < high"
+    return None
+
+
+def _schedule(value: tuple[tuple[float, float], ...]) -> str | None:
+    times = [t for t, _ in value]
+    if any(not math.isfinite(t) or t < 0 for t in times) or times != sorted(times):
+        return "times must be finite, >= 0 and increasing"
+    if any(not (math.isfinite(k) and k > 0) for _, k in value):
+        return "stiffness values must be finite and > 0"
+    return None
+
+
+def _steps(value: tuple[tuple[float, float], ...]) -> str | None:
+    if not value:
+        return "needs at least one [time, force] step"
+    times = [t for t, _ in value]
+    if times[0] != 0.0 or times != sorted(set(times)):
+        return "times must start at 0 and strictly increase"
+    if any(not math.isfinite(f) for _, f in value):
+        return "forces must be finite"
+    return None
+
+
+def _auto_or_positive(value: Any) -> str | None:
+    if value == "auto" or (isinstance(value, float) and math.isfinite(value) and value > 0):
+        return None
+    return 'must be "auto" or a number > 0'
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = _spec(1000.0, _range(10.0, 20000.0), "controller sample rate (Hz)")
+
+    @property
+    def ts(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    model: str = _spec("eq8", _choice("eq8", "table1"), "eq8 = paper's eq. (8); table1 = Table 1")
+    k_env: float = _spec(1000.0, _range(0.0, open_lo=True), "environment spring stiffness (N/rad)")
+    k_env_schedule: tuple[tuple[float, float], ...] = _spec(
+        (), _schedule, "[[t_s, k_env], ...] stiffness changes during a run"
+    )
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    force_noise_std: float = _spec(0.0, _range(0.0), "force sensor noise, standard deviation (N)")
+    force_resolution: float = _spec(0.0, _range(0.0), "force quantization step (N); 0 = none")
+    position_resolution: float = _spec(0.0, _range(0.0), "encoder quantization step (rad)")
+    seed: int = _spec(0, _range(0), "seed of the sensor noise")
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    voltage_limit: float = _spec(12.0, _range(0.0, 1000.0, open_lo=True), "+-V at the drive (V)")
+    slew_rate: float = _spec(0.0, _range(0.0), "max voltage change (V/s); 0 = unlimited")
+
+
+@dataclass(frozen=True)
+class PiConfig:
+    kp: float = _spec(28.5, _range(0.0, open_lo=True), "proportional gain (V/rad)")
+    ki: float = _spec(7.0, _range(0.0), "integral gain (V/(rad s))")
+    tracking_time: float = _spec(0.005, _range(0.0, open_lo=True), "anti-windup time constant (s)")
+
+
+@dataclass(frozen=True)
+class HybridConfig:
+    enabled: bool = _spec(True, None, "bang-bang safety layer on/off")
+    band: float = _spec(2.0, _range(0.0, open_lo=True), "force error band +-band (N)")
+    margin: float = _spec(0.25, _range(0.0), "predicted error must stay inside band - margin (N)")
+    bang_bang_voltage: float | str = _spec(
+        "auto", _auto_or_positive, 'V of the bang-bang; "auto" = moves the force band/2 per sample'
+    )
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    window: float = _spec(2.0, _range(0.0, open_lo=True), "evaluation window / profile period (s)")
+    steps: tuple[tuple[float, float], ...] = _spec(
+        ((0.0, 0.0), (0.1, 10.0), (1.0, 5.0), (1.6, 0.0)),
+        _steps,
+        "[[t_s, force_N], ...] piecewise-constant force reference within one window",
+    )
+
+
+@dataclass(frozen=True)
+class FitnessConfig:
+    w1: float = _spec(1.0, _range(0.0), "weight of ISE = sum e^2 (N^2)")
+    w2: float = _spec(1000.0, _range(0.0), "weight of SD of e (N)")
+    divergence_force: float = _spec(200.0, _range(0.0, open_lo=True), "|F| above this = diverged (N)")
+    penalty: float = _spec(1e9, _range(0.0, open_lo=True), "fitness of a diverged or rejected particle")
+
+
+@dataclass(frozen=True)
+class PsoConfig:
+    particles: int = _spec(24, _range(2, 10000), "swarm size")
+    iterations: int = _spec(20, _range(1, 10000), "iterations")
+    c1: float = _spec(2.1, _range(0.0), "cognitive acceleration")
+    c2: float = _spec(2.1, _range(0.0), "social acceleration")
+    inertia_start: float = _spec(0.9, _range(0.0, 2.0), "inertia weight at the first iteration")
+    inertia_end: float = _spec(0.6, _range(0.0, 2.0), "inertia weight at the last iteration")
+    velocity_divisor: float = _spec(2.0, _range(0.0, open_lo=True), "v_max = range / divisor")
+    mass: tuple[float, float] = _spec((0.01, 20.0), _interval, "range of M (kg)")
+    spring: tuple[float, float] = _spec((0.01, 20.0), _interval, "range of K (N/m)")
+    damper: tuple[float, float] = _spec((1.0, 700.0), _interval, "range of B (N s/m)")
+    seed: int = _spec(1, _range(0), "random seed")
+
+
+@dataclass(frozen=True)
+class GainsConfig:
+    initial: tuple[float, float, float] = _spec(
+        (0.01, 0.1, 9.263), None, "[M, K, B] used before tuning (the paper's optimum)"
+    )
+
+
+@dataclass(frozen=True)
+class Config:
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    drive: DriveConfig = field(default_factory=DriveConfig)
+    pi: PiConfig = field(default_factory=PiConfig)
+    hybrid: HybridConfig = field(default_factory=HybridConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    fitness: FitnessConfig = field(default_factory=FitnessConfig)
+    pso: PsoConfig = field(default_factory=PsoConfig)
+    gains: GainsConfig = field(default_factory=GainsConfig)
+
+    def with_values(self, section: str, **values: Any) -> Config:
+        """A copy with some values of one section replaced, validated like a file."""
+        current = getattr(self, section)
+        merged = {f.name: getattr(current, f.name) for f in fields(current)} | values
+        return replace(self, **{section: _build_section(section, type(current), merged)})
+
+
+def _convert(path: str, value: Any, hint: Any) -> Any:
+    """Convert a TOML value to the annotated type, or raise ConfigError naming ``path``."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        for option in typing.get_args(hint):
+            try:
+                return _convert(path, value, option)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{path}: expected {hint}, got {value!r}")
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+    elif hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif hint is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    elif origin is tuple:
+        return _convert_tuple(path, value, typing.get_args(hint))
+    else:  # pragma: no cover - a programming error in a section definition
+        raise TypeError(f"unsupported config type {hint!r} at {path}")
+    raise ConfigError(f"{path}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
+
+
+def _convert_tuple(path: str, value: Any, args: tuple[Any, ...]) -> tuple[Any, ...]:
+    if not isinstance(value, list | tuple):
+        raise ConfigError(f"{path}: expected a list, got {value!r}")
+    if len(args) == 2 and args[1] is Ellipsis:
+        return tuple(_convert(f"{path}[{i}]", item, args[0]) for i, item in enumerate(value))
+    if len(value) != len(args):
+        raise ConfigError(f"{path}: expected a list of {len(args)} values, got {value!r}")
+    return tuple(
+        _convert(f"{path}[{i}]", item, hint) for i, (item, hint) in enumerate(zip(value, args, strict=True))
+    )
+
+
+def _build_section(name: str, cls: type, raw: Mapping[str, Any]) -> Any:
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(raw) - set(known))
+    if unknown:
+        raise ConfigError(f"[{name}] unknown key {unknown[0]!r}; valid keys: {sorted(known)}")
+    values = {}
+    for key, value in raw.items():
+        path = f"[{name}] {key}"
+        converted = _convert(path, value, hints[key])
+        check = known[key].metadata.get("check")
+        problem = check(converted) if check else None
+        if problem:
+            raise ConfigError(f"{path}: {problem}, got {value!r}")
+        values[key] = converted
+    return cls(**values)
+
+
+def parse_config(data: Mapping[str, Any], source: str = "config") -> Config:
+    """Build a validated Config from a parsed TOML mapping."""
+    sections = {f.name: f for f in fields(Config)}
+    built = {}
+    for name, raw in data.items():
+        if name not in sections:
+            raise ConfigError(f"{source}: unknown section [{name}]; valid sections: {sorted(sections)}")
+        if not isinstance(raw, Mapping):
+            raise ConfigError(f"{source}: [{name}] must be a table")
+        section_cls = typing.get_type_hints(Config)[name]
+        try:
+            built[name] = _build_section(name, section_cls, raw)
+        except ConfigError as err:
+            raise ConfigError(f"{source}: {err}") from None
+    config = Config(**built)
+    _check_cross_fields(config, source)
+    return config
+
+
+def _check_cross_fields(config: Config, source: str) -> None:
+    steps = config.reference.steps
+    if steps[-1][0] >= config.reference.window:
+        raise ConfigError(f"{source}: [reference] steps: last step time must be < window")
+    if any(not (math.isfinite(g) and g > 0) for g in config.gains.initial):
+        raise ConfigError(f"{source}: [gains] initial: M, K, B must be finite and > 0")
+    if config.hybrid.margin >= config.hybrid.band:
+        raise ConfigError(f"{source}: [hybrid] margin: must be < band ({config.hybrid.band})")
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load and validate a TOML file; ``None`` gives the defaults."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: cannot read: {err}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: invalid TOML: {err}") from None
+    return parse_config(data, source=str(path))

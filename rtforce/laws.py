@@ -1,0 +1,250 @@
+"""Control laws: impedance filter, PI position loop, hybrid bang-bang safety layer.
+
+The laws are small functions with explicit state, compiled with numba so that the very same code
+runs one sample at a time inside the real-time loop (a few microseconds per call) and inside the
+offline simulator for a whole swarm at once. They do no I/O and keep no hidden state.
+
+Sign convention: the force error is ``e = reference - measured`` (N). The paper writes
+``e_r = measured - reference`` (its pseudo-code sets U = -V when e_r > e_upper); both push the
+force back toward the band: here ``e > +band`` (force too low) gives ``+V``.
+
+Timing model (the same in simulation, lockstep and real time): the command computed from the
+sample taken at k is applied by the drive over [k+1, k+2] (one-sample transport delay). The
+hybrid layer therefore judges a candidate command by the force error it predicts at k+2, using
+the nominal plant model driven by the commands already sent: it acts before the band edge, not
+after it.
+
+Arrays (float64):
+- impedance coefficients ``imp`` (IMP_SIZE): ZOH discretization of 1/(M s^2 + B s + K) with the
+  physical state [x, x'] so that a change of gains keeps the position reference continuous.
+- loop parameters ``loop`` (LOOP_SIZE): PI, limits, hybrid band and the nominal plant predictor.
+- controller state ``state`` (STATE_SIZE), updated in place by :func:`controller_step`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from scipy.linalg import expm
+
+__all__ = [
+    "IMP_SIZE",
+    "LOOP_SIZE",
+    "MODE_ADAPTIVE",
+    "MODE_BANG_DOWN",
+    "MODE_BANG_UP",
+    "MODE_NAMES",
+    "MODE_SAFE",
+    "STATE_SIZE",
+    "controller_step",
+    "impedance_coefficients",
+    "impedance_step",
+    "loop_parameters",
+    "new_state",
+    "pi_output",
+    "pi_update",
+    "reset_state",
+]
+
+MODE_ADAPTIVE, MODE_BANG_UP, MODE_BANG_DOWN, MODE_SAFE = 0, 1, 2, 3
+MODE_NAMES = ("adaptive", "bang_bang_up", "bang_bang_down", "safe")
+
+# impedance coefficient indices: x+ = a11 x + a12 v + b1 e ; v+ = a21 x + a22 v + b2 e
+I_A11, I_A12, I_A21, I_A22, I_B1, I_B2 = range(6)
+IMP_SIZE = 6
+
+# loop parameter indices
+(
+    L_KP,
+    L_KI,
+    L_TS,
+    L_UMAX,
+    L_TRACK,
+    L_HYBRID,
+    L_BAND,
+    L_MARGIN,
+    L_VBB,
+    L_KNOM,
+    L_G1,
+    L_G2,
+    L_B0,
+    L_AF11,
+    L_AF12,
+    L_AF21,
+    L_AF22,
+    L_BF1,
+    L_BF2,
+) = range(19)
+LOOP_SIZE = 19
+
+# controller state indices
+S_X, S_V, S_INTEG, S_Z1, S_Z2, S_INFLIGHT = range(6)
+STATE_SIZE = 6
+
+
+def impedance_coefficients(mass: float, spring: float, damper: float, ts: float) -> np.ndarray:
+    """ZOH discretization of x'' = (e - B x' - K x) / M at sample time ``ts`` (s).
+
+    Raises ValueError for non-finite or non-positive gains.
+    """
+    for name, value in (("mass", mass), ("spring", spring), ("damper", damper), ("ts", ts)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    aug = np.zeros((3, 3))
+    aug[0, 1] = 1.0
+    aug[1, 0] = -spring / mass
+    aug[1, 1] = -damper / mass
+    aug[1, 2] = 1.0 / mass
+    phi = expm(aug * ts)
+    return np.array([phi[0, 0], phi[0, 1], phi[1, 0], phi[1, 1], phi[0, 2], phi[1, 2]])
+
+
+def loop_parameters(
+    *,
+    kp: float,
+    ki: float,
+    ts: float,
+    voltage_limit: float,
+    tracking_time: float,
+    hybrid: bool,
+    band: float,
+    margin: float,
+    bang_bang_voltage: float,
+    k_nominal: float,
+    plant_ad: np.ndarray,
+    plant_bd: np.ndarray,
+) -> np.ndarray:
+    """Pack the loop parameters; ``plant_ad``/``plant_bd`` are the nominal discrete plant."""
+    loop = np.zeros(LOOP_SIZE)
+    loop[L_KP], loop[L_KI], loop[L_TS] = kp, ki, ts
+    loop[L_UMAX] = voltage_limit
+    loop[L_TRACK] = ts / tracking_time
+    loop[L_HYBRID] = 1.0 if hybrid else 0.0
+    loop[L_BAND], loop[L_MARGIN] = band, margin
+    loop[L_VBB] = min(bang_bang_voltage, voltage_limit)
+    loop[L_KNOM] = k_nominal
+    loop[L_G1], loop[L_G2], loop[L_B0] = plant_ad[0, 1], plant_ad[0, 2], plant_bd[0]
+    loop[L_AF11], loop[L_AF12] = plant_ad[1, 1], plant_ad[1, 2]
+    loop[L_AF21], loop[L_AF22] = plant_ad[2, 1], plant_ad[2, 2]
+    loop[L_BF1], loop[L_BF2] = plant_bd[1], plant_bd[2]
+    return loop
+
+
+def new_state() -> np.ndarray:
+    """A controller state at rest."""
+    return np.zeros(STATE_SIZE)
+
+
+@njit(cache=True)
+def reset_state(state: np.ndarray, theta: float) -> None:
+    """Rest state at position ``theta``: reference on the measured position, no integral."""
+    state[:] = 0.0
+    state[S_X] = theta
+
+
+@njit(cache=True)
+def impedance_step(imp: np.ndarray, x: float, v: float, error: float) -> tuple[float, float]:
+    """One sample of the impedance filter: force error (N) -> position reference (rad)."""
+    return (
+        imp[I_A11] * x + imp[I_A12] * v + imp[I_B1] * error,
+        imp[I_A21] * x + imp[I_A22] * v + imp[I_B2] * error,
+    )
+
+
+@njit(cache=True)
+def pi_output(loop: np.ndarray, integ: float, position_error: float) -> float:
+    """Unsaturated PI output (V)."""
+    return loop[L_KP] * position_error + integ
+
+
+@njit(cache=True)
+def pi_update(loop: np.ndarray, integ: float, position_error: float, u_pi: float, u_applied: float) -> float:
+    """Integrate, with back-calculation toward the command actually applied.
+
+    The same term handles voltage saturation and a bang-bang override, so the integrator
+    never winds up and the switch back to the adaptive law is bumpless.
+    """
+    return integ + loop[L_KI] * loop[L_TS] * position_error + loop[L_TRACK] * (u_applied - u_pi)
+
+
+@njit(cache=True)
+def _clip(value: float, limit: float) -> float:
+    if value > limit:
+        return limit
+    if value < -limit:
+        return -limit
+    return value
+
+
+@njit(cache=True)
+def _predict(loop: np.ndarray, state: np.ndarray) -> tuple[float, float, float]:
+    """Nominal position increments: (delta over [k, k+1], z1 and z2 at k+1).
+
+    The fast states z = [omega, current] do not depend on theta (the spring does not load the
+    motor in eq. 8), so the increment of theta is a function of z and the voltage only.
+    """
+    z1, z2, w = state[S_Z1], state[S_Z2], state[S_INFLIGHT]
+    delta = loop[L_G1] * z1 + loop[L_G2] * z2 + loop[L_B0] * w
+    z1_next = loop[L_AF11] * z1 + loop[L_AF12] * z2 + loop[L_BF1] * w
+    z2_next = loop[L_AF21] * z1 + loop[L_AF22] * z2 + loop[L_BF2] * w
+    return delta, z1_next, z2_next
+
+
+@njit(cache=True)
+def _hybrid(
+    loop: np.ndarray,
+    error_now: float,
+    predicted_error_coast: float,
+    u_adaptive: float,
+) -> tuple[float, int]:
+    """Choose the adaptive command or bang-bang. ``predicted_error_coast`` is e(k+2) for u = 0."""
+    force_per_volt = loop[L_KNOM] * loop[L_B0]
+    predicted = predicted_error_coast - force_per_volt * u_adaptive
+    band = loop[L_BAND]
+    if abs(error_now) <= band and abs(predicted) <= band - loop[L_MARGIN]:
+        return u_adaptive, MODE_ADAPTIVE
+    if predicted_error_coast > 0.0:
+        return loop[L_VBB], MODE_BANG_UP
+    return -loop[L_VBB], MODE_BANG_DOWN
+
+
+@njit(cache=True)
+def controller_step(
+    state: np.ndarray,
+    imp: np.ndarray,
+    loop: np.ndarray,
+    force: float,
+    theta: float,
+    reference_now: float,
+    reference_ahead: float,
+) -> tuple[float, int]:
+    """One control cycle: measurement at k in, voltage command (applied over [k+1, k+2]) out.
+
+    ``reference_ahead`` is the force reference at k+2, when this command has acted. A
+    non-finite measurement gives 0 V and MODE_SAFE; the state is left untouched then.
+    """
+    if not (math.isfinite(force) and math.isfinite(theta)):
+        return 0.0, MODE_SAFE
+    error = reference_now - force
+    x_ref, v_ref = impedance_step(imp, state[S_X], state[S_V], error)
+    position_error = x_ref - theta
+    u_pi = pi_output(loop, state[S_INTEG], position_error)
+    u_adaptive = _clip(u_pi, loop[L_UMAX])
+
+    delta1, z1_next, z2_next = _predict(loop, state)
+    delta2_coast = loop[L_G1] * z1_next + loop[L_G2] * z2_next
+    coast_force = force + loop[L_KNOM] * (delta1 + delta2_coast)
+    if loop[L_HYBRID] > 0.5:
+        u, mode = _hybrid(loop, error, reference_ahead - coast_force, u_adaptive)
+    else:
+        u, mode = u_adaptive, MODE_ADAPTIVE
+    if not math.isfinite(u):
+        return 0.0, MODE_SAFE
+
+    state[S_X], state[S_V] = x_ref, v_ref
+    state[S_INTEG] = pi_update(loop, state[S_INTEG], position_error, u_pi, u)
+    state[S_Z1], state[S_Z2] = z1_next, z2_next
+    state[S_INFLIGHT] = u
+    return u, mode

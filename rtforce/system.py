@@ -1,0 +1,72 @@
+"""From a Config to the numbers the laws and the plant need: one place, used by every runner."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_model.plant import DiscretePlant, discretize, motor_parameters
+from rtforce.config import Config
+from rtforce.laws import impedance_coefficients, loop_parameters
+
+__all__ = ["ControlSystem", "bang_bang_voltage", "build_system"]
+
+
+def bang_bang_voltage(config: Config, plant: DiscretePlant) -> float:
+    """The configured bang-bang magnitude, or "auto": one sample moves the force by band/2.
+
+    At 1 kHz a full 12 V moves the force about 8.7 N per sample, far more than the band; the
+    automatic value is sized to the loop rate and the band instead (about 1.4 V at 1 kHz).
+    """
+    value = config.hybrid.bang_bang_voltage
+    if value != "auto":
+        return float(value)
+    per_volt = config.plant.k_env * _steady_increment_per_volt(plant)
+    return min((config.hybrid.band / 2.0) / per_volt, config.drive.voltage_limit)
+
+
+def _steady_increment_per_volt(plant: DiscretePlant) -> float:
+    """Theta increment per sample under a constant 1 V, once the fast states have settled."""
+    af, bf = plant.ad[1:, 1:], plant.bd[1:]
+    z_steady = np.linalg.solve(np.eye(2) - af, bf)
+    return float(plant.ad[0, 1:] @ z_steady + plant.bd[0])
+
+
+@dataclass(frozen=True)
+class ControlSystem:
+    """Everything numeric that follows from a Config."""
+
+    config: Config
+    plant: DiscretePlant
+    loop: np.ndarray
+    bang_bang_voltage: float
+
+    @property
+    def ts(self) -> float:
+        return self.config.loop.ts
+
+    def impedance(self, mass: float, spring: float, damper: float) -> np.ndarray:
+        return impedance_coefficients(mass, spring, damper, self.ts)
+
+
+def build_system(config: Config, *, hybrid: bool | None = None) -> ControlSystem:
+    """Discretize the plant at the loop rate and pack the loop parameters."""
+    ts = config.loop.ts
+    plant = discretize(motor_parameters(config.plant.model), ts)
+    vbb = bang_bang_voltage(config, plant)
+    loop = loop_parameters(
+        kp=config.pi.kp,
+        ki=config.pi.ki,
+        ts=ts,
+        voltage_limit=config.drive.voltage_limit,
+        tracking_time=config.pi.tracking_time,
+        hybrid=config.hybrid.enabled if hybrid is None else hybrid,
+        band=config.hybrid.band,
+        margin=config.hybrid.margin,
+        bang_bang_voltage=vbb,
+        k_nominal=config.plant.k_env,
+        plant_ad=plant.ad,
+        plant_bd=plant.bd,
+    )
+    return ControlSystem(config=config, plant=plant, loop=loop, bang_bang_voltage=vbb)
