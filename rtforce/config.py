@@ -288,3 +288,29 @@ def load_config(path: str | Path | None) -> Config:
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: invalid TOML: {err}") from None
     return parse_config(data, source=str(path))
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def render_defaults() -> str:
+    """The default configuration as a commented TOML document (``rtforce/default.toml``)."""
+    lines = ["# rtforce configuration: every key with its default value and meaning.", ""]
+    defaults = Config()
+    for section in fields(Config):
+        lines.append(f"[{section.name}]")
+        values = getattr(defaults, section.name)
+        for item in fields(values):
+            doc = item.metadata.get("doc", "")
+            lines.append(
+                f"{item.name} = {_toml_value(getattr(values, item.name))}" + (f"  # {doc}" if doc else "")
+            )
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,67 @@
+"""``rtforce tune --offline``: the paper's PSO against the offline simulator."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rtforce.cli.common import add_config_argument, config_from_args, write_json
+from rtforce.errors import UsageError
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("tune", help="tune (M, K, B) with PSO")
+    parser.add_argument("--offline", action="store_true", help="tune against the offline simulator")
+    parser.add_argument("--seed", type=int, help="random seed (default: [pso] seed)")
+    add_config_argument(parser)
+    parser.add_argument(
+        "--no-gate", action="store_true", help="do not screen particles with the stability gate"
+    )
+    parser.add_argument("--json", metavar="OUT", help="write the result as JSON ('-' = stdout)")
+    parser.add_argument("--plot", metavar="OUT.png", help="write the convergence plot")
+    parser.set_defaults(handler=_run)
+
+
+def _progress(iteration: int, iterations: int, best: float) -> None:
+    print(f"\riteration {iteration:3d}/{iterations}  best fitness {best:.6g}", end="", file=sys.stderr)
+    if iteration == iterations:
+        print(file=sys.stderr)
+
+
+def _run(args: argparse.Namespace) -> int:
+    if not args.offline:
+        raise UsageError("only --offline tuning runs here; online tuning is `rtforce hil --tune`")
+    if args.seed is not None and args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    from rtforce.system import build_system
+    from rtforce.tune import tune_offline
+
+    config = config_from_args(args)
+    system = build_system(config)
+    screen = None if args.no_gate else _gate_screen(config)
+    result = tune_offline(system, seed=args.seed, screen=screen, progress=_progress)
+    payload = result.to_json()
+    if args.json:
+        write_json(args.json, payload)
+    if args.json != "-":
+        best = payload["best"]
+        print(
+            f"best M={best['mass']:.6g} K={best['spring']:.6g} B={best['damper']:.6g}  "
+            f"fitness {payload['best_fitness']:.6g}  ({payload['evaluations']} evaluations, "
+            f"{payload['rejected']} rejected by the gate, {payload['wall_s']:.2f} s)"
+        )
+    if args.plot:
+        from rtforce.plots import plot_convergence
+
+        plot_convergence(result.history, args.plot)
+    return 0
+
+
+def _gate_screen(config):
+    try:
+        from rtforce.stability import make_gate_screen
+    except ImportError:
+        return None
+    return make_gate_screen(config)

@@ -1,0 +1,63 @@
+"""The ``rtforce`` command: one module per subcommand, each adding its own parser.
+
+A subcommand module defines ``register(subparsers)``, which adds a parser and sets its handler
+with ``parser.set_defaults(handler=...)``; the handler takes the parsed arguments and returns
+the exit code. User errors (:class:`rtforce.errors.UsageError`) print one line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from rtforce import __version__
+from rtforce.errors import UsageError
+
+__all__ = ["main"]
+
+SUBCOMMANDS = (
+    "simulate",
+    "tune",
+    "report",
+    "check_gains",
+    "plant",
+    "control",
+    "hil",
+    "bench",
+)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rtforce", description="Hybrid adaptive impedance force control over CAN."
+    )
+    parser.add_argument("--version", action="version", version=f"rtforce {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in SUBCOMMANDS:
+        try:
+            module = importlib.import_module(f"rtforce.cli.cmd_{name}")
+        except ModuleNotFoundError as err:
+            if err.name != f"rtforce.cli.cmd_{name}":
+                raise
+            continue  # a subcommand not built yet
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except UsageError as err:
+        print(f"rtforce {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"rtforce {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""Figures (matplotlib, Agg backend chosen when a figure is drawn, never at import)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
+
+__all__ = ["plot_comparison", "plot_convergence", "plot_response"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | Path) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+
+
+def plot_response(traces, path: str | Path, *, title: str, band: float, row: int = 0) -> None:
+    """Force vs reference with the band, the voltage command, and where bang-bang acted."""
+    plt = _pyplot()
+    t = np.arange(traces.force.shape[1]) * traces.ts
+    fig, (ax_f, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(9, 6), height_ratios=[2, 1])
+    ref = traces.reference
+    ax_f.fill_between(t, ref - band, ref + band, color="tab:green", alpha=0.15, label=f"±{band:g} N band")
+    ax_f.plot(t, ref, "k--", lw=1, label="reference")
+    ax_f.plot(t, traces.force[row], lw=1.2, label="force")
+    ax_f.set_ylabel("force (N)")
+    ax_f.legend(loc="upper right")
+    ax_f.set_title(title)
+    ax_u.plot(t, traces.command[row], lw=0.8, label="command")
+    bang = (traces.mode[row] == MODE_BANG_UP) | (traces.mode[row] == MODE_BANG_DOWN)
+    ax_u.plot(t[bang], traces.command[row][bang], ".", ms=2, color="tab:red", label="bang-bang")
+    ax_u.set_ylabel("voltage (V)")
+    ax_u.set_xlabel("time (s)")
+    ax_u.legend(loc="upper right")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_comparison(
+    t: np.ndarray,
+    reference: np.ndarray,
+    series: dict[str, np.ndarray],
+    path: str | Path,
+    *,
+    title: str,
+    band: float,
+    ylim: tuple[float, float] | None = None,
+) -> None:
+    """Several force traces over one reference (hybrid vs non-hybrid figures)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    ax.fill_between(t, reference - band, reference + band, color="tab:green", alpha=0.15, label="band")
+    ax.plot(t, reference, "k--", lw=1, label="reference")
+    for label, force in series.items():
+        ax.plot(t, force, lw=1, label=label)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("force (N)")
+    ax.set_title(title)
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_convergence(history: Sequence[float], path: str | Path, *, reference: float | None = None) -> None:
+    """Best fitness per PSO iteration (paper Fig. 5)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(np.arange(1, len(history) + 1), history, "o-", label="best fitness")
+    if reference is not None:
+        ax.axhline(reference, color="tab:red", ls="--", label="paper's optimum, same configuration")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("fitness  w1·ISE + w2·SD")
+    ax.set_title("PSO convergence")
+    ax.legend()
+    fig.tight_layout()
+    _save(fig, path)

@@ -1,0 +1,31 @@
+"""The offline tune reaches the paper's optimum (or better) under the same configuration."""
+
+import numpy as np
+
+from rtforce.config import Config
+from rtforce.simulate import swarm_fitness
+from rtforce.system import build_system
+from rtforce.tune import tune_offline
+
+PAPER_OPTIMUM = (0.01, 0.1, 9.263)
+
+
+def test_seed_1_is_no_worse_than_the_papers_optimum():
+    system = build_system(Config())
+    paper = float(swarm_fitness(system, np.array([PAPER_OPTIMUM]))[0])
+    result = tune_offline(system, seed=1)
+    assert result.evaluations == 24 * 20
+    assert len(result.history) == 20
+    assert np.all(np.diff(result.history) <= 0)
+    assert result.best_fitness <= paper
+    # the reported best is reproducible: re-simulating it gives the same fitness
+    again = float(swarm_fitness(system, np.array([result.best]))[0])
+    assert again == result.best_fitness
+
+
+def test_a_screen_rejects_particles_with_the_penalty():
+    system = build_system(Config().with_values("pso", iterations=2))
+    result = tune_offline(system, seed=0, screen=lambda positions: positions[:, 2] < 350.0)
+    rejected = np.concatenate(result.positions)[:, 2] >= 350.0
+    assert result.rejected == int(rejected.sum()) > 0
+    assert np.all(np.concatenate(result.fitness)[rejected] == system.config.fitness.penalty)
