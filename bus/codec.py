@@ -1,0 +1,541 @@
+"""Frame codec: DBC-driven encoding and E2E-checked decoding of the rtforce frames.
+
+The DBC (``bus/rtforce.dbc``) is the single source of truth: message IDs, signal layout,
+scaling, ranges, enumerations and the E2E protection (message attributes ``E2EProfile``
+and ``E2EDataIDList``). Signal packing and strict range checks are cantools'.
+
+E2E protection follows AUTOSAR profile 2: the CRC-8 (polynomial 0x2F, init 0xFF,
+xor-out 0xFF, as ``cantools.autosar.end_to_end.compute_profile2_crc``) covers payload
+bytes 1..7 followed by one data ID byte, picked by the 4-bit counter from the message's
+16-entry data ID list; the CRC sits in byte 0, the counter in the low nibble of byte 1.
+The DBC loader of cantools does not populate ``Message.autosar.e2e``, so the codec
+fills it from the DBC attributes (cantools' own profile-2 functions then work on these
+messages) and computes the CRC with a 256-entry table built once (fast path: cantools'
+function goes through ``crccheck`` and costs ~15 us per frame; the table ~1 us; a test
+keeps the two equal).
+
+One :class:`FrameCodec` per sending thread (it owns the senders' counters); one
+:class:`FrameReceiver` per receiving node (it owns the receivers' counter state).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import can
+import cantools
+from cantools.database.can.formats.arxml import (
+    AutosarEnd2EndProperties,
+    AutosarMessageSpecifics,
+)
+from cantools.database.can.message import Message as DbcMessage
+
+from bus.errors import BusSpecError, DbcError, FrameEncodeError, UnknownMessageError
+
+__all__ = [
+    "COUNTER_MODULO",
+    "DEFAULT_DBC",
+    "DEFAULT_MAX_DELTA_COUNTER",
+    "DecodedFrame",
+    "E2EProtection",
+    "FrameCodec",
+    "FrameReceiver",
+    "profile2_crc",
+]
+
+DEFAULT_DBC: Final = Path(__file__).with_name("rtforce.dbc")
+
+E2E_PROFILE_ATTRIBUTE: Final = "E2EProfile"
+E2E_DATA_IDS_ATTRIBUTE: Final = "E2EDataIDList"
+E2E_PROFILE2: Final = "Profile2"
+E2E_NONE: Final = "None"
+
+#: The profile-2 counter has 4 bits.
+COUNTER_MODULO: Final = 16
+#: Largest accepted counter jump (profile 2's MaxDeltaCounter): a jump of d means d - 1
+#: frames were lost; a larger jump is taken as a stale frame / a re-synchronisation.
+DEFAULT_MAX_DELTA_COUNTER: Final = 8
+
+CRC8_POLYNOMIAL: Final = 0x2F
+CRC8_INIT: Final = 0xFF
+CRC8_XOR_OUT: Final = 0xFF
+
+# Profile 2 fixes where the protection lives: CRC = byte 0, counter = low nibble of byte 1.
+_CRC_START_BIT: Final = 0
+_CRC_LENGTH: Final = 8
+_COUNTER_START_BIT: Final = 8
+_COUNTER_LENGTH: Final = 4
+
+SignalValue = int | float | str
+
+_ENCODE_FAILURES = (
+    cantools.database.EncodeError,
+    KeyError,
+    ValueError,
+    TypeError,
+    AttributeError,
+    OverflowError,
+)
+
+
+def _build_crc8_table(polynomial: int) -> tuple[int, ...]:
+    """CRC-8 lookup table for a non-reflected polynomial (MSB first)."""
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ polynomial) if crc & 0x80 else (crc << 1)
+            crc &= 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8_TABLE: Final = _build_crc8_table(CRC8_POLYNOMIAL)
+
+
+def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
+    """AUTOSAR E2E profile-2 CRC-8 of ``payload[1:]`` followed by ``data_id``.
+
+    Equal to ``cantools.autosar.end_to_end.compute_profile2_crc(payload, data_id)``
+    for payloads of 2 bytes or more, about 15 times faster.
+    """
+    table = _CRC8_TABLE
+    crc = CRC8_INIT
+    for byte in memoryview(payload)[1:]:
+        crc = table[crc ^ byte]
+    return table[crc ^ (data_id & 0xFF)] ^ CRC8_XOR_OUT
+
+
+@dataclass(frozen=True, slots=True)
+class E2EProtection:
+    """Profile-2 protection of one message, as read from the DBC."""
+
+    counter_signal: str
+    crc_signal: str
+    data_ids: tuple[int, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    """What the codec needs per message, derived once from the DBC."""
+
+    message: DbcMessage
+    e2e: E2EProtection | None
+
+    @property
+    def name(self) -> str:
+        return self.message.name
+
+
+@dataclass(frozen=True, slots=True)
+class DecodedFrame:
+    """One accepted frame.
+
+    ``signals`` holds every signal of the message (counter and CRC included); enumerated
+    signals are cantools ``NamedSignalValue`` objects (they compare equal to their name)
+    or a plain int for a raw value the DBC does not name. ``counter`` is the E2E counter
+    (None for an unprotected message), ``lost`` how many frames of this message went
+    missing just before this one.
+    """
+
+    name: str
+    frame_id: int
+    signals: dict[str, Any]
+    counter: int | None
+    lost: int
+    timestamp: float
+
+
+def _load_dbc(path: Path) -> cantools.database.can.Database:
+    try:
+        database = cantools.database.load_file(path, database_format="dbc", strict=True)
+    except FileNotFoundError as exc:
+        raise DbcError(f"DBC file not found: {path}") from exc
+    except Exception as exc:  # cantools raises many kinds for a malformed file
+        raise DbcError(f"cannot load DBC file {path}: {exc}") from exc
+    if not isinstance(database, cantools.database.can.Database):
+        raise DbcError(f"DBC file {path} does not describe a CAN database")
+    return database
+
+
+def _attribute_text(message: DbcMessage, name: str) -> str | None:
+    """The value of a DBC message attribute as text (enum attributes by choice name)."""
+    attributes = message.dbc.attributes if message.dbc is not None else {}
+    attribute = attributes.get(name)
+    if attribute is None:
+        return None
+    value = attribute.value
+    choices = attribute.definition.choices if attribute.definition is not None else None
+    if isinstance(value, int) and choices:
+        return choices[value] if 0 <= value < len(choices) else str(value)
+    return str(value)
+
+
+def _signal_at(message: DbcMessage, start: int, length: int, role: str, path: Path) -> str:
+    for signal in message.signals:
+        if signal.start == start and signal.length == length and not signal.is_signed:
+            return signal.name
+    raise DbcError(
+        f"{path}: message {message.name} is E2E profile 2 protected but has no unsigned "
+        f"{length}-bit {role} signal at start bit {start}"
+    )
+
+
+def _parse_data_ids(text: str | None, message: DbcMessage, path: Path) -> tuple[int, ...]:
+    where = f"{path}: message {message.name} attribute {E2E_DATA_IDS_ATTRIBUTE}"
+    if not text:
+        raise DbcError(f"{where} is missing (profile 2 needs 16 data IDs)")
+    try:
+        data_ids = tuple(int(item.strip(), 0) for item in text.split(","))
+    except ValueError as exc:
+        raise DbcError(f"{where} is not a comma-separated list of integers: {text!r}") from exc
+    if len(data_ids) != COUNTER_MODULO or not all(0 <= i <= 0xFF for i in data_ids):
+        raise DbcError(f"{where} must list 16 data IDs in 0..255, got {text!r}")
+    return data_ids
+
+
+def _read_protection(message: DbcMessage, path: Path) -> E2EProtection | None:
+    profile = _attribute_text(message, E2E_PROFILE_ATTRIBUTE)
+    if profile in (None, E2E_NONE):
+        return None
+    if profile != E2E_PROFILE2:
+        raise DbcError(f"{path}: message {message.name} has unsupported E2E profile {profile!r}")
+    if message.length < 2 or message.is_multiplexed():
+        raise DbcError(f"{path}: message {message.name} cannot carry E2E profile 2")
+    return E2EProtection(
+        counter_signal=_signal_at(message, _COUNTER_START_BIT, _COUNTER_LENGTH, "counter", path),
+        crc_signal=_signal_at(message, _CRC_START_BIT, _CRC_LENGTH, "CRC", path),
+        data_ids=_parse_data_ids(_attribute_text(message, E2E_DATA_IDS_ATTRIBUTE), message, path),
+    )
+
+
+def _publish_to_cantools(message: DbcMessage, protection: E2EProtection) -> None:
+    """Fill ``message.autosar.e2e`` so cantools' profile-2 helpers accept the message."""
+    if message.autosar is None:
+        message.autosar = AutosarMessageSpecifics()
+    e2e = AutosarEnd2EndProperties()
+    e2e.category = E2E_PROFILE2
+    e2e.data_ids = list(protection.data_ids)
+    e2e.payload_length = message.length
+    message.autosar.e2e = e2e
+
+
+class FrameCodec:
+    """Encoder for the frames a node sends, built from the DBC at construction.
+
+    ``encode`` fills the E2E counter and CRC of protected messages; the counter of each
+    message starts at 0 and advances by one per encoded frame.
+    """
+
+    def __init__(self, dbc_path: str | Path = DEFAULT_DBC) -> None:
+        self._path = Path(dbc_path)
+        self._database = _load_dbc(self._path)
+        self._layouts: dict[str, _Layout] = {}
+        for message in self._database.messages:
+            protection = _read_protection(message, self._path)
+            if protection is not None:
+                _publish_to_cantools(message, protection)
+            self._layouts[message.name] = _Layout(message, protection)
+        self._next_counter: dict[str, int] = dict.fromkeys(self._layouts, 0)
+
+    @property
+    def dbc_path(self) -> Path:
+        return self._path
+
+    @property
+    def database(self) -> cantools.database.can.Database:
+        """The cantools database (read it, do not modify it)."""
+        return self._database
+
+    @property
+    def message_names(self) -> tuple[str, ...]:
+        return tuple(self._layouts)
+
+    def message(self, message_name: str) -> DbcMessage:
+        """The cantools message definition for ``message_name``."""
+        return self._layout(message_name).message
+
+    def protection(self, message_name: str) -> E2EProtection | None:
+        """The E2E protection of ``message_name`` (None when unprotected)."""
+        return self._layout(message_name).e2e
+
+    def _layout(self, message_name: str) -> _Layout:
+        try:
+            return self._layouts[message_name]
+        except KeyError:
+            raise UnknownMessageError(
+                f"no message {message_name!r} in {self._path.name}; "
+                f"known: {', '.join(sorted(self._layouts))}"
+            ) from None
+
+    def encode(
+        self,
+        message_name: str,
+        signals: Mapping[str, SignalValue],
+        *,
+        counter: int | None = None,
+    ) -> can.Message:
+        """Encode one frame; every signal except counter and CRC must be given.
+
+        Values are physical (scaled) values or, for enumerated signals, the choice name.
+        ``counter`` forces the E2E counter (the sequence then continues from it).
+        Raises :class:`FrameEncodeError` naming the message and the offending signal.
+        """
+        layout = self._layout(message_name)
+        values = dict(signals)
+        _reject_non_finite(message_name, values)
+        protection = layout.e2e
+        if protection is not None:
+            counter = self._claim_counter(message_name, protection, values, counter)
+            values[protection.counter_signal] = counter
+            values[protection.crc_signal] = 0
+        elif counter is not None:
+            raise FrameEncodeError(f"{message_name} has no E2E counter; do not pass counter=")
+        try:
+            payload = bytearray(layout.message.encode(values, strict=True))
+        except _ENCODE_FAILURES as exc:
+            reason = _explain_encode_failure(layout.message, values) or str(exc) or repr(exc)
+            raise FrameEncodeError(f"cannot encode {message_name}: {reason}") from exc
+        if protection is not None:
+            payload[0] = profile2_crc(payload, protection.data_ids[counter])
+            self._next_counter[message_name] = (counter + 1) % COUNTER_MODULO
+        return can.Message(
+            arbitration_id=layout.message.frame_id,
+            is_extended_id=layout.message.is_extended_frame,
+            data=payload,
+            is_rx=False,
+        )
+
+    def _claim_counter(
+        self,
+        message_name: str,
+        protection: E2EProtection,
+        values: Mapping[str, SignalValue],
+        counter: int | None,
+    ) -> int:
+        for owned in (protection.counter_signal, protection.crc_signal):
+            if owned in values:
+                raise FrameEncodeError(
+                    f'{message_name}: signal "{owned}" is filled by the codec '
+                    "(pass counter=... to force the counter)"
+                )
+        if counter is None:
+            return self._next_counter[message_name]
+        if isinstance(counter, bool) or not isinstance(counter, int):
+            raise FrameEncodeError(f"{message_name}: counter must be an int, got {counter!r}")
+        if not 0 <= counter < COUNTER_MODULO:
+            raise FrameEncodeError(f"{message_name}: counter must be in 0..15, got {counter}")
+        return counter
+
+
+def _reject_non_finite(message_name: str, values: Mapping[str, SignalValue]) -> None:
+    for name, value in values.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            raise FrameEncodeError(
+                f'cannot encode {message_name}: signal "{name}" is {value}, not a finite number'
+            )
+
+
+def _explain_encode_failure(message: DbcMessage, values: Mapping[str, Any]) -> str | None:
+    """Name the signal behind an encode failure that cantools reports without one."""
+    for signal in message.signals:
+        value = values.get(signal.name)
+        if isinstance(value, str):
+            choices = [str(choice) for choice in (signal.choices or {}).values()]
+            if not choices:
+                return f'signal "{signal.name}": expected a number, got {value!r}'
+            if value not in choices:
+                valid = ", ".join(choices)
+                return f'signal "{signal.name}": unknown choice {value!r} (valid: {valid})'
+        elif value is not None and not isinstance(value, int | float):
+            return f'signal "{signal.name}": expected a number, got {value!r}'
+    return None
+
+
+class _RxChannel:
+    """Receiver state and counters of one message."""
+
+    __slots__ = (
+        "accepted",
+        "crc",
+        "data_ids",
+        "decode",
+        "frame_id",
+        "is_extended_id",
+        "last_counter",
+        "length",
+        "lost",
+        "message",
+        "name",
+        "resyncs",
+        "stale",
+        "wrong_length",
+    )
+
+    def __init__(self, layout: _Layout) -> None:
+        self.message = layout.message
+        self.name = layout.name
+        self.frame_id = layout.message.frame_id
+        self.is_extended_id = layout.message.is_extended_frame
+        self.length = layout.message.length
+        self.data_ids = layout.e2e.data_ids if layout.e2e is not None else None
+        self.last_counter: int | None = None
+        self.accepted = self.crc = self.stale = self.wrong_length = 0
+        self.decode = self.lost = self.resyncs = 0
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "accepted": self.accepted,
+            "rejected": {
+                "crc": self.crc,
+                "stale": self.stale,
+                "length": self.wrong_length,
+                "decode": self.decode,
+            },
+            "lost": self.lost,
+            "resyncs": self.resyncs,
+        }
+
+
+class FrameReceiver:
+    """Checks and decodes the frames one node listens to (per-message-ID state).
+
+    ``accept`` returns a :class:`DecodedFrame` or None, never raises, and counts each
+    rejection by reason, in this order of checks:
+
+    * ``unknown_id``: ID not in the DBC or not in ``listen_to`` (also error/remote frames
+      and a standard/extended ID mismatch);
+    * ``length``: payload length differs from the DBC length;
+    * ``crc``: profile-2 CRC mismatch (bad data, or the data ID of another message);
+    * ``stale``: counter equal to the last accepted one (repeated/duplicate frame) or a
+      jump larger than ``max_delta_counter`` (an old frame, or a gap too long to count:
+      the receiver re-synchronises on it, as profile 2's WRONGSEQUENCE, and counts a
+      resync).
+    * ``decode``: cantools could not decode the payload (not expected to happen).
+
+    A counter jump of ``d`` (1 <= d <= max_delta_counter, modulo 16) adds ``d - 1`` to
+    ``lost``. The first frame of a message is accepted with any counter.
+    """
+
+    def __init__(
+        self,
+        listen_to: Iterable[str],
+        *,
+        codec: FrameCodec | None = None,
+        max_delta_counter: int = DEFAULT_MAX_DELTA_COUNTER,
+    ) -> None:
+        if not 1 <= max_delta_counter < COUNTER_MODULO:
+            raise BusSpecError(f"max_delta_counter must be in 1..15, got {max_delta_counter}")
+        names = (listen_to,) if isinstance(listen_to, str) else tuple(listen_to)
+        self._codec = codec if codec is not None else FrameCodec()
+        self._max_delta = max_delta_counter
+        self._channels: dict[int, _RxChannel] = {}
+        for name in dict.fromkeys(names):
+            channel = _RxChannel(self._codec._layout(name))
+            self._channels[channel.frame_id] = channel
+        self._unknown_id = 0
+
+    @property
+    def codec(self) -> FrameCodec:
+        return self._codec
+
+    @property
+    def listen_to(self) -> frozenset[str]:
+        return frozenset(channel.name for channel in self._channels.values())
+
+    def accept(self, msg: can.Message) -> DecodedFrame | None:
+        """Check and decode ``msg``; None (and one rejection counted) when refused."""
+        channel = None
+        try:
+            channel = self._channels.get(msg.arbitration_id)
+            if (
+                channel is None
+                or msg.is_extended_id != channel.is_extended_id
+                or msg.is_error_frame
+                or msg.is_remote_frame
+            ):
+                self._unknown_id += 1
+                return None
+            return self._check_and_decode(channel, msg)
+        except Exception:  # a frame from the wire must never stop the control loop
+            if channel is None:
+                self._unknown_id += 1
+            else:
+                channel.decode += 1
+            return None
+
+    def _check_and_decode(self, channel: _RxChannel, msg: can.Message) -> DecodedFrame | None:
+        data = msg.data
+        if len(data) != channel.length:
+            channel.wrong_length += 1
+            return None
+        data_ids = channel.data_ids
+        counter = None
+        lost = 0
+        if data_ids is not None:
+            counter = data[1] & 0x0F
+            if profile2_crc(data, data_ids[counter]) != data[0]:
+                channel.crc += 1
+                return None
+            lost = self._advance_counter(channel, counter)
+            if lost < 0:
+                return None
+        try:
+            signals = channel.message.decode(bytes(data))
+        except Exception:  # counted, never raised: see accept()
+            channel.decode += 1
+            return None
+        channel.accepted += 1
+        channel.lost += lost
+        return DecodedFrame(channel.name, channel.frame_id, signals, counter, lost, msg.timestamp)
+
+    def _advance_counter(self, channel: _RxChannel, counter: int) -> int:
+        """Frames lost before ``counter`` (>= 0), or -1 when the frame is stale."""
+        last = channel.last_counter
+        channel.last_counter = counter
+        if last is None:
+            return 0
+        delta = (counter - last) % COUNTER_MODULO
+        if delta == 0:
+            channel.stale += 1
+            return -1
+        if delta > self._max_delta:
+            channel.stale += 1
+            channel.resyncs += 1
+            return -1
+        return delta - 1
+
+    def reset(self) -> None:
+        """Forget the counter history (e.g. after the sender restarted); keeps the stats."""
+        for channel in self._channels.values():
+            channel.last_counter = None
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        """``{accepted, rejected: {crc, stale, length, unknown_id, decode}, lost, resyncs}``."""
+        total: dict[str, Any] = {
+            "accepted": 0,
+            "rejected": {"crc": 0, "stale": 0, "length": 0, "unknown_id": self._unknown_id,
+                         "decode": 0},
+            "lost": 0,
+            "resyncs": 0,
+        }
+        for channel in self._channels.values():
+            part = channel.stats()
+            total["accepted"] += part["accepted"]
+            total["lost"] += part["lost"]
+            total["resyncs"] += part["resyncs"]
+            for reason, count in part["rejected"].items():
+                total["rejected"][reason] += count
+        return total
+
+    def stats_for(self, message_name: str) -> dict[str, Any]:
+        """Counters of one message (same shape as ``stats``, without ``unknown_id``)."""
+        for channel in self._channels.values():
+            if channel.name == message_name:
+                return channel.stats()
+        raise UnknownMessageError(f"this receiver does not listen to {message_name!r}")
