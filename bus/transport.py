@@ -1,0 +1,348 @@
+"""Transport factory: one spec string -> one python-can bus.
+
+The control loop receives a :class:`can.BusABC` and never learns which bus it is.
+
+Spec strings (``INTERFACE:CHANNEL``)::
+
+    socketcan:vcan0             SocketCAN (vcan0, can0, ...)
+    remote:ws://127.0.0.1:PORT  python-can-remote hub (see bus.hub); loopback hosts only
+    virtual:NAME                python-can's in-process virtual bus
+    auto                        socketcan:vcan0 when /sys/class/net/vcan0 exists; the hub
+                                alternative needs resolve_auto() (the hub must be shared)
+    INTERFACE:CHANNEL           any other python-can interface, except udp_multicast
+"""
+
+from __future__ import annotations
+
+import base64
+import ipaddress
+import os
+import re
+import time
+from dataclasses import dataclass
+from http.client import HTTPConnection, HTTPException, HTTPSConnection
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final
+from urllib.parse import urlsplit
+
+import can
+from can_remote.client import DEFAULT_SSL_CONTEXT, RemoteBus, RemoteClientProtocol
+from can_remote.protocol import RemoteError, RemoteProtocolBase
+from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
+
+from bus.errors import BusSpecError, BusUnavailableError
+
+if TYPE_CHECKING:
+    from bus.hub import Hub
+
+__all__ = [
+    "AUTO",
+    "DEFAULT_CONNECT_TIMEOUT_S",
+    "BusSpec",
+    "open_bus",
+    "parse_bus_spec",
+    "resolve_auto",
+    "valid_interfaces",
+    "vcan_available",
+]
+
+AUTO: Final = "auto"
+DEFAULT_VCAN: Final = "vcan0"
+#: Bound on the WebSocket handshake and the hub's bus response.
+DEFAULT_CONNECT_TIMEOUT_S: Final = 2.0
+#: Bound on the close handshake when a remote bus shuts down.
+REMOTE_CLOSE_TIMEOUT_S: Final = 1.0
+
+_SYS_CLASS_NET: Final = Path("/sys/class/net")
+_NETDEV_NAME: Final = re.compile(r"[A-Za-z0-9_.\-]{1,15}")
+_WEBSOCKET_PROTOCOLS: Final = ["can.binary+json.v1", "can.json.v1"]
+
+_REFUSED_INTERFACES: Final = {
+    "udp_multicast": (
+        "the udp_multicast interface is refused: it sends every frame as IP multicast, "
+        "which leaves this machine. For two processes use a python-can-remote hub "
+        "(bus.hub.Hub, spec remote:ws://127.0.0.1:PORT) or socketcan:vcan0"
+    ),
+}
+
+_EXAMPLES: Final = "virtual:rtforce, socketcan:vcan0, remote:ws://127.0.0.1:54701"
+
+
+@dataclass(frozen=True, slots=True)
+class BusSpec:
+    """A validated bus spec: python-can interface name and channel."""
+
+    interface: str
+    channel: str
+
+    def __str__(self) -> str:
+        return AUTO if self.interface == AUTO else f"{self.interface}:{self.channel}"
+
+
+def valid_interfaces() -> list[str]:
+    """Interface names a spec may use (python-can's, less the refused ones, plus auto)."""
+    return [*sorted(set(can.VALID_INTERFACES) - set(_REFUSED_INTERFACES)), AUTO]
+
+
+def vcan_available(name: str = DEFAULT_VCAN) -> bool:
+    """True when the network interface ``name`` (e.g. vcan0) exists on this machine."""
+    return (_SYS_CLASS_NET / name).exists()
+
+
+def parse_bus_spec(spec: str) -> BusSpec:
+    """Validate ``spec``; raises :class:`BusSpecError` saying what is wrong."""
+    if not isinstance(spec, str):
+        raise BusSpecError(f"a bus spec is a string like {_EXAMPLES}; got {spec!r}")
+    text = spec.strip()
+    if text.lower() == AUTO:
+        return BusSpec(AUTO, "")
+    interface, separator, channel = text.partition(":")
+    interface = interface.strip().lower()
+    channel = channel.strip()
+    if not separator or not interface or not channel:
+        raise BusSpecError(f"bus spec {spec!r} is not INTERFACE:CHANNEL (e.g. {_EXAMPLES})")
+    if interface in _REFUSED_INTERFACES:
+        raise BusSpecError(_REFUSED_INTERFACES[interface])
+    if interface not in can.VALID_INTERFACES:
+        raise BusSpecError(
+            f"unknown interface {interface!r} in bus spec {spec!r}; "
+            f"valid: {', '.join(valid_interfaces())}"
+        )
+    if interface == "remote":
+        channel = _normalize_remote_url(channel, spec)
+    elif interface == "socketcan" and not _NETDEV_NAME.fullmatch(channel):
+        raise BusSpecError(f"bus spec {spec!r}: {channel!r} is not a network interface name")
+    return BusSpec(interface, channel)
+
+
+def _is_loopback(host: str) -> bool:
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _normalize_remote_url(channel: str, spec: str) -> str:
+    url = channel if "://" in channel else f"ws://{channel}"
+    parts = urlsplit(url)
+    if parts.scheme not in ("ws", "wss"):
+        raise BusSpecError(f"bus spec {spec!r}: the remote URL must start with ws:// or wss://")
+    try:
+        port = parts.port
+    except ValueError as exc:
+        raise BusSpecError(f"bus spec {spec!r}: bad port in {url!r}") from exc
+    host = parts.hostname or ""
+    if port is None:
+        raise BusSpecError(f"bus spec {spec!r}: the remote URL needs a port (ws://127.0.0.1:PORT)")
+    if not _is_loopback(host):
+        raise BusSpecError(
+            f"bus spec {spec!r}: remote host {host or '(none)'!r} is not a loopback address; "
+            "the hub serves 127.0.0.0/8 or ::1 only"
+        )
+    netloc = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    return f"{parts.scheme}://{netloc}{parts.path or '/'}"
+
+
+def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
+    """Open the bus named by ``spec``; extra keyword arguments go to python-can.
+
+    For ``remote:`` buses, ``connect_timeout`` (seconds) bounds the connection.
+    Raises :class:`BusSpecError` for a bad spec, :class:`BusUnavailableError` when the
+    bus cannot be opened or reached.
+    """
+    bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
+    if bus_spec.interface == AUTO:
+        bus_spec = _auto_spec_without_hub()
+    if bus_spec.interface == "remote":
+        return open_remote_bus(bus_spec.channel, **kwargs)
+    try:
+        return can.Bus(interface=bus_spec.interface, channel=bus_spec.channel, **kwargs)
+    except (can.CanError, OSError, ImportError) as exc:
+        raise BusUnavailableError(f"cannot open {bus_spec}: {exc}{_hint(bus_spec)}") from exc
+
+
+def _hint(bus_spec: BusSpec) -> str:
+    if bus_spec.interface == "socketcan" and not vcan_available(bus_spec.channel):
+        return (
+            f" (no interface {bus_spec.channel} here; create one with "
+            f"'ip link add dev {bus_spec.channel} type vcan && ip link set up {bus_spec.channel}'"
+            " or use a python-can-remote hub)"
+        )
+    return ""
+
+
+def _auto_spec_without_hub() -> BusSpec:
+    if vcan_available():
+        return BusSpec("socketcan", DEFAULT_VCAN)
+    raise BusUnavailableError(
+        f"bus spec 'auto': no {DEFAULT_VCAN} on this machine, and a python-can-remote hub "
+        "must be shared by both processes: call bus.transport.resolve_auto() once and "
+        "give its spec to each process"
+    )
+
+
+def resolve_auto() -> tuple[str, Hub | None]:
+    """Spec for the ``auto`` transport: ``socketcan:vcan0`` when it exists, else a hub.
+
+    Returns ``(spec, hub)``: ``hub`` is None for SocketCAN, else a started
+    :class:`bus.hub.Hub` that the caller owns and must stop (it is a context manager).
+    """
+    if vcan_available():
+        return f"socketcan:{DEFAULT_VCAN}", None
+    from bus.hub import Hub
+
+    hub = Hub().start()
+    return hub.spec, hub
+
+
+def open_remote_bus(
+    url: str, *, connect_timeout: float = DEFAULT_CONNECT_TIMEOUT_S, **config: Any
+) -> can.BusABC:
+    """Connect to a python-can-remote hub at ``url``, bounded by ``connect_timeout``."""
+    spec = parse_bus_spec(f"remote:{url}")
+    try:
+        return BoundedRemoteBus(spec.channel, connect_timeout=connect_timeout, **config)
+    except (OSError, HTTPException, RemoteError, WebsocketClosed, _HandshakeError) as exc:
+        raise BusUnavailableError(
+            f"cannot connect to the python-can-remote hub at {spec.channel} "
+            f"(timeout {connect_timeout:g} s): {exc or type(exc).__name__}; "
+            "is bus.hub running on that port?"
+        ) from exc
+
+
+class _HandshakeError(Exception):
+    """The peer did not answer the WebSocket upgrade as a python-can-remote hub does."""
+
+
+class _TimedWebSocket(WebSocket):
+    """can_remote's client WebSocket with a bounded opening handshake."""
+
+    def __init__(self, url: str, connect_timeout: float) -> None:
+        self._connect_timeout = connect_timeout
+        super().__init__(url, _WEBSOCKET_PROTOCOLS, ssl_context=DEFAULT_SSL_CONTEXT)
+
+    def connect(self, protocols, headers=None, ssl_context=None):  # type: ignore[no-untyped-def]
+        parts = urlsplit(self.url)
+        if parts.scheme == "wss":
+            conn: HTTPConnection = HTTPSConnection(
+                parts.netloc, timeout=self._connect_timeout, context=ssl_context
+            )
+            self._ssl = True
+        else:
+            conn = HTTPConnection(parts.netloc, timeout=self._connect_timeout)
+        try:
+            self.protocol = _upgrade(conn, parts.path or "/", protocols, headers)
+        except BaseException:
+            conn.close()
+            raise
+        self.socket = conn.sock
+
+
+def _upgrade(
+    conn: HTTPConnection, path: str, protocols: list[str], headers: dict[str, str] | None
+) -> str:
+    """Send the WebSocket upgrade request; return the protocol the hub picked."""
+    key = base64.b64encode(os.urandom(16)).decode()
+    request_headers = {
+        "User-Agent": f"python-can/{can.__version__} rtforce",
+        "Upgrade": "WebSocket",
+        "Connection": "Upgrade",
+        "Sec-WebSocket-Key": key,
+        "Sec-WebSocket-Version": "13",
+        "Sec-WebSocket-Protocol": ",".join(protocols),
+        **(headers or {}),
+    }
+    conn.request("GET", path, headers=request_headers)
+    response = conn.getresponse()
+    if response.status != 101:
+        raise _HandshakeError(f"HTTP status {response.status} instead of 101")
+    if response.getheader("Sec-WebSocket-Accept") != get_accept_key(key):
+        raise _HandshakeError("bad Sec-WebSocket-Accept")
+    protocol = response.getheader("Sec-WebSocket-Protocol")
+    if protocol not in protocols:
+        raise _HandshakeError(f"unsupported protocol {protocol!r}")
+    return protocol
+
+
+class _TimedClientProtocol(RemoteClientProtocol):
+    """can_remote's client protocol, waiting ``timeout`` for the hub's bus response."""
+
+    def __init__(self, config: dict[str, Any], websocket: WebSocket, timeout: float) -> None:
+        RemoteProtocolBase.__init__(self, websocket)
+        self.send_bus_request(config)
+        event = self.recv(timeout)
+        if not isinstance(event, dict) or event.get("type") != "bus_response":
+            raise _HandshakeError("no bus response from the hub")
+        self.channel_info = f"{event['payload']['channel_info']} on {websocket.url}"
+
+
+class BoundedRemoteBus(RemoteBus):
+    """python-can-remote client bus whose connect, send, recv and shutdown cannot hang.
+
+    Failures of the connection surface as :class:`can.CanOperationError`, as for any
+    python-can bus.
+    """
+
+    def __init__(
+        self, channel: str, *, connect_timeout: float = DEFAULT_CONNECT_TIMEOUT_S, **config: Any
+    ) -> None:
+        websocket = _TimedWebSocket(channel, connect_timeout)
+        try:
+            protocol = _TimedClientProtocol(config, websocket, connect_timeout)
+        except BaseException:
+            websocket.socket.close()
+            raise
+        websocket.socket.settimeout(None)
+        self.remote_protocol = protocol
+        self.socket = websocket.socket
+        self.channel_info = protocol.channel_info
+        self.channel = channel
+        can.BusABC.__init__(self, channel)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Next CAN frame from the hub, or None after ``timeout`` seconds."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        left = timeout
+        while True:
+            try:
+                event = self.remote_protocol.recv(left)
+            except (WebsocketClosed, OSError, ValueError) as exc:
+                raise can.CanOperationError(
+                    f"connection to hub {self.channel} lost: {exc}"
+                ) from exc
+            if isinstance(event, can.Message):
+                return event
+            if deadline is not None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            super().send(msg, timeout)
+        except (WebsocketClosed, OSError) as exc:
+            raise can.CanOperationError(f"connection to hub {self.channel} lost: {exc}") from exc
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        try:
+            self.remote_protocol.close()
+            self._drain_until_closed(REMOTE_CLOSE_TIMEOUT_S)
+        except (OSError, WebsocketClosed):
+            pass
+        finally:
+            self.socket.close()
+            can.BusABC.shutdown(self)
+
+    def _drain_until_closed(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                self.remote_protocol.recv(left)
+            except RemoteError:
+                continue
+            except (WebsocketClosed, OSError, ValueError):
+                return

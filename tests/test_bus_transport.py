@@ -1,0 +1,425 @@
+"""bus.transport, bus.hub, bus.logging: spec parsing, every transport back to back, the hub."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from bus import transport
+from bus.codec import FrameCodec, FrameReceiver
+from bus.errors import BusError, BusSpecError, BusUnavailableError
+from bus.hub import Hub
+from bus.logging import open_bus_log
+from bus.transport import BusSpec, open_bus, parse_bus_spec, resolve_auto, vcan_available
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+RECV_TIMEOUT_S = 3.0
+FAST_S = 1.0  # "fails quickly"
+
+
+def frame(arbitration_id: int = 0x110, data: bytes = bytes(range(1, 9))) -> can.Message:
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+
+
+# --- spec parsing ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("spec", "expected"),
+    [
+        ("socketcan:vcan0", BusSpec("socketcan", "vcan0")),
+        ("socketcan:can0", BusSpec("socketcan", "can0")),
+        ("virtual:rtforce", BusSpec("virtual", "rtforce")),
+        ("remote:ws://127.0.0.1:54701", BusSpec("remote", "ws://127.0.0.1:54701/")),
+        ("remote:ws://127.0.0.1:54701/", BusSpec("remote", "ws://127.0.0.1:54701/")),
+        ("remote:127.0.0.1:54701", BusSpec("remote", "ws://127.0.0.1:54701/")),
+        ("remote:ws://localhost:9", BusSpec("remote", "ws://localhost:9/")),
+        ("remote:ws://[::1]:9", BusSpec("remote", "ws://[::1]:9/")),
+        ("remote:ws://127.8.9.10:9", BusSpec("remote", "ws://127.8.9.10:9/")),
+        ("  Virtual:x ", BusSpec("virtual", "x")),
+        ("auto", BusSpec("auto", "")),
+        ("slcan:/dev/ttyUSB0", BusSpec("slcan", "/dev/ttyUSB0")),
+    ],
+)
+def test_parse_good_specs(spec: str, expected: BusSpec) -> None:
+    assert parse_bus_spec(spec) == expected
+
+
+def test_spec_round_trips_through_str() -> None:
+    for text in ("virtual:a", "socketcan:vcan0", "remote:ws://127.0.0.1:5/", "auto"):
+        assert str(parse_bus_spec(text)) == text
+
+
+def test_unknown_interface_names_the_valid_ones() -> None:
+    with pytest.raises(BusSpecError, match="unknown interface 'carrier_pigeon'") as caught:
+        parse_bus_spec("carrier_pigeon:coop1")
+    message = str(caught.value)
+    for valid in ("socketcan", "remote", "virtual", "auto"):
+        assert valid in message
+    assert "udp_multicast" not in message.split("valid:")[1]
+    assert isinstance(caught.value, ValueError) and isinstance(caught.value, BusError)
+
+
+@pytest.mark.parametrize("spec", ["udp_multicast:239.74.163.2", "UDP_MULTICAST:ff15::1"])
+def test_udp_multicast_is_refused(spec: str) -> None:
+    with pytest.raises(BusSpecError, match=r"udp_multicast.*refused.*leaves this machine"):
+        parse_bus_spec(spec)
+    with pytest.raises(BusSpecError):
+        open_bus(spec)
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "remote:ws://10.0.0.1:5000",
+        "remote:ws://192.168.1.2:5000",
+        "remote:ws://0.0.0.0:5000",
+        "remote:ws://example.com:5000",
+        "remote:ws://[2001:db8::1]:5000",
+        "remote:ws://[ff02::1]:5000",
+    ],
+)
+def test_non_loopback_remote_hosts_are_refused(spec: str) -> None:
+    started = time.monotonic()
+    with pytest.raises(BusSpecError, match="not a loopback address"):
+        open_bus(spec)
+    assert time.monotonic() - started < FAST_S
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "",
+        "virtual",
+        "virtual:",
+        ":vcan0",
+        "remote:ws://127.0.0.1",  # no port
+        "remote:http://127.0.0.1:80",  # not a WebSocket URL
+        "remote:ws://127.0.0.1:notaport",
+        "socketcan:vcan0; rm -rf /",
+    ],
+)
+def test_malformed_specs_are_refused(spec: str) -> None:
+    with pytest.raises(BusSpecError):
+        parse_bus_spec(spec)
+
+
+def test_non_string_spec_is_refused() -> None:
+    with pytest.raises(BusSpecError):
+        parse_bus_spec(42)  # type: ignore[arg-type]
+
+
+# --- unreachable buses fail quickly with BusUnavailableError ---------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_unreachable_hub_port_fails_quickly() -> None:
+    started = time.monotonic()
+    with pytest.raises(BusUnavailableError, match="cannot connect to the python-can-remote hub"):
+        open_bus(f"remote:ws://127.0.0.1:{_free_port()}")
+    assert time.monotonic() - started < FAST_S
+
+
+def test_silent_peer_is_bounded_by_the_connect_timeout() -> None:
+    """A port that accepts but never answers (python-can-remote would wait forever)."""
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        port = listener.getsockname()[1]
+        started = time.monotonic()
+        with pytest.raises(BusUnavailableError, match=r"timeout 0\.3 s") as caught:
+            open_bus(f"remote:ws://127.0.0.1:{port}", connect_timeout=0.3)
+        assert time.monotonic() - started < 0.3 + FAST_S
+        assert isinstance(caught.value, ConnectionError) and caught.value.__cause__ is not None
+
+
+def test_http_server_that_is_not_a_hub_is_refused() -> None:
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        port = listener.getsockname()[1]
+        responder = subprocess.Popen(
+            [sys.executable, "-c", textwrap.dedent(f"""
+                import socket
+                s = socket.socket(fileno={listener.fileno()})
+                c, _ = s.accept()
+                c.recv(4096)
+                c.sendall(b"HTTP/1.1 200 OK\\r\\nContent-Length: 0\\r\\n\\r\\n")
+                c.close()
+            """)],
+            pass_fds=[listener.fileno()],
+        )  # fmt: skip
+        try:
+            with pytest.raises(BusUnavailableError, match="status 200"):
+                open_bus(f"remote:ws://127.0.0.1:{port}", connect_timeout=2.0)
+        finally:
+            responder.wait(10)
+
+
+@pytest.mark.skipif(vcan_available(), reason="vcan0 exists here")
+def test_missing_socketcan_interface_is_unavailable() -> None:
+    started = time.monotonic()
+    with pytest.raises(BusUnavailableError, match="vcan0"):
+        open_bus("socketcan:vcan0")
+    assert time.monotonic() - started < FAST_S
+
+
+@pytest.mark.skipif(vcan_available(), reason="vcan0 exists here")
+def test_auto_without_vcan_points_to_resolve_auto() -> None:
+    with pytest.raises(BusUnavailableError, match="resolve_auto"):
+        open_bus("auto")
+
+
+# --- one back-to-back contract, every transport -------------------------------------------------
+
+
+class BackToBackContract:
+    """The same checks on every transport: subclasses provide ``bus_spec``."""
+
+    @pytest.fixture
+    def buses(self, bus_spec: str) -> Iterator[tuple[can.BusABC, can.BusABC]]:
+        first, second = open_bus(bus_spec), open_bus(bus_spec)
+        try:
+            yield first, second
+        finally:
+            first.shutdown()
+            second.shutdown()
+
+    def test_is_a_python_can_bus(self, buses: tuple[can.BusABC, can.BusABC]) -> None:
+        assert all(isinstance(bus, can.BusABC) for bus in buses)
+
+    def test_frame_goes_both_ways(self, buses: tuple[can.BusABC, can.BusABC]) -> None:
+        first, second = buses
+        first.send(frame(0x100, b"\x11\x22"))
+        got = second.recv(RECV_TIMEOUT_S)
+        assert got is not None and got.arbitration_id == 0x100 and bytes(got.data) == b"\x11\x22"
+        second.send(frame(0x110))
+        back = first.recv(RECV_TIMEOUT_S)
+        assert back is not None and back.arbitration_id == 0x110 and back.dlc == 8
+
+    def test_burst_keeps_order(self, buses: tuple[can.BusABC, can.BusABC]) -> None:
+        first, second = buses
+        for index in range(200):
+            first.send(frame(0x110, index.to_bytes(2, "little")))
+        received = []
+        while len(received) < 200 and (msg := second.recv(RECV_TIMEOUT_S)) is not None:
+            received.append(int.from_bytes(msg.data, "little"))
+        assert received == list(range(200))
+
+    def test_encoded_frames_survive_the_wire(self, buses: tuple[can.BusABC, can.BusABC]) -> None:
+        controller_bus, plant_bus = buses
+        codec = FrameCodec()
+        plant_rx = FrameReceiver(["VoltageCommand"], codec=codec)
+        for volts in (-30.0, 0.0, 12.345, 30.0):
+            controller_bus.send(
+                codec.encode("VoltageCommand", {"voltage_cmd": volts, "controller_mode": "safe"})
+            )
+            got = plant_bus.recv(RECV_TIMEOUT_S)
+            assert got is not None
+            decoded = plant_rx.accept(got)
+            assert decoded is not None and decoded.signals["voltage_cmd"] == pytest.approx(volts)
+        assert plant_rx.stats["accepted"] == 4 and plant_rx.stats["lost"] == 0
+
+    def test_recv_times_out_with_none(self, buses: tuple[can.BusABC, can.BusABC]) -> None:
+        started = time.monotonic()
+        assert buses[1].recv(0.1) is None
+        assert time.monotonic() - started < 0.1 + FAST_S
+
+
+class TestVirtualBackToBack(BackToBackContract):
+    @pytest.fixture
+    def bus_spec(self) -> str:
+        return f"virtual:rtforce-test-{uuid.uuid4().hex}"
+
+
+@pytest.fixture(scope="module")
+def hub() -> Iterator[Hub]:
+    with Hub() as running:
+        yield running
+
+
+class TestRemoteHubBackToBack(BackToBackContract):
+    @pytest.fixture
+    def bus_spec(self, hub: Hub) -> str:
+        return hub.spec
+
+
+@pytest.mark.vcan
+@pytest.mark.skipif(not vcan_available(), reason="needs a SocketCAN vcan0 interface")
+class TestSocketcanBackToBack(BackToBackContract):
+    @pytest.fixture
+    def bus_spec(self) -> str:
+        return "socketcan:vcan0"
+
+
+# --- the hub --------------------------------------------------------------------------------
+
+
+def test_hub_reports_where_it_listens(hub: Hub) -> None:
+    assert hub.running and hub.pid != os.getpid()
+    assert hub.url == f"ws://127.0.0.1:{hub.port}/"
+    assert parse_bus_spec(hub.spec) == BusSpec("remote", hub.url)
+
+
+CHILD_ECHO = textwrap.dedent("""
+    import sys
+    from bus.transport import open_bus
+    bus = open_bus(sys.argv[1])
+    print("ready", flush=True)
+    msg = bus.recv(10)
+    msg.arbitration_id += 1
+    bus.send(msg)
+    bus.shutdown()
+""")
+
+
+def test_client_in_a_child_process_exchanges_with_one_here(hub: Hub) -> None:
+    here = open_bus(hub.spec)
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD_ECHO, hub.spec],
+        stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
+        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+    )  # fmt: skip
+    try:
+        assert child.stdout is not None and child.stdout.readline().strip() == "ready"
+        here.send(frame(0x700, b"ping"))
+        reply = here.recv(RECV_TIMEOUT_S * 3)
+        assert reply is not None and reply.arbitration_id == 0x701 and bytes(reply.data) == b"ping"
+        assert child.wait(10) == 0
+    finally:
+        here.shutdown()
+        if child.poll() is None:
+            child.kill()
+        child.wait()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_hub_process_exits_cleanly_on_signals(signum: int) -> None:
+    with Hub() as running:
+        bus = open_bus(running.spec)  # a connected client must not keep it alive
+        os.kill(running.pid, signum)
+        deadline = time.monotonic() + 10
+        while running.running and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not running.running
+        assert running.stop() == 0
+        bus.shutdown()
+
+
+def test_bus_to_a_stopped_hub_raises_can_errors() -> None:
+    running = Hub().start()
+    bus = open_bus(running.spec)
+    running.stop()
+    with pytest.raises(can.CanOperationError, match="lost"):
+        for _ in range(20):  # the first sends may still land in the socket buffer
+            bus.send(frame())
+            bus.recv(0.05)
+    started = time.monotonic()
+    bus.shutdown()
+    assert time.monotonic() - started < FAST_S
+
+
+def test_hub_command_line_prints_the_port() -> None:
+    process = subprocess.Popen(
+        [sys.executable, "-m", "bus.hub", "--port", "0"],
+        stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
+    )  # fmt: skip
+    try:
+        assert process.stdout is not None
+        port = int(process.stdout.readline())
+        client = open_bus(f"remote:ws://127.0.0.1:{port}")
+        client.shutdown()
+    finally:
+        process.terminate()
+        assert process.wait(10) == 0
+
+
+def test_hub_refuses_non_loopback_hosts() -> None:
+    with pytest.raises(BusSpecError, match="loopback"):
+        Hub(host="0.0.0.0")
+    result = subprocess.run(
+        [sys.executable, "-m", "bus.hub", "--host", "0.0.0.0"],
+        capture_output=True, text=True, cwd=REPO_ROOT, timeout=30,
+    )  # fmt: skip
+    assert result.returncode == 2 and "loopback" in result.stderr and result.stdout == ""
+
+
+def test_hub_port_before_start_is_an_error() -> None:
+    with pytest.raises(BusUnavailableError, match="not running"):
+        _ = Hub().port
+
+
+# --- auto ---------------------------------------------------------------------------------------
+
+
+def test_resolve_auto_picks_vcan_when_present(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(transport, "vcan_available", lambda name="vcan0": True)
+    assert resolve_auto() == ("socketcan:vcan0", None)
+
+
+def test_resolve_auto_starts_a_hub_otherwise(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(transport, "vcan_available", lambda name="vcan0": False)
+    spec, started = resolve_auto()
+    assert started is not None
+    with started:
+        assert spec == started.spec
+        first, second = open_bus(spec), open_bus(spec)
+        first.send(frame())
+        assert second.recv(RECV_TIMEOUT_S) is not None
+        first.shutdown()
+        second.shutdown()
+    assert not started.running
+
+
+# --- logs -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("suffix", "writer"),
+    [
+        (".log", can.CanutilsLogWriter),
+        (".asc", can.ASCWriter),
+        (".blf", can.BLFWriter),
+        (".csv", can.CSVWriter),
+    ],
+)
+def test_log_writer_is_chosen_by_suffix(tmp_path: Path, suffix: str, writer: type) -> None:
+    log = open_bus_log(tmp_path / f"run{suffix}")
+    try:
+        assert isinstance(log, writer)
+        log.on_message_received(frame())
+    finally:
+        log.stop()
+    assert (tmp_path / f"run{suffix}").stat().st_size > 0
+
+
+def test_candump_log_format(tmp_path: Path) -> None:
+    path = tmp_path / "run.log"
+    log = open_bus_log(path)
+    msg = frame(0x110, bytes.fromhex("0130 40E2 01E0 5EF8"))
+    msg.timestamp = 1_700_000_000.25
+    log.on_message_received(msg)
+    log.stop()
+    assert path.read_text().split() == ["(1700000000.250000)", "vcan0", "110#013040E201E05EF8", "R"]
+
+
+@pytest.mark.parametrize("name", ["run.pcap", "run", "run.LOGX"])
+def test_unknown_log_suffix_is_refused(tmp_path: Path, name: str) -> None:
+    with pytest.raises(BusSpecError, match=r"\.log"):
+        open_bus_log(tmp_path / name)
