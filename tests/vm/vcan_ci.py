@@ -1,0 +1,106 @@
+#!/usr/bin/env python3
+"""CI's vcan step: run ``pytest -m vcan`` on real SocketCAN and check that tests really ran.
+
+Natively when ``$RTFORCE_VCAN_CHANNEL`` (default vcan0) exists, else inside the VM of
+tests/vm/vcan_vm.py.  ``RTFORCE_REQUIRE_VCAN=1`` is set either way, so a broken SocketCAN
+path fails instead of skipping.  Prints ``vcan tests run: N`` (passed tests) and exits
+non-zero when N == 0, when any test failed or errored, or when pytest collected nothing
+(its exit code 5).  Only test files that use ``tests.vcan_support`` or ``mark.vcan`` are
+handed to pytest, so the (slow, emulated) VM does not import the rest of the suite;
+arguments, when given, replace that file list (e.g. a single test file).
+
+Usage: .venv/bin/python tests/vm/vcan_ci.py [PYTEST_ARGS...]
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import NamedTuple
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+from tests.vcan_support import VCAN_CHANNEL, have_vcan  # noqa: E402
+
+VM_TIMEOUT_S = 600
+PYTEST_NO_TESTS = 5
+VCAN_USE = re.compile(r"vcan_support|mark\.vcan\b")
+
+
+class Counts(NamedTuple):
+    passed: int
+    failed: int
+    skipped: int
+
+
+def junit_counts(path: Path) -> Counts | None:
+    """Passed/failed(+errors)/skipped test cases of a junit file, None when there is none."""
+    try:
+        cases = list(ET.parse(path).iter("testcase"))
+    except (OSError, ET.ParseError):
+        return None
+    failed = sum(1 for c in cases if c.find("failure") is not None or c.find("error") is not None)
+    skipped = sum(1 for c in cases if c.find("skipped") is not None)
+    return Counts(len(cases) - failed - skipped, failed, skipped)
+
+
+def vcan_test_files() -> list[str]:
+    """Test files that use tests.vcan_support or pytest.mark.vcan."""
+    files = sorted({*ROOT.glob("tests/**/test_*.py"), *ROOT.glob("tests/**/*_test.py")})
+    return [str(f.relative_to(ROOT)) for f in files if VCAN_USE.search(f.read_text(errors="replace"))]
+
+
+def run_pytest(junit: Path, extra: list[str]) -> tuple[int, str]:
+    """Run the vcan set natively or in the VM; (pytest's exit code, where it ran)."""
+    pytest = [sys.executable, "-m", "pytest", "-q", "-m", "vcan", "-p", "no:cacheprovider",
+              f"--junitxml={junit}", *extra]  # fmt: skip
+    env = {**os.environ, "RTFORCE_REQUIRE_VCAN": "1"}
+    if have_vcan():
+        print(f"vcan: {VCAN_CHANNEL} exists, running natively", flush=True)
+        return subprocess.run(pytest, cwd=ROOT, env=env).returncode, "native"
+    print(f"vcan: no {VCAN_CHANNEL} here, running in a VM (tests/vm/vcan_vm.py)", flush=True)
+    vm = [sys.executable, str(ROOT / "tests/vm/vcan_vm.py"), "--timeout", str(VM_TIMEOUT_S),
+          "--cwd", str(ROOT), "--share", str(junit.parent), "--", *pytest]  # fmt: skip
+    return subprocess.run(vm, cwd=ROOT, env=env).returncode, "VM"
+
+
+def verdict(rc: int, counts: Counts | None) -> str | None:
+    """Why the vcan step failed, or None when it passed."""
+    if rc == PYTEST_NO_TESTS:
+        return "pytest collected no vcan tests (exit code 5)"
+    if counts is None:
+        return f"no junit results (exit code {rc}: the VM or pytest broke)"
+    if counts.failed:
+        return f"{counts.failed} vcan test(s) failed or errored"
+    if counts.passed == 0:
+        return "no vcan test passed (all skipped?)"
+    if rc != 0:
+        return f"pytest exit code {rc}"
+    return None
+
+
+def main() -> int:
+    args = sys.argv[1:] or vcan_test_files()
+    if not args:
+        print("vcan tests run: 0\nvcan: FAILED: no test file uses tests.vcan_support", file=sys.stderr)
+        return 1
+    with tempfile.TemporaryDirectory(prefix="rtforce-vcan-") as tmp:
+        junit = Path(tmp) / "vcan-junit.xml"
+        rc, where = run_pytest(junit, args)
+        counts = junit_counts(junit)
+    ran = counts.passed if counts else 0
+    print(f"vcan tests run: {ran} ({where}; failed {counts.failed if counts else '?'}, "
+          f"skipped {counts.skipped if counts else '?'}, pytest rc {rc})")  # fmt: skip
+    if (why := verdict(rc, counts)) is not None:
+        print(f"vcan: FAILED: {why}", file=sys.stderr)
+        return rc or 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
