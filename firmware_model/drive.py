@@ -12,7 +12,7 @@ from numba import njit
 __all__ = ["drive_voltage", "quantize"]
 
 
-@njit(cache=True)
+@njit
 def drive_voltage(command: float, previous: float, limit: float, max_step: float) -> float:
     """Voltage the drive applies: the command limited to +-limit and slewed by <= max_step per sample.
 
@@ -32,7 +32,7 @@ def drive_voltage(command: float, previous: float, limit: float, max_step: float
     return command
 
 
-@njit(cache=True)
+@njit
 def quantize(value: float, step: float) -> float:
     """Round to the sensor's resolution; ``step <= 0`` means no quantization."""
     if step > 0.0:

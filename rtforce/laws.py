@@ -137,14 +137,14 @@ def new_state() -> np.ndarray:
     return np.zeros(STATE_SIZE)
 
 
-@njit(cache=True)
+@njit
 def reset_state(state: np.ndarray, theta: float) -> None:
     """Rest state at position ``theta``: reference on the measured position, no integral."""
     state[:] = 0.0
     state[S_X] = theta
 
 
-@njit(cache=True)
+@njit
 def impedance_step(imp: np.ndarray, x: float, v: float, error: float) -> tuple[float, float]:
     """One sample of the impedance filter: force error (N) -> position reference (rad)."""
     return (
@@ -153,13 +153,13 @@ def impedance_step(imp: np.ndarray, x: float, v: float, error: float) -> tuple[f
     )
 
 
-@njit(cache=True)
+@njit
 def pi_output(loop: np.ndarray, integ: float, position_error: float) -> float:
     """Unsaturated PI output (V)."""
     return loop[L_KP] * position_error + integ
 
 
-@njit(cache=True)
+@njit
 def pi_update(loop: np.ndarray, integ: float, position_error: float, u_pi: float, u_applied: float) -> float:
     """Integrate, with back-calculation toward the command actually applied.
 
@@ -169,7 +169,7 @@ def pi_update(loop: np.ndarray, integ: float, position_error: float, u_pi: float
     return integ + loop[L_KI] * loop[L_TS] * position_error + loop[L_TRACK] * (u_applied - u_pi)
 
 
-@njit(cache=True)
+@njit
 def _clip(value: float, limit: float) -> float:
     if value > limit:
         return limit
@@ -178,7 +178,7 @@ def _clip(value: float, limit: float) -> float:
     return value
 
 
-@njit(cache=True)
+@njit
 def _predict(loop: np.ndarray, state: np.ndarray) -> tuple[float, float, float]:
     """Nominal position increments: (delta over [k, k+1], z1 and z2 at k+1).
 
@@ -192,7 +192,7 @@ def _predict(loop: np.ndarray, state: np.ndarray) -> tuple[float, float, float]:
     return delta, z1_next, z2_next
 
 
-@njit(cache=True)
+@njit
 def _hybrid(
     loop: np.ndarray,
     error_now: float,
@@ -210,7 +210,7 @@ def _hybrid(
     return -loop[L_VBB], MODE_BANG_DOWN
 
 
-@njit(cache=True)
+@njit
 def controller_step(
     state: np.ndarray,
     imp: np.ndarray,

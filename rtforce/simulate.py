@@ -33,7 +33,7 @@ class SwarmTraces:
     ts: float
 
 
-@njit(cache=True)
+@njit
 def _simulate_batch(
     imp: np.ndarray,
     loop: np.ndarray,
