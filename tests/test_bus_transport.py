@@ -291,22 +291,22 @@ CHILD_ECHO = textwrap.dedent("""
 
 def test_client_in_a_child_process_exchanges_with_one_here(hub: Hub) -> None:
     here = open_bus(hub.spec)
-    child = subprocess.Popen(
+    with subprocess.Popen(
         [sys.executable, "-c", CHILD_ECHO, hub.spec],
         stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
         env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
-    )  # fmt: skip
-    try:
-        assert child.stdout is not None and child.stdout.readline().strip() == "ready"
-        here.send(frame(0x700, b"ping"))
-        reply = here.recv(RECV_TIMEOUT_S * 3)
-        assert reply is not None and reply.arbitration_id == 0x701 and bytes(reply.data) == b"ping"
-        assert child.wait(10) == 0
-    finally:
-        here.shutdown()
-        if child.poll() is None:
-            child.kill()
-        child.wait()
+    ) as child:  # fmt: skip
+        try:
+            assert child.stdout is not None and child.stdout.readline().strip() == "ready"
+            here.send(frame(0x700, b"ping"))
+            reply = here.recv(RECV_TIMEOUT_S * 3)
+            assert reply is not None and reply.arbitration_id == 0x701
+            assert bytes(reply.data) == b"ping"
+            assert child.wait(10) == 0
+        finally:
+            here.shutdown()
+            if child.poll() is None:
+                child.kill()
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
@@ -336,17 +336,17 @@ def test_bus_to_a_stopped_hub_raises_can_errors() -> None:
 
 
 def test_hub_command_line_prints_the_port() -> None:
-    process = subprocess.Popen(
+    with subprocess.Popen(
         [sys.executable, "-m", "bus.hub", "--port", "0"],
         stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
-    )  # fmt: skip
-    try:
-        assert process.stdout is not None
-        port = int(process.stdout.readline())
-        client = open_bus(f"remote:ws://127.0.0.1:{port}")
-        client.shutdown()
-    finally:
-        process.terminate()
+    ) as process:  # fmt: skip
+        try:
+            assert process.stdout is not None
+            port = int(process.stdout.readline())
+            client = open_bus(f"remote:ws://127.0.0.1:{port}")
+            client.shutdown()
+        finally:
+            process.terminate()
         assert process.wait(10) == 0
 
 
