@@ -22,6 +22,7 @@ from bus.errors import BusError, BusSpecError, BusUnavailableError
 from bus.hub import Hub
 from bus.logging import open_bus_log
 from bus.transport import BusSpec, open_bus, parse_bus_spec, resolve_auto, vcan_available
+from tests.vcan_support import VCAN_CHANNEL, requires_vcan
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RECV_TIMEOUT_S = 3.0
@@ -260,12 +261,21 @@ class TestRemoteHubBackToBack(BackToBackContract):
         return hub.spec
 
 
-@pytest.mark.vcan
-@pytest.mark.skipif(not vcan_available(), reason="needs a SocketCAN vcan0 interface")
+@requires_vcan  # marked vcan; skipped without the interface (fails under RTFORCE_REQUIRE_VCAN=1)
 class TestSocketcanBackToBack(BackToBackContract):
     @pytest.fixture
     def bus_spec(self) -> str:
-        return "socketcan:vcan0"
+        return f"socketcan:{VCAN_CHANNEL}"
+
+
+@requires_vcan
+def test_auto_opens_vcan0_when_present() -> None:
+    if VCAN_CHANNEL != "vcan0":
+        pytest.skip("auto means vcan0")
+    assert resolve_auto() == ("socketcan:vcan0", None)
+    with open_bus("auto") as first, open_bus("auto") as second:
+        first.send(frame())
+        assert second.recv(RECV_TIMEOUT_S) is not None
 
 
 # --- the hub --------------------------------------------------------------------------------
