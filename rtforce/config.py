@@ -157,6 +157,12 @@ class PsoConfig:
     spring: tuple[float, float] = _spec((0.01, 20.0), _interval, "range of K (N/m)")
     damper: tuple[float, float] = _spec((1.0, 700.0), _interval, "range of B (N s/m)")
     seed: int = _spec(1, _range(0), "random seed")
+    evaluation: str = _spec(
+        "from_rest",
+        _choice("from_rest", "chained"),
+        "from_rest: each window from rest (online: after a settle period); chained: back to back",
+    )
+    settle: float = _spec(0.5, _range(0.0), "online from_rest: seconds at 0 N under the incumbent gains")
 
 
 @dataclass(frozen=True)

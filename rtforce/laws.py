@@ -45,7 +45,7 @@ __all__ = [
     "new_state",
     "pi_output",
     "pi_update",
-    "reset_state",
+    "rebase_state",
 ]
 
 MODE_ADAPTIVE, MODE_BANG_UP, MODE_BANG_DOWN, MODE_SAFE = 0, 1, 2, 3
@@ -138,10 +138,17 @@ def new_state() -> np.ndarray:
 
 
 @njit
-def reset_state(state: np.ndarray, theta: float) -> None:
-    """Rest state at position ``theta``: reference on the measured position, no integral."""
-    state[:] = 0.0
+def rebase_state(state: np.ndarray, theta: float) -> None:
+    """Start a new gain set from where the plant is: bumpless, without the old filter's history.
+
+    The position reference restarts on the measured position and the integral on the command
+    in flight, so the next command continues the last one; the predictor's plant states are kept.
+    An impedance state left by other gains (a sluggish particle's reference can drift far from
+    the plant while the safety layer holds the band) would otherwise spoil the next window.
+    """
     state[S_X] = theta
+    state[S_V] = 0.0
+    state[S_INTEG] = state[S_INFLIGHT]
 
 
 @njit

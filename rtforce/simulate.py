@@ -7,18 +7,18 @@ the command computed at sample k is applied by the drive over [k+1, k+2].
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
 
 from firmware_model.drive import drive_voltage, quantize
-from rtforce.laws import STATE_SIZE, controller_step
+from rtforce.laws import STATE_SIZE, controller_step, rebase_state
 from rtforce.metrics import tracking_metrics
 from rtforce.reference import reference_samples
 from rtforce.system import ControlSystem
 
-__all__ = ["SwarmTraces", "k_env_samples", "simulate", "simulate_swarm", "swarm_fitness"]
+__all__ = ["LoopState", "SwarmTraces", "k_env_samples", "simulate", "simulate_swarm", "swarm_fitness"]
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,17 @@ class SwarmTraces:
     ts: float
 
 
+@dataclass
+class LoopState:
+    """Where a run stands between windows: plant [theta, omega, current, applied V], controller state."""
+
+    plant: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    controller: np.ndarray = field(default_factory=lambda: np.zeros(STATE_SIZE))
+
+    def copy(self) -> LoopState:
+        return LoopState(self.plant.copy(), self.controller.copy())
+
+
 @njit
 def _simulate_batch(
     imp: np.ndarray,
@@ -45,26 +56,39 @@ def _simulate_batch(
     sensor: np.ndarray,
     drive: np.ndarray,
     divergence: float,
+    chained: bool,
+    plant_state: np.ndarray,
+    state: np.ndarray,
     force_out: np.ndarray,
     command_out: np.ndarray,
     mode_out: np.ndarray,
     diverged: np.ndarray,
 ) -> None:
+    """Particles one after another; ``chained`` carries plant and controller state across them.
+
+    ``plant_state`` = [theta, omega, current, applied voltage] and the controller ``state`` are
+    the start and, on return, the end state. A diverged particle leaves the loop at rest.
+    """
     n_particles, n_samples = force_out.shape
-    state = np.zeros(STATE_SIZE)
+    start_plant, start_state = plant_state.copy(), state.copy()
     for p in range(n_particles):
-        state[:] = 0.0
-        x0, x1, x2 = 0.0, 0.0, 0.0
-        applied = 0.0
+        if not chained:
+            plant_state[:] = start_plant
+            state[:] = start_state
+        x0, x1, x2, applied = plant_state[0], plant_state[1], plant_state[2], plant_state[3]
+        if chained:
+            rebase_state(state, quantize(x0, sensor[1]))
         for k in range(n_samples):
-            force_true = k_env[k] * x0
+            force_true = k_env[p, k] * x0
             if not (abs(force_true) <= divergence):  # also catches NaN
                 diverged[p] = True
                 force_out[p, k:] = np.nan
                 command_out[p, k:] = np.nan
                 mode_out[p, k:] = -1
+                x0, x1, x2, applied = 0.0, 0.0, 0.0, 0.0
+                state[:] = 0.0
                 break
-            force = quantize(force_true + noise[k], sensor[0])
+            force = quantize(force_true + noise[p, k], sensor[0])
             theta = quantize(x0, sensor[1])
             u, mode = controller_step(state, imp[p], loop, force, theta, ref[k], ref[k + 2])
             force_out[p, k] = force
@@ -76,27 +100,42 @@ def _simulate_batch(
                 ad[2, 0] * x0 + ad[2, 1] * x1 + ad[2, 2] * x2 + bd[2] * applied,
             )
             applied = drive_voltage(u, applied, drive[0], drive[1])
+        plant_state[0], plant_state[1], plant_state[2], plant_state[3] = x0, x1, x2, applied
 
 
-def k_env_samples(system: ControlSystem, n: int) -> np.ndarray:
-    """Environment stiffness per sample: the base value, changed by the schedule."""
+def k_env_samples(system: ControlSystem, n: int, start: int = 0) -> np.ndarray:
+    """Environment stiffness at samples start..start+n-1: the base value, changed by the schedule."""
     plant = system.config.plant
     k = np.full(n, plant.k_env)
-    t = np.arange(n) * system.ts
-    for start, value in plant.k_env_schedule:
-        k[t >= start - 1e-12] = value
+    t = (start + np.arange(n)) * system.ts
+    for at, value in plant.k_env_schedule:
+        k[t >= at - 1e-12] = value
     return k
 
 
-def _noise(system: ControlSystem, n: int) -> np.ndarray:
+def _noise(system: ControlSystem, n: int, start: int = 0) -> np.ndarray:
     sensor = system.config.sensor
     if sensor.force_noise_std == 0.0:
         return np.zeros(n)
-    return np.random.default_rng(sensor.seed).normal(0.0, sensor.force_noise_std, n)
+    rng = np.random.default_rng(sensor.seed)
+    return rng.normal(0.0, sensor.force_noise_std, start + n)[start:]
 
 
-def simulate_swarm(system: ControlSystem, gains: np.ndarray, duration: float | None = None) -> SwarmTraces:
-    """Simulate every row (M, K, B) of ``gains`` from rest over ``duration`` (default: one window)."""
+def simulate_swarm(
+    system: ControlSystem,
+    gains: np.ndarray,
+    duration: float | None = None,
+    *,
+    chained: LoopState | None = None,
+    start_sample: int = 0,
+) -> SwarmTraces:
+    """Simulate every row (M, K, B) of ``gains`` over ``duration`` (default: one window).
+
+    By default each particle starts from rest. With ``chained``, the particles run one after
+    another from that state, as the online learning period does (the state is updated in
+    place); ``start_sample`` is then the absolute sample index of the first one, for the
+    stiffness schedule and the sensor noise.
+    """
     gains = np.atleast_2d(np.asarray(gains, dtype=float))
     config = system.config
     n = round((duration if duration is not None else config.reference.window) / system.ts)
@@ -104,21 +143,32 @@ def simulate_swarm(system: ControlSystem, gains: np.ndarray, duration: float | N
     imp = np.array([system.impedance(*row) for row in gains])
     drive_limits = np.array([config.drive.voltage_limit, config.drive.slew_rate * system.ts])
     sensor = np.array([config.sensor.force_resolution, config.sensor.position_resolution])
-    shape = (len(gains), n)
-    force, command = np.empty(shape), np.empty(shape)
-    mode = np.empty(shape, dtype=np.int8)
-    diverged = np.zeros(len(gains), dtype=np.bool_)
+    count = len(gains)
+    if chained is None:
+        state = LoopState()
+        k_env = np.tile(k_env_samples(system, n), (count, 1))
+        noise = np.tile(_noise(system, n), (count, 1))
+    else:
+        state = chained
+        k_env = k_env_samples(system, n * count, start_sample).reshape(count, n)
+        noise = _noise(system, n * count, start_sample).reshape(count, n)
+    force, command = np.empty((count, n)), np.empty((count, n))
+    mode = np.empty((count, n), dtype=np.int8)
+    diverged = np.zeros(count, dtype=np.bool_)
     _simulate_batch(
         imp,
         system.loop,
         system.plant.ad,
         system.plant.bd,
-        k_env_samples(system, n),
+        k_env,
         ref,
-        _noise(system, n),
+        noise,
         sensor,
         drive_limits,
         config.fitness.divergence_force,
+        chained is not None,
+        state.plant,
+        state.controller,
         force,
         command,
         mode,
@@ -127,9 +177,11 @@ def simulate_swarm(system: ControlSystem, gains: np.ndarray, duration: float | N
     return SwarmTraces(force, command, mode, ref[:n], diverged, system.ts)
 
 
-def swarm_fitness(system: ControlSystem, gains: np.ndarray) -> np.ndarray:
+def swarm_fitness(
+    system: ControlSystem, gains: np.ndarray, *, chained: LoopState | None = None, start_sample: int = 0
+) -> np.ndarray:
     """Fitness w1*ISE + w2*SD of each particle over one evaluation window."""
-    traces = simulate_swarm(system, gains)
+    traces = simulate_swarm(system, gains, chained=chained, start_sample=start_sample)
     return tracking_metrics(traces, system.config)["fitness"]
 
 

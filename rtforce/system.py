@@ -46,6 +46,10 @@ class ControlSystem:
     def ts(self) -> float:
         return self.config.loop.ts
 
+    @property
+    def window_samples(self) -> int:
+        return round(self.config.reference.window / self.ts)
+
     def impedance(self, mass: float, spring: float, damper: float) -> np.ndarray:
         return impedance_coefficients(mass, spring, damper, self.ts)
 

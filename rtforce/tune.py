@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rtforce.pso import ParticleSwarm, bounds_of
-from rtforce.simulate import swarm_fitness
+from rtforce.simulate import LoopState, swarm_fitness
 from rtforce.system import ControlSystem
 
 __all__ = ["Screen", "TuneResult", "tune_offline"]
@@ -50,17 +50,27 @@ def tune_offline(
     screen: Screen | None = None,
     progress: Progress | None = None,
 ) -> TuneResult:
-    """Run the whole PSO offline; ``progress(iteration, iterations, best_fitness)`` per iteration."""
+    """Run the whole PSO offline; ``progress(iteration, iterations, best_fitness)`` per iteration.
+
+    With ``[pso] evaluation = "from_rest"`` (default) each particle's window starts from rest
+    (online, the supervisor lets the loop settle under the incumbent gains first). With
+    ``"chained"`` the windows run back to back from the state the previous one left, exactly as
+    an online learning period without settling; a screened-out particle takes no window.
+    """
     pso_config = system.config.pso
     swarm = ParticleSwarm(bounds_of(pso_config), pso_config, seed=seed)
     start = time.perf_counter()
     result = TuneResult((0.0, 0.0, 0.0), np.inf, [], 0, 0, 0.0)
+    online = LoopState() if pso_config.evaluation == "chained" else None
+    windows = 0
     while not swarm.done:
         positions = swarm.ask()
         allowed = np.ones(len(positions), dtype=bool) if screen is None else np.asarray(screen(positions))
         scores = np.full(len(positions), system.config.fitness.penalty)
         if allowed.any():
-            scores[allowed] = swarm_fitness(system, positions[allowed])
+            first = windows * system.window_samples
+            scores[allowed] = swarm_fitness(system, positions[allowed], chained=online, start_sample=first)
+            windows += int(np.count_nonzero(allowed))
         swarm.tell(scores)
         result.evaluations += len(positions)
         result.rejected += int(np.count_nonzero(~allowed))
