@@ -1,0 +1,27 @@
+"""Real-time runtime core: fixed-rate scheduling, timing statistics, real-time set-up.
+
+Importing this package has no side effects (no scheduling change, no matplotlib import).
+"""
+
+from rtforce.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
+from rtforce.runtime.plot import plot_loop_histograms
+from rtforce.runtime.realtime import RtConfig, RtSetup, frozen_gc, realtime_section
+from rtforce.runtime.scheduler import DEFAULT_SPIN_S, CycleTiming, FixedRateScheduler
+from rtforce.runtime.stats import LatencyRecorder, LoopStatistics, RunningStats
+
+__all__ = [
+    "DEFAULT_SPIN_S",
+    "CycleTiming",
+    "FixedRateScheduler",
+    "LatencyRecorder",
+    "LoopStatistics",
+    "RtConfig",
+    "RtSetup",
+    "RunningStats",
+    "format_table",
+    "frozen_gc",
+    "measure_bare_timer",
+    "measure_sleep_timer",
+    "plot_loop_histograms",
+    "realtime_section",
+]
