@@ -13,6 +13,7 @@ process and back, paced at 1 kHz like the control loop.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -135,8 +136,10 @@ def main() -> int:
         p99 = samples[int(0.99 * (len(samples) - 1))]
         print(f"hub round trip (this process -> bus.hub -> echo process -> back), 1 kHz, "
               f"{len(samples)}/{args.rtt_frames} frames:")  # fmt: skip
+        late = sum(sample > 1000.0 for sample in samples)
         print(f"  median {statistics.median(samples):7.1f} us   p99 {p99:7.1f} us   "
-              f"max {samples[-1]:7.1f} us")  # fmt: skip
+              f"max {samples[-1]:9.1f} us   over 1 ms: {late}")  # fmt: skip
+        print(f"  (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
     return 0
 
 

@@ -2,7 +2,17 @@
 
 The DBC (``bus/rtforce.dbc``) is the single source of truth: message IDs, signal layout,
 scaling, ranges, enumerations and the E2E protection (message attributes ``E2EProfile``
-and ``E2EDataIDList``). Signal packing and strict range checks are cantools'.
+and ``E2EDataIDList``).
+
+Fast path: cantools' strict encode (signal gathering, range checks, bitstruct) costs ~6 us
+per frame and its profile-2 CRC (through ``crccheck``) ~9-15 us, too much next to a 1-4 kHz
+control loop. At start-up the codec therefore derives, from each cantools ``Signal``, its
+bit position, mask and raw limits, and packs/unpacks a message as one integer; scaling
+and enumerations still go through the signal's cantools ``conversion``. Whatever the fast
+path does not handle plainly (a missing or extra signal, an out-of-range value, a numpy
+or ``NamedSignalValue`` value, a big-endian or multiplexed message) goes to cantools'
+strict encode, which encodes it or raises its usual error. Tests keep both paths equal
+on random values.
 
 E2E protection follows AUTOSAR profile 2: the CRC-8 (polynomial 0x2F, init 0xFF,
 xor-out 0xFF, as ``cantools.autosar.end_to_end.compute_profile2_crc``) covers payload
@@ -10,9 +20,8 @@ bytes 1..7 followed by one data ID byte, picked by the 4-bit counter from the me
 16-entry data ID list; the CRC sits in byte 0, the counter in the low nibble of byte 1.
 The DBC loader of cantools does not populate ``Message.autosar.e2e``, so the codec
 fills it from the DBC attributes (cantools' own profile-2 functions then work on these
-messages) and computes the CRC with a 256-entry table built once (fast path: cantools'
-function goes through ``crccheck`` and costs ~15 us per frame; the table ~1 us; a test
-keeps the two equal).
+messages) and computes the CRC with a 256-entry table built once (~0.5 us; a test keeps
+it equal to ``compute_profile2_crc``).
 
 One :class:`FrameCodec` per sending thread (it owns the senders' counters); one
 :class:`FrameReceiver` per receiving node (it owns the receivers' counter state).
@@ -33,6 +42,7 @@ from cantools.database.can.formats.arxml import (
     AutosarMessageSpecifics,
 )
 from cantools.database.can.message import Message as DbcMessage
+from cantools.database.namedsignalvalue import NamedSignalValue
 
 from bus.errors import BusSpecError, DbcError, FrameEncodeError, UnknownMessageError
 
@@ -120,11 +130,118 @@ class E2EProtection:
 
 
 @dataclass(frozen=True, slots=True)
+class _FastSignal:
+    """Bit position, raw limits and cantools conversion of one signal."""
+
+    name: str
+    conversion: Any
+    start: int
+    mask: int
+    sign_bit: int
+    raw_min: int
+    raw_max: int
+    minimum: float | None
+    maximum: float | None
+    tolerance: float
+    choices: Mapping[int, Any] | None
+
+    @classmethod
+    def from_dbc(cls, signal: Any) -> _FastSignal:
+        mask = (1 << signal.length) - 1
+        sign_bit = 1 << (signal.length - 1) if signal.is_signed else 0
+        return cls(
+            name=signal.name,
+            conversion=signal.conversion,
+            start=signal.start,
+            mask=mask,
+            sign_bit=sign_bit,
+            raw_min=-sign_bit,
+            raw_max=mask - sign_bit if signal.is_signed else mask,
+            minimum=signal.minimum,
+            maximum=signal.maximum,
+            # cantools' range check allows a millionth of a step of slack
+            tolerance=abs(signal.conversion.scale) * 1e-6,
+            choices=signal.conversion.choices,
+        )
+
+
+class _FastLayout:
+    """Precomputed packing of one message (fast path), derived from its cantools Signals.
+
+    Scaling and enumerations stay cantools' (each signal's ``conversion``); only the bit
+    packing and the strict checks are done here, as one integer, in place of cantools'
+    generic bitstruct round trip. ``pack`` returns None for anything it does not handle
+    plainly (missing/extra signals, out of range, odd types): the caller then asks
+    cantools, which encodes it or raises its usual error.
+    """
+
+    __slots__ = ("length", "signals")
+
+    def __init__(self, message: DbcMessage) -> None:
+        self.length: int = message.length
+        self.signals = tuple(_FastSignal.from_dbc(signal) for signal in message.signals)
+
+    @staticmethod
+    def supports(message: DbcMessage) -> bool:
+        return not message.is_multiplexed() and not message.is_container and all(
+            signal.byte_order == "little_endian" and not signal.conversion.is_float
+            for signal in message.signals
+        )
+
+    def pack(self, values: Mapping[str, Any]) -> bytearray | None:
+        if len(values) != len(self.signals):
+            return None
+        word = 0
+        for signal in self.signals:
+            value = values.get(signal.name)
+            if isinstance(value, str):
+                try:
+                    raw = signal.conversion.choice_to_number(value)
+                except KeyError:
+                    return None
+            elif isinstance(value, int | float):
+                raw = signal.conversion.numeric_scaled_to_raw(value)
+                if not (signal.choices and raw in signal.choices) and (
+                    (signal.minimum is not None and value < signal.minimum - signal.tolerance)
+                    or (signal.maximum is not None and value > signal.maximum + signal.tolerance)
+                ):
+                    return None
+            else:
+                return None
+            if not signal.raw_min <= raw <= signal.raw_max:
+                return None
+            word |= (raw & signal.mask) << signal.start
+        return bytearray(word.to_bytes(self.length, "little"))
+
+    def unpack(self, data: bytes | bytearray) -> dict[str, Any]:
+        word = int.from_bytes(data, "little")
+        decoded = {}
+        for signal in self.signals:
+            raw = (word >> signal.start) & signal.mask
+            if raw & signal.sign_bit:
+                raw -= signal.mask + 1
+            decoded[signal.name] = signal.conversion.raw_to_scaled(raw)
+        return decoded
+
+
+@dataclass(frozen=True, slots=True)
 class _Layout:
     """What the codec needs per message, derived once from the DBC."""
 
     message: DbcMessage
     e2e: E2EProtection | None
+    fast: _FastLayout | None
+
+    def encode(self, values: Mapping[str, Any]) -> bytearray:
+        """Strict encode: the fast path, or cantools when the fast path declines."""
+        if self.fast is not None and (payload := self.fast.pack(values)) is not None:
+            return payload
+        return bytearray(self.message.encode(dict(values), strict=True))
+
+    def decode(self, data: bytes | bytearray) -> dict[str, Any]:
+        if self.fast is not None:
+            return self.fast.unpack(data)
+        return self.message.decode(bytes(data))
 
     @property
     def name(self) -> str:
@@ -239,7 +356,8 @@ class FrameCodec:
             protection = _read_protection(message, self._path)
             if protection is not None:
                 _publish_to_cantools(message, protection)
-            self._layouts[message.name] = _Layout(message, protection)
+            fast = _FastLayout(message) if _FastLayout.supports(message) else None
+            self._layouts[message.name] = _Layout(message, protection, fast)
         self._next_counter: dict[str, int] = dict.fromkeys(self._layouts, 0)
 
     @property
@@ -258,6 +376,10 @@ class FrameCodec:
     def message(self, message_name: str) -> DbcMessage:
         """The cantools message definition for ``message_name``."""
         return self._layout(message_name).message
+
+    def uses_fast_path(self, message_name: str) -> bool:
+        """True when ``message_name`` is packed by the precomputed fast path, not cantools."""
+        return self._layout(message_name).fast is not None
 
     def protection(self, message_name: str) -> E2EProtection | None:
         """The E2E protection of ``message_name`` (None when unprotected)."""
@@ -296,7 +418,7 @@ class FrameCodec:
         elif counter is not None:
             raise FrameEncodeError(f"{message_name} has no E2E counter; do not pass counter=")
         try:
-            payload = bytearray(layout.message.encode(values, strict=True))
+            payload = layout.encode(values)
         except _ENCODE_FAILURES as exc:
             reason = _explain_encode_failure(layout.message, values) or str(exc) or repr(exc)
             raise FrameEncodeError(f"cannot encode {message_name}: {reason}") from exc
@@ -351,8 +473,11 @@ def _explain_encode_failure(message: DbcMessage, values: Mapping[str, Any]) -> s
             if value not in choices:
                 valid = ", ".join(choices)
                 return f'signal "{signal.name}": unknown choice {value!r} (valid: {valid})'
-        elif value is not None and not isinstance(value, int | float):
-            return f'signal "{signal.name}": expected a number, got {value!r}'
+        elif value is not None and not isinstance(value, int | float | NamedSignalValue):
+            return (
+                f'signal "{signal.name}": cannot encode a {type(value).__name__} '
+                f"({value!r}); pass an int, a float or a choice name"
+            )
     return None
 
 
@@ -367,9 +492,9 @@ class _RxChannel:
         "frame_id",
         "is_extended_id",
         "last_counter",
+        "layout",
         "length",
         "lost",
-        "message",
         "name",
         "resyncs",
         "stale",
@@ -377,7 +502,7 @@ class _RxChannel:
     )
 
     def __init__(self, layout: _Layout) -> None:
-        self.message = layout.message
+        self.layout = layout
         self.name = layout.name
         self.frame_id = layout.message.frame_id
         self.is_extended_id = layout.message.is_extended_frame
@@ -485,7 +610,7 @@ class FrameReceiver:
             if lost < 0:
                 return None
         try:
-            signals = channel.message.decode(bytes(data))
+            signals = channel.layout.decode(data)
         except Exception:  # counted, never raised: see accept()
             channel.decode += 1
             return None

@@ -295,6 +295,55 @@ def test_encode_and_accept_equal_cantools_on_random_values(
     assert frame.signals == message.decode(reference)
 
 
+def test_every_message_uses_the_fast_path(shared_codec: FrameCodec) -> None:
+    assert all(shared_codec.uses_fast_path(name) for name in ALL_MESSAGES)
+
+
+@settings(max_examples=500, deadline=None, derandomize=True)
+@given(name=st.sampled_from(ALL_MESSAGES), payload=st.binary(min_size=8, max_size=8))
+def test_fast_decode_equals_cantools_on_random_payloads(
+    shared_codec: FrameCodec, name: str, payload: bytes
+) -> None:
+    """Any bit pattern (raw enum values without a name, sign extremes) decodes alike."""
+    message = shared_codec.message(name)
+    protection = shared_codec.protection(name)
+    data = bytearray(payload)
+    if protection is not None:
+        data[0] = profile2_crc(data, protection.data_ids[data[1] & 15])
+    frame = FrameReceiver([name], codec=shared_codec).accept(
+        can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False)
+    )
+    assert frame is not None
+    reference = message.decode(bytes(data))
+    assert frame.signals == reference
+    assert [type(value) for value in frame.signals.values()] == \
+        [type(reference[key]) for key in frame.signals]  # fmt: skip
+
+
+def test_values_the_fast_path_declines_still_encode_like_cantools(codec: FrameCodec) -> None:
+    message = codec.message("ControllerStatus")
+    running = message.get_signal_by_name("state").choices[1]  # a NamedSignalValue
+    signals = {"state": running, "fault_code": "none", "cycle_count": 7}
+    ours = codec.encode("ControllerStatus", signals, counter=3)
+    full = {**signals, "counter": 3, "crc": 0}
+    assert bytes(ours.data) == bytes(apply_profile2_crc(message.encode(full), message))
+    decoded = receiver_for(codec, "ControllerStatus").accept(ours)
+    assert decoded is not None and decoded.signals["state"] == "running"
+
+
+def test_numpy_values(codec: FrameCodec) -> None:
+    numpy = pytest.importorskip("numpy")
+    command = codec.encode(
+        "VoltageCommand", {"voltage_cmd": numpy.float64(1.5), "controller_mode": True}
+    )
+    decoded = receiver_for(codec, "VoltageCommand").accept(command)
+    assert decoded is not None and decoded.signals["voltage_cmd"] == pytest.approx(1.5)
+    assert decoded.signals["controller_mode"] == "bang_bang_up"
+    with pytest.raises(FrameEncodeError, match='signal "cycle_count": cannot encode a uint32'):
+        codec.encode("ControllerStatus",
+                     {"state": "running", "fault_code": "none", "cycle_count": numpy.uint32(7)})
+
+
 # --- the receiver's rejections --------------------------------------------------------------
 
 
