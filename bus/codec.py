@@ -111,7 +111,7 @@ def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
     """AUTOSAR E2E profile-2 CRC-8 of ``payload[1:]`` followed by ``data_id``.
 
     Equal to ``cantools.autosar.end_to_end.compute_profile2_crc(payload, data_id)``
-    for payloads of 2 bytes or more, about 15 times faster.
+    for payloads of 2 bytes or more, an order of magnitude faster (table lookup).
     """
     table = _CRC8_TABLE
     crc = CRC8_INIT
