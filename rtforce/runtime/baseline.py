@@ -166,6 +166,14 @@ def _policy(result: dict[str, Any]) -> str:
     return "FIFO" if setup["fifo"] else "OTHER"
 
 
+def _timer_label(result: dict[str, Any]) -> str:
+    if result["timer"] == "sleep":
+        return "sleep(period)"
+    if not result["spin_us"]:
+        return "deadline sleep"
+    return f"sleep+spin {_fmt(result['spin_us'], 0)}us"
+
+
 TABLE_COLUMNS = (
     "timer", "rate Hz", "policy", "p50 us", "p99 us", "p99.9 us", "max us", "overruns", "cycles",
 )  # fmt: skip
@@ -178,7 +186,7 @@ def table_rows(results: Iterable[dict[str, Any]]) -> list[tuple[str, ...]]:
         err = r["period_error_us"]
         rows.append(
             (
-                r["timer"] if r["timer"] == "sleep" else f"sleep+spin {_fmt(r['spin_us'], 0)}us",
+                _timer_label(r),
                 _fmt(r["rate_hz"], 0),
                 _policy(r),
                 _fmt(err["p50"]),

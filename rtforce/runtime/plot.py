@@ -22,6 +22,8 @@ def _draw_histogram(ax: Axes, recorder: LatencyRecorder, label: str, bins: int) 
     ax.set_ylabel("count (log)")
     if not recorder.stored:
         ax.text(0.5, 0.5, "no samples", ha="center", va="center", transform=ax.transAxes)
+        ax.set_xticks([])
+        ax.set_yticks([])
         return
     counts, edges = recorder.histogram(bins=bins)
     ax.stairs(counts, edges, fill=True, color="tab:blue", alpha=0.6)
