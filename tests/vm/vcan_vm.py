@@ -120,9 +120,16 @@ def sh(*args: str | Path, **kw: object) -> subprocess.CompletedProcess[str]:
 # --- host set-up ----------------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def timed(what: str) -> Iterator[None]:
+    t0 = time.monotonic()
+    yield
+    log(f"{what}: {time.monotonic() - t0:.1f} s")
+
+
 def apt_update() -> None:
-    log("apt-get update")
-    sh("apt-get", "update", "-qq", stdout=subprocess.DEVNULL)
+    with timed("apt-get update"):
+        sh("apt-get", "update", "-qq", stdout=subprocess.DEVNULL)
 
 
 def ensure_host_tools() -> None:
@@ -133,10 +140,10 @@ def ensure_host_tools() -> None:
     if os.geteuid() != 0:
         sys.exit(f"vcan-vm: missing {' '.join(missing)}; install them as root (apt-get install)")
     apt_update()
-    log(f"apt-get install {' '.join(missing)}")
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    sh("apt-get", "install", "-y", "-qq", "--no-install-recommends", *missing,
-       env=env, stdout=subprocess.DEVNULL)  # fmt: skip
+    with timed(f"apt-get install {' '.join(missing)}"):
+        sh("apt-get", "install", "-y", "-qq", "--no-install-recommends", *missing,
+           env=env, stdout=subprocess.DEVNULL)  # fmt: skip
 
 
 def apt_kernel_version() -> str | None:
@@ -253,19 +260,27 @@ def module_load_order(moddir: Path) -> list[str]:
 def fetch_kernel(version: str, kdir: Path) -> None:
     """Download linux-image-VERSION, keep vmlinux/bzImage and the guest's modules."""
     with tempfile.TemporaryDirectory(dir=kdir) as tmp:
-        pkg = f"linux-image-{version}"
-        log(f"apt-get download {pkg}")
-        if subprocess.run(["apt-get", "download", "-qq", pkg], cwd=tmp).returncode:
-            apt_update()
-            sh("apt-get", "download", "-qq", pkg, cwd=tmp)
-        deb = next(Path(tmp).glob("*.deb"))
-        root = Path(tmp) / "root"
-        sh("dpkg-deb", "-x", deb, root)
-        deb.unlink()
-        moddir = next((root / "lib/modules").iterdir())  # the .deb ships no modules.dep
-        sh("depmod", "-b", root, moddir.name)
-        save_modules(moddir, kdir / "modules")
-        save_kernel((root / "boot" / f"vmlinuz-{moddir.name}").read_bytes(), kdir)
+        with timed(f"apt-get download linux-image-{version}"):
+            download_kernel(version, Path(tmp))
+        with timed("unpack, depmod, vmlinux"):
+            deb = next(Path(tmp).glob("*.deb"))
+            root = Path(tmp) / "root"
+            sh("dpkg-deb", "-x", deb, root)
+            deb.unlink()
+            moddir = next((root / "lib/modules").iterdir())  # the .deb ships no modules.dep
+            sh("depmod", "-b", root, moddir.name)
+            save_modules(moddir, kdir / "modules")
+            save_kernel((root / "boot" / f"vmlinuz-{moddir.name}").read_bytes(), kdir)
+
+
+def download_kernel(version: str, dest: Path) -> None:
+    # as root, apt would warn that its _apt sandbox user cannot write to dest
+    argv = ["apt-get", "download", "-qq", f"linux-image-{version}"]
+    if os.geteuid() == 0:
+        argv[1:1] = ["-o", "APT::Sandbox::User=root"]
+    if subprocess.run(argv, cwd=dest).returncode:
+        apt_update()  # stale package lists: the .deb is gone from the mirror
+        sh(*argv, cwd=dest)
 
 
 def save_modules(moddir: Path, dest: Path) -> None:
@@ -309,7 +324,16 @@ def prepare_kernel(cache: Path, version: str) -> Path:
             kdir.mkdir(parents=True)
             fetch_kernel(version, kdir)
             (kdir / "ready").write_text(f"{time.ctime()}\n")
+            prune_other_kernels(cache, version)
     return kdir
+
+
+def prune_other_kernels(cache: Path, keep: str) -> None:
+    """Drop the cache of older kernels once a new one is ready (each is ~70 MB)."""
+    for ready in cache.glob("*/ready"):
+        if ready.parent.name != keep:
+            log(f"removing the cached kernel {ready.parent.name}")
+            shutil.rmtree(ready.parent, ignore_errors=True)
 
 
 # --- initramfs ------------------------------------------------------------------------------
