@@ -135,6 +135,8 @@ def apt_update() -> None:
 def ensure_host_tools() -> None:
     """apt-get install what the VM needs (a fresh CI machine has none of it)."""
     missing = [pkg for pkg, probe in APT_PACKAGES.items() if not Path(probe).exists()]
+    if "busybox-static" not in missing and not is_static_elf(Path(APT_PACKAGES["busybox-static"])):
+        missing.append("busybox-static")  # the dynamic busybox package: useless in an initramfs
     if not missing:
         return
     if os.geteuid() != 0:
@@ -144,6 +146,17 @@ def ensure_host_tools() -> None:
     with timed(f"apt-get install {' '.join(missing)}"):
         sh("apt-get", "install", "-y", "-qq", "--no-install-recommends", *missing,
            env=env, stdout=subprocess.DEVNULL)  # fmt: skip
+
+
+def is_static_elf(path: Path) -> bool:
+    """True when the ELF64 at path has no program interpreter (PT_INTERP)."""
+    with path.open("rb") as f:
+        head = f.read(64)
+        (phoff,) = struct.unpack_from("<Q", head, 0x20)
+        phentsize, phnum = struct.unpack_from("<HH", head, 0x36)
+        f.seek(phoff)
+        table = f.read(phentsize * phnum)
+    return all(struct.unpack_from("<I", table, i * phentsize)[0] != 3 for i in range(phnum))
 
 
 def apt_kernel_version() -> str | None:
@@ -473,7 +486,7 @@ def run_vm(kdir: Path, initramfs: Path, args: argparse.Namespace) -> int:
             tail.join()
         t1 = time.monotonic()
         boot = f"{tail.started_at - t0:.1f} s" if tail.started_at else "never"
-        log(f"VM ran {t1 - t0:.1f} s (boot to command: {boot})")
+        log(f"VM ran {t1 - t0:.1f} s (boot to command: {boot}, qemu rc {qemu_rc})")
         return vm_result(out, qemu_rc, args.timeout)
 
 
