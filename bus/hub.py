@@ -91,9 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", default=DEFAULT_HUB_HOST, help="loopback address to bind")
     parser.add_argument("--port", type=int, default=0, help="TCP port, 0 picks a free one")
     parser.add_argument("--channel", default=DEFAULT_HUB_CHANNEL, help="virtual bus channel")
-    parser.add_argument(
-        "--exit-with-parent", action="store_true", help="stop when the parent process ends"
-    )
+    parser.add_argument("--exit-with-parent", action="store_true", help="stop when the parent process ends")
     parser.add_argument("-v", "--verbose", action="store_true", help="log connections")
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -188,6 +186,9 @@ class Hub:
             stdin=subprocess.DEVNULL,
             text=True,
             env=self._child_env(),
+            # its own session: a terminal's Ctrl-C reaches the owner, which stops the hub last,
+            # after the nodes have sent their safe-state frames through it
+            start_new_session=True,
         )
         try:
             self._port = self._read_port(self._process)

@@ -1,15 +1,17 @@
-"""Drive firmware arithmetic shared by the offline simulator and the plant-emulator process.
+"""Arithmetic shared by the offline simulator and the plant-emulator process.
 
-Compiled with numba so the simulator's inner loop and the emulator run the same code.
+Compiled with numba so the simulator's inner loop and the emulator run the same code, and a
+lockstep run over the bus reproduces the simulation to the last bit.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
-__all__ = ["drive_voltage", "quantize"]
+__all__ = ["drive_voltage", "plant_step", "quantize"]
 
 
 @njit
@@ -38,3 +40,12 @@ def quantize(value: float, step: float) -> float:
     if step > 0.0:
         return round(value / step) * step
     return value
+
+
+@njit
+def plant_step(ad: np.ndarray, bd: np.ndarray, x: np.ndarray, voltage: float) -> None:
+    """x <- ad @ x + bd * voltage, in place, in a fixed order: simulator and emulator agree bit for bit."""
+    x0, x1, x2 = x[0], x[1], x[2]
+    x[0] = ad[0, 0] * x0 + ad[0, 1] * x1 + ad[0, 2] * x2 + bd[0] * voltage
+    x[1] = ad[1, 0] * x0 + ad[1, 1] * x1 + ad[1, 2] * x2 + bd[1] * voltage
+    x[2] = ad[2, 0] * x0 + ad[2, 1] * x1 + ad[2, 2] * x2 + bd[2] * voltage

@@ -107,6 +107,7 @@ class SensorConfig:
 class DriveConfig:
     voltage_limit: float = _spec(12.0, _range(0.0, 1000.0, open_lo=True), "+-V at the drive (V)")
     slew_rate: float = _spec(0.0, _range(0.0), "max voltage change (V/s); 0 = unlimited")
+    command_resolution: float = _spec(0.0, _range(0.0), "voltage command quantization (V); 0 = none")
 
 
 @dataclass(frozen=True)
@@ -173,6 +174,43 @@ class GainsConfig:
 
 
 @dataclass(frozen=True)
+class GateConfig:
+    decay_rate: float = _spec(
+        0.1, _range(0.0), "certified decay rate sigma (1/s): rho = exp(-sigma ts); must be < Ki/Kp"
+    )
+    min_modulus_margin: float = _spec(
+        0.25, _range(0.0, 1.0), "min |1 + L_F| = 1/||S||inf at the force measurement (0.25: GM >= 1.33)"
+    )
+    lmi_margin: float = _spec(1e-3, _range(0.0, open_lo=True), "eps in A'PA - rho^2 P <= -eps I, P >= I")
+    solver: str = _spec("clarabel", _choice("clarabel", "scs"), "cvxpy solver of the certificates")
+    fallback_solver: str = _spec(
+        "scs", _choice("scs", "clarabel", "none"), "tried when the first gives no decisive answer"
+    )
+    check_schedule: bool = _spec(True, None, "also certify every k_env of [plant] k_env_schedule")
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    force_timeout_periods: int = _spec(3, _range(1, 1000), "cycles without a new force frame -> safe state")
+    lockstep_timeout: float = _spec(
+        2.0, _range(0.0, 60.0, open_lo=True), "lockstep: max wait for a frame (s)"
+    )
+    phase_offset: float = _spec(0.25, _range(0.0, 0.9), "wake this fraction of a period after force arrives")
+    spin_us: float = _spec(200.0, _range(0.0, 5000.0), "busy-wait before each deadline (us)")
+    heartbeat_hz: float = _spec(10.0, _range(0.1, 1000.0), "status and telemetry frame rate (Hz)")
+    sched_fifo: bool = _spec(True, None, "try SCHED_FIFO for the loop (reported when not allowed)")
+    priority: int = _spec(80, _range(1, 99), "SCHED_FIFO priority")
+    cpus: tuple[int, ...] = _spec((), None, "CPU affinity of the loop; [] = leave as is")
+    lock_memory: bool = _spec(True, None, "mlockall the loop's memory")
+
+
+@dataclass(frozen=True)
+class FirmwareConfig:
+    watchdog_periods: int = _spec(3, _range(1, 1000), "drive periods without a valid command -> 0 V, fault")
+    heartbeat_hz: float = _spec(10.0, _range(0.1, 1000.0), "PlantStatus frame rate (Hz)")
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
@@ -184,6 +222,9 @@ class Config:
     fitness: FitnessConfig = field(default_factory=FitnessConfig)
     pso: PsoConfig = field(default_factory=PsoConfig)
     gains: GainsConfig = field(default_factory=GainsConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
 
     def with_values(self, section: str, **values: Any) -> Config:
         """A copy with some values of one section replaced, validated like a file."""
@@ -306,17 +347,20 @@ def _toml_value(value: Any) -> str:
     return repr(value)
 
 
-def render_defaults() -> str:
-    """The default configuration as a commented TOML document (``rtforce/default.toml``)."""
-    lines = ["# rtforce configuration: every key with its default value and meaning.", ""]
-    defaults = Config()
+def render_config(config: Config, header: str = "rtforce configuration") -> str:
+    """A configuration as a commented TOML document that ``load_config`` reads back equal."""
+    lines = [f"# {header}: every key with its value and meaning.", ""]
     for section in fields(Config):
         lines.append(f"[{section.name}]")
-        values = getattr(defaults, section.name)
+        values = getattr(config, section.name)
         for item in fields(values):
             doc = item.metadata.get("doc", "")
-            lines.append(
-                f"{item.name} = {_toml_value(getattr(values, item.name))}" + (f"  # {doc}" if doc else "")
-            )
+            line = f"{item.name} = {_toml_value(getattr(values, item.name))}"
+            lines.append(line + (f"  # {doc}" if doc else ""))
         lines.append("")
     return "\n".join(lines)
+
+
+def render_defaults() -> str:
+    """The default configuration (``rtforce/default.toml``)."""
+    return render_config(Config(), "rtforce default configuration")

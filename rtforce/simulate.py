@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from firmware_model.drive import drive_voltage, quantize
+from firmware_model.drive import drive_voltage, plant_step, quantize
 from rtforce.laws import STATE_SIZE, controller_step, rebase_state
 from rtforce.metrics import tracking_metrics
 from rtforce.reference import reference_samples
@@ -75,41 +75,40 @@ def _simulate_batch(
         if not chained:
             plant_state[:] = start_plant
             state[:] = start_state
-        x0, x1, x2, applied = plant_state[0], plant_state[1], plant_state[2], plant_state[3]
+        x = plant_state[:3].copy()
+        applied = plant_state[3]
         if chained:
-            rebase_state(state, quantize(x0, sensor[1]))
+            rebase_state(state, quantize(x[0], sensor[1]))
         for k in range(n_samples):
-            force_true = k_env[p, k] * x0
+            force_true = k_env[p, k] * x[0]
             if not (abs(force_true) <= divergence):  # also catches NaN
                 diverged[p] = True
                 force_out[p, k:] = np.nan
                 command_out[p, k:] = np.nan
                 mode_out[p, k:] = -1
-                x0, x1, x2, applied = 0.0, 0.0, 0.0, 0.0
+                x[:] = 0.0
+                applied = 0.0
                 state[:] = 0.0
                 break
             force = quantize(force_true + noise[p, k], sensor[0])
-            theta = quantize(x0, sensor[1])
+            theta = quantize(x[0], sensor[1])
             u, mode = controller_step(state, imp[p], loop, force, theta, ref[k], ref[k + 2])
             force_out[p, k] = force
             command_out[p, k] = u
             mode_out[p, k] = mode
-            x0, x1, x2 = (
-                ad[0, 0] * x0 + ad[0, 1] * x1 + ad[0, 2] * x2 + bd[0] * applied,
-                ad[1, 0] * x0 + ad[1, 1] * x1 + ad[1, 2] * x2 + bd[1] * applied,
-                ad[2, 0] * x0 + ad[2, 1] * x1 + ad[2, 2] * x2 + bd[2] * applied,
-            )
-            applied = drive_voltage(u, applied, drive[0], drive[1])
-        plant_state[0], plant_state[1], plant_state[2], plant_state[3] = x0, x1, x2, applied
+            plant_step(ad, bd, x, applied)
+            applied = drive_voltage(quantize(u, drive[2]), applied, drive[0], drive[1])
+        plant_state[:3] = x
+        plant_state[3] = applied
 
 
 def k_env_samples(system: ControlSystem, n: int, start: int = 0) -> np.ndarray:
-    """Environment stiffness at samples start..start+n-1: the base value, changed by the schedule."""
+    """Environment stiffness at samples start..start+n-1: a change at t applies from sample round(t/ts)."""
     plant = system.config.plant
     k = np.full(n, plant.k_env)
-    t = (start + np.arange(n)) * system.ts
+    samples = start + np.arange(n)
     for at, value in plant.k_env_schedule:
-        k[t >= at - 1e-12] = value
+        k[samples >= round(at / system.ts)] = value
     return k
 
 
@@ -141,7 +140,9 @@ def simulate_swarm(
     n = round((duration if duration is not None else config.reference.window) / system.ts)
     ref = reference_samples(config.reference, system.ts, n + 2)
     imp = np.array([system.impedance(*row) for row in gains])
-    drive_limits = np.array([config.drive.voltage_limit, config.drive.slew_rate * system.ts])
+    drive_limits = np.array(
+        [config.drive.voltage_limit, config.drive.slew_rate * system.ts, config.drive.command_resolution]
+    )
     sensor = np.array([config.sensor.force_resolution, config.sensor.position_resolution])
     count = len(gains)
     if chained is None:

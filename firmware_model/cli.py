@@ -1,0 +1,61 @@
+"""Command line of the plant emulator: ``rtforce plant`` and ``python -m firmware_model``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["add_arguments", "main", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--bus", required=True, metavar="SPEC", help="socketcan:vcan0, remote:ws://127.0.0.1:PORT, ..."
+    )
+    parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument("--config", metavar="FILE", help="TOML configuration (defaults when omitted)")
+    parser.add_argument(
+        "--dbc", metavar="PATH", help="frame definitions (default: the shipped bus/rtforce.dbc)"
+    )
+    parser.add_argument("--report-json", metavar="OUT", help="write the node's counters here when it stops")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the node until SIGTERM/SIGINT; user errors raise UsageError (exit 2 in the CLI)."""
+    from bus.codec import FrameCodec
+    from bus.errors import BusError
+    from bus.transport import open_bus
+    from firmware_model.node import PlantNode
+    from rtforce.config import load_config
+    from rtforce.errors import UsageError
+
+    config = load_config(args.config)
+    try:
+        codec = FrameCodec(args.dbc) if args.dbc else FrameCodec()
+        bus = open_bus(args.bus)
+    except BusError as err:
+        raise UsageError(str(err)) from err
+    try:
+        report = PlantNode(config, bus, mode=args.mode, codec=codec).run()
+    finally:
+        bus.shutdown()
+    if args.report_json:
+        Path(args.report_json).write_text(json.dumps(dataclasses.asdict(report), indent=2) + "\n")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from rtforce.errors import UsageError
+
+    parser = argparse.ArgumentParser(prog="python -m firmware_model", description="Plant emulator node.")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except UsageError as err:
+        print(f"firmware_model: error: {err}", file=sys.stderr)
+        return 2

@@ -1,0 +1,133 @@
+"""Drive firmware around the physics: command latch, limits, watchdog, force sensor.
+
+Pure logic, no I/O: the node (``firmware_model.node``) feeds it decoded commands and ticks it
+at the drive's sample rate; the offline simulator uses the same arithmetic (``drive_voltage``,
+``quantize``), so a lockstep run reproduces the simulation sample by sample.
+
+One tick ends the interval [k, k+1]: the physics advances under the voltage applied over it,
+then the newest valid command is latched for the next interval, then sample k+1 is measured.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_model.drive import drive_voltage, plant_step, quantize
+from firmware_model.plant import DiscretePlant
+
+__all__ = ["DriveFirmware", "DriveState", "Measurement"]
+
+
+class DriveState(enum.IntEnum):
+    """Values of PlantStatus.state in the DBC."""
+
+    INIT = 0
+    RUNNING = 1
+    WATCHDOG_FAULT = 2
+    STOPPED = 3
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    force: float  # N, as the sensor reports it
+    position: float  # rad, as the encoder reports it
+    applied_counter: int  # counter of the command latched at this tick (-1: none yet)
+
+
+class DriveFirmware:
+    """The drive node's behaviour, one tick per sample.
+
+    Safe mode (moteus-like): when no valid command arrived for ``watchdog_periods`` ticks the
+    output drops to 0 V and stays there (latched ``WATCHDOG_FAULT``) until the node restarts.
+    """
+
+    def __init__(
+        self,
+        plant: DiscretePlant,
+        *,
+        k_env: float,
+        k_env_schedule: tuple[tuple[float, float], ...] = (),
+        voltage_limit: float,
+        slew_per_tick: float,
+        command_resolution: float = 0.0,
+        watchdog_periods: int,
+        force_resolution: float = 0.0,
+        position_resolution: float = 0.0,
+        force_noise_std: float = 0.0,
+        seed: int = 0,
+    ) -> None:
+        self._ad, self._bd = plant.ad, plant.bd
+        self._k_env = k_env
+        self._schedule = tuple((round(t / plant.ts), k) for t, k in k_env_schedule)
+        self._limit, self._slew, self._command_res = voltage_limit, slew_per_tick, command_resolution
+        self._watchdog_periods = watchdog_periods
+        self._force_res, self._pos_res = force_resolution, position_resolution
+        self._noise_std = force_noise_std
+        self._rng = np.random.default_rng(seed)
+        self.x = np.zeros(3)
+        self.applied = 0.0
+        self.sample = 0
+        self.state = DriveState.INIT
+        self._pending: tuple[float, int] | None = None
+        self._latched_counter = -1
+        self._ticks_without_command = 0
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        return self.state == DriveState.WATCHDOG_FAULT
+
+    def k_env_now(self) -> float:
+        """Environment stiffness at the current sample (the schedule is in sample times)."""
+        k = self._k_env
+        for start, value in self._schedule:
+            if self.sample >= start:
+                k = value
+        return k
+
+    def command(self, voltage: float, counter: int) -> None:
+        """A valid (E2E-checked) command arrived; it is latched at the next tick."""
+        self._pending = (voltage, counter)
+
+    def measure(self) -> Measurement:
+        """The sensor reading of the current sample."""
+        force = self.k_env_now() * self.x[0]
+        if self._noise_std > 0.0:
+            force += self._rng.normal(0.0, self._noise_std)
+        return Measurement(
+            force=quantize(force, self._force_res),
+            position=quantize(float(self.x[0]), self._pos_res),
+            applied_counter=self._latched_counter,
+        )
+
+    def tick(self) -> Measurement:
+        """Advance one sample: physics under the applied voltage, latch, watchdog, measure."""
+        plant_step(self._ad, self._bd, self.x, self.applied)
+        self.sample += 1
+        self._latch()
+        return self.measure()
+
+    def stop(self) -> None:
+        self.applied = 0.0
+        self.state = DriveState.STOPPED
+
+    def _latch(self) -> None:
+        if self.state in (DriveState.WATCHDOG_FAULT, DriveState.STOPPED):
+            self.applied = 0.0
+            return
+        if self._pending is None:
+            self._ticks_without_command += 1
+            if self.state == DriveState.RUNNING and self._ticks_without_command >= self._watchdog_periods:
+                self.state = DriveState.WATCHDOG_FAULT
+                self.applied = 0.0
+            return
+        voltage, counter = self._pending
+        self._pending = None
+        self._ticks_without_command = 0
+        self.state = DriveState.RUNNING
+        self.applied = drive_voltage(
+            quantize(voltage, self._command_res), self.applied, self._limit, self._slew
+        )
+        self._latched_counter = counter

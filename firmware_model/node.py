@@ -1,0 +1,152 @@
+"""The plant-emulator process: drive firmware + physics on a CAN bus.
+
+- ``realtime``: ticks at the drive's own rate (absolute deadlines); between ticks it blocks on
+  the bus and keeps the newest valid command, latched at the next tick.
+- ``lockstep``: one tick per valid command. Until the first command arrives it repeats its
+  first measurement every 50 ms, so a controller that starts later still finds it.
+
+It publishes ForceMeasurement every tick and PlantStatus at ``heartbeat_hz``; SIGTERM/SIGINT
+stop it with 0 V applied and a final 'stopped' status.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import time
+from dataclasses import dataclass
+
+import can
+
+from bus.codec import FrameCodec, FrameReceiver
+from firmware_model.firmware import DriveFirmware, DriveState, Measurement
+from firmware_model.plant import discretize, motor_parameters
+from rtforce.config import Config
+from rtforce.runtime import FixedRateScheduler
+
+__all__ = ["PlantNode", "PlantReport", "build_firmware"]
+
+_NS = 1_000_000_000
+_ANNOUNCE_S = 0.05
+_STATE_NAMES = {
+    DriveState.INIT: "init",
+    DriveState.RUNNING: "running",
+    DriveState.WATCHDOG_FAULT: "watchdog_fault",
+    DriveState.STOPPED: "stopped",
+}
+
+
+@dataclass
+class PlantReport:
+    ticks: int
+    state: str
+    frames: dict
+    sent: int
+
+
+def build_firmware(config: Config) -> DriveFirmware:
+    """The drive firmware the configuration describes (same limits as the simulator)."""
+    ts = config.loop.ts
+    return DriveFirmware(
+        discretize(motor_parameters(config.plant.model), ts),
+        k_env=config.plant.k_env,
+        k_env_schedule=config.plant.k_env_schedule,
+        voltage_limit=config.drive.voltage_limit,
+        slew_per_tick=config.drive.slew_rate * ts,
+        command_resolution=config.drive.command_resolution,
+        watchdog_periods=config.firmware.watchdog_periods,
+        force_resolution=config.sensor.force_resolution,
+        position_resolution=config.sensor.position_resolution,
+        force_noise_std=config.sensor.force_noise_std,
+        seed=config.sensor.seed,
+    )
+
+
+class PlantNode:
+    def __init__(
+        self, config: Config, bus: can.BusABC, *, mode: str, codec: FrameCodec | None = None
+    ) -> None:
+        self.config = config
+        self.bus = bus
+        self.mode = mode
+        self.codec = codec or FrameCodec()
+        # the controller's status and telemetry are accepted (checked, counted) but not acted on
+        self.rx = FrameReceiver(
+            ["VoltageCommand", "ControllerStatus", "ControllerTelemetry"], codec=self.codec
+        )
+        self.firmware = build_firmware(config)
+        self.sent = 0
+        self._signalled = 0
+        self._heartbeat_every = max(1, round(config.loop.rate_hz / config.firmware.heartbeat_hz))
+
+    def _publish(self, measurement: Measurement) -> None:
+        signals = {
+            "force": measurement.force,
+            "position": measurement.position,
+            "applied_command_counter": max(measurement.applied_counter, 0),
+        }
+        self.bus.send(self.codec.encode("ForceMeasurement", signals))
+        self.sent += 1
+        if self.firmware.sample % self._heartbeat_every == 0:
+            self._publish_status()
+
+    def _publish_status(self) -> None:
+        fw = self.firmware
+        status = {
+            "state": _STATE_NAMES[fw.state],
+            "watchdog_tripped": int(fw.watchdog_tripped),
+            "applied_voltage": fw.applied,
+            "fault_code": "command_timeout" if fw.watchdog_tripped else "none",
+        }
+        self.bus.send(self.codec.encode("PlantStatus", status))
+        self.sent += 1
+
+    def _accept(self, msg: can.Message) -> bool:
+        frame = self.rx.accept(msg)
+        if frame is None or frame.name != "VoltageCommand":
+            return False
+        self.firmware.command(float(frame.signals["voltage_cmd"]), int(frame.counter))
+        return True
+
+    def _receive_for(self, seconds: float) -> None:
+        end = time.monotonic_ns() + int(seconds * _NS)
+        while (remaining := end - time.monotonic_ns()) > 0:
+            msg = self.bus.recv(timeout=remaining / _NS)
+            if msg is None:
+                return
+            self._accept(msg)
+
+    def _run_realtime(self) -> None:
+        scheduler = FixedRateScheduler(self.config.loop.rate_hz, sleep=self._receive_for)
+        self._publish(self.firmware.measure())
+        while not self._signalled:
+            scheduler.wait_next()
+            self._publish(self.firmware.tick())
+
+    def _run_lockstep(self) -> None:
+        first = self.firmware.measure()
+        next_announce = 0.0
+        started = False
+        while not self._signalled:
+            if not started and time.monotonic() >= next_announce:
+                self._publish(first)
+                next_announce = time.monotonic() + _ANNOUNCE_S
+            msg = self.bus.recv(timeout=_ANNOUNCE_S)
+            if msg is not None and self._accept(msg):
+                started = True
+                self._publish(self.firmware.tick())
+
+    def run(self) -> PlantReport:
+        previous = {sig: signal.signal(sig, self._handle_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            self._run_realtime() if self.mode == "realtime" else self._run_lockstep()
+        finally:
+            self.firmware.stop()
+            with contextlib.suppress(can.CanError):
+                self._publish_status()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        return PlantReport(self.firmware.sample, _STATE_NAMES[self.firmware.state], self.rx.stats, self.sent)
+
+    def _handle_signal(self, signum: int, _frame: object) -> None:
+        self._signalled = signum

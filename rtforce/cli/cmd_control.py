@@ -1,0 +1,62 @@
+"""``rtforce control``: the controller node alone, with fixed gains (no supervisor)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, positive_float, write_json
+from rtforce.errors import UsageError
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("control", help="run the controller node with fixed gains")
+    parser.add_argument(
+        "--bus", required=True, metavar="SPEC", help="socketcan:vcan0, remote:ws://127.0.0.1:PORT, ..."
+    )
+    parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument("--gains", metavar="M,K,B", help="impedance gains (default: [gains] initial)")
+    parser.add_argument(
+        "--duration",
+        type=positive_float,
+        metavar="S",
+        help="stop after S seconds (default: run until stopped)",
+    )
+    parser.add_argument("--dbc", metavar="PATH", help="frame definitions (default: bus/rtforce.dbc)")
+    parser.add_argument("--json", metavar="OUT", help="write the controller's report as JSON")
+    add_config_argument(parser)
+    parser.set_defaults(handler=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from bus.codec import FrameCodec
+    from bus.errors import BusError
+    from bus.transport import open_bus
+    from rtforce.control_node import ControllerNode
+
+    config = config_from_args(args)
+    gains = parse_gains(args.gains) if args.gains else config.gains.initial
+    try:
+        codec = FrameCodec(args.dbc) if args.dbc else FrameCodec()
+        bus = open_bus(args.bus)
+    except BusError as err:
+        raise UsageError(str(err)) from err
+    try:
+        report = ControllerNode(
+            config, bus, None, mode=args.mode, gains=gains, codec=codec, duration=args.duration
+        ).run()
+    finally:
+        bus.shutdown()
+    if args.json:
+        write_json(args.json, dataclasses.asdict(report))
+    if report.fault != "none":
+        print(
+            f"rtforce control: safe state after {report.cycles} cycles: {report.fault}: {report.exit_reason}",
+            file=sys.stderr,
+        )
+        return 1
+    print(f"rtforce control: {report.cycles} cycles, {report.exit_reason}")
+    return 0

@@ -1,0 +1,96 @@
+"""``rtforce hil``: the whole system on a bus (hub, plant, controller, supervisor) and a report."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, positive_float
+from rtforce.errors import UsageError
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("hil", help="hardware-in-the-loop run over CAN, optionally tuning online")
+    parser.add_argument(
+        "--bus", default="auto", metavar="auto|SPEC", help="auto = vcan0 if present, else a local hub"
+    )
+    parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument(
+        "--duration", type=positive_float, default=10.0, metavar="S", help="seconds (without --tune)"
+    )
+    parser.add_argument(
+        "--tune", action="store_true", help="run the paper's PSO online, one window per particle"
+    )
+    parser.add_argument("--seed", type=int, help="PSO seed (default: [pso] seed)")
+    parser.add_argument("--gains", metavar="M,K,B", help="fixed gains (default: [gains] initial)")
+    parser.add_argument("--report", default="out", metavar="DIR", help="report folder (default: out)")
+    parser.add_argument("--dbc", metavar="PATH", help="frame definitions (default: bus/rtforce.dbc)")
+    parser.add_argument(
+        "--no-gate", action="store_true", help="with --tune: do not screen particles with the gate"
+    )
+    add_config_argument(parser)
+    parser.set_defaults(handler=_run)
+
+
+def _progress(line: str) -> None:
+    print(f"[hil] {line}", file=sys.stderr, flush=True)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from bus.codec import FrameCodec
+    from bus.errors import BusError
+    from bus.transport import parse_bus_spec
+    from rtforce.hil import HilOptions, run_hil
+
+    config = config_from_args(args)
+    gains = parse_gains(args.gains) if args.gains else None
+    if args.seed is not None and args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    try:
+        if args.bus != "auto":
+            parse_bus_spec(args.bus)
+        if args.dbc:
+            FrameCodec(args.dbc)
+    except BusError as err:
+        raise UsageError(str(err)) from err
+    screen = None
+    if args.tune and not args.no_gate:
+        screen = _gate_screen(config)
+    options = HilOptions(
+        bus=args.bus, mode=args.mode, duration=args.duration, tune=args.tune, seed=args.seed,
+        gains=gains, report_dir=Path(args.report), dbc=Path(args.dbc) if args.dbc else None,
+    )  # fmt: skip
+    try:
+        report = run_hil(config, options, screen=screen, progress=_progress)
+    except BusError as err:
+        raise UsageError(str(err)) from err
+    _summary(report, Path(args.report))
+    return 1 if any(f["source"] != "user" for f in report["faults"]) else 0
+
+
+def _summary(report: dict, folder: Path) -> None:
+    print(
+        f"{report['cycles']} cycles over {report['bus']} ({report['mode']}), report in {folder}/report.json"
+    )
+    for key in ("fitness", "max_abs_error", "max_excursion_beyond_band_after_entry", "bang_bang_fraction"):
+        if key in report:
+            print(f"  {key:40s} {report[key]}")
+    if "tune" in report:
+        best = report["tune"]["best"]
+        print(
+            f"  best gains M={best['mass']:.6g} K={best['spring']:.6g} B={best['damper']:.6g}"
+            f"  fitness {report['tune']['best_fitness']:.6g}"
+        )
+    for fault in report["faults"]:
+        print(f"  fault: {fault['source']}: {fault['fault']}: {fault['reason']}", file=sys.stderr)
+
+
+def _gate_screen(config):
+    try:
+        from rtforce.stability import make_gate_screen
+    except ImportError:
+        return None
+    return make_gate_screen(config)

@@ -1,0 +1,351 @@
+"""The controller process: read the newest force frame, run the law, send the command.
+
+Two modes over the very same bus and code:
+
+- ``realtime``: a fixed-rate loop on absolute deadlines, phase-locked once to the plant's
+  force frames (it wakes ``phase_offset`` of a period after they arrive). The time between
+  deadlines is spent blocked on the bus, so every frame is timestamped when it arrives.
+- ``lockstep``: one cycle per force frame; each command is answered by the plant with the
+  frame that carries its counter, so a run goes as fast as the bus allows.
+
+Reactions (libfranka-style: each fault named, the report carries the last cycles):
+no new force frame for ``force_timeout_periods`` cycles -> ``force_timeout``; the drive's
+watchdog tripped -> ``plant_watchdog``; supervisor gone -> ``supervisor_lost``;
+SIGTERM/SIGINT -> ``user_stop``. Each ends in the safe state: 0 V commanded, status safe.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import time
+from collections.abc import Callable
+from multiprocessing.connection import Connection
+from typing import Any
+
+import can
+
+from bus.codec import FrameCodec, FrameReceiver
+from rtforce.config import Config
+from rtforce.controller import ControlLoop
+from rtforce.laws import MODE_NAMES, MODE_SAFE
+from rtforce.protocol import ControllerReport, Segment, Stop
+from rtforce.runtime import FixedRateScheduler, LoopStatistics, RtConfig, realtime_section
+from rtforce.system import build_system
+
+__all__ = ["FAULTS", "ControllerNode"]
+
+FAULTS = ("none", "force_timeout", "plant_watchdog", "supervisor_lost", "user_stop", "bus_error")
+_STATUS_FAULT = {  # our fault -> ControllerStatus.fault_code (DBC FaultCodeTable)
+    "none": "none",
+    "force_timeout": "force_timeout",
+    "plant_watchdog": "command_timeout",
+    "supervisor_lost": "internal",
+    "user_stop": "user_stop",
+    "bus_error": "bad_frames",
+}
+_NS = 1_000_000_000
+_SAFE_REPEATS = 3
+
+
+class _Stopped(Exception):
+    def __init__(self, fault: str, reason: str) -> None:
+        super().__init__(reason)
+        self.fault = fault
+        self.reason = reason
+
+
+class ControllerNode:
+    """One controller process; ``run()`` returns its report and never leaves the drive powered."""
+
+    def __init__(
+        self,
+        config: Config,
+        bus: can.BusABC,
+        link: Connection | None,
+        *,
+        mode: str,
+        gains: tuple[float, float, float],
+        codec: FrameCodec | None = None,
+        duration: float | None = None,
+    ) -> None:
+        self.config = config
+        self.bus = bus
+        self.link = link
+        self.mode = mode
+        self.codec = codec or FrameCodec()
+        self.rx = FrameReceiver(["ForceMeasurement", "PlantStatus"], codec=self.codec)
+        self.system = build_system(config)
+        self.loop = ControlLoop(self.system, gains)
+        self.stats = LoopStatistics(rate_hz=config.loop.rate_hz)
+        self.period_ns = round(_NS / config.loop.rate_hz)
+        self.sent = 0
+        self._queue: list[Segment] = []
+        self._standalone_samples = None if duration is None else round(duration * config.loop.rate_hz)
+        self._stash: list[tuple[can.Message, int]] = []
+        self._send_ns = [0] * 16
+        self._last_counter = -1
+        self._misses = 0
+        self._stop_requested = False
+        self._heartbeat_every = max(1, round(config.loop.rate_hz / config.runtime.heartbeat_hz))
+        self._plant_watchdog = False
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile the law (numba) before the first deadline, not inside it."""
+        from rtforce.laws import controller_step, new_state
+
+        controller_step(new_state(), self.loop.imp, self.system.loop, 0.0, 0.0, 0.0, 0.0)
+
+    # ----------------------------------------------------------------- frames
+    def _receive_for(self, seconds: float) -> None:
+        """Block on the bus for up to ``seconds``, stashing frames with their arrival time."""
+        end = time.monotonic_ns() + int(seconds * _NS)
+        while True:
+            remaining = end - time.monotonic_ns()
+            if remaining <= 0:
+                return
+            msg = self.bus.recv(timeout=remaining / _NS)
+            if msg is None:
+                return
+            self._stash.append((msg, time.monotonic_ns()))
+
+    def _take_newest_measurement(self) -> Any:
+        """Check every stashed frame; return the newest force frame (or None)."""
+        newest = None
+        for msg, arrival_ns in self._stash:
+            frame = self.rx.accept(msg)
+            if frame is None:
+                continue
+            if frame.name == "ForceMeasurement":
+                newest = frame
+                self._record_rtt(int(frame.signals["applied_command_counter"]), arrival_ns)
+            elif frame.name == "PlantStatus" and int(frame.signals["watchdog_tripped"]):
+                self._plant_watchdog = True
+        self._stash.clear()
+        return newest
+
+    def _record_rtt(self, counter: int, arrival_ns: int) -> None:
+        sent_ns = self._send_ns[counter]
+        if sent_ns:
+            self.stats.record_rtt_ns(arrival_ns - sent_ns)
+            self._send_ns[counter] = 0
+
+    def _send_command(self, voltage: float, mode: int) -> int:
+        msg = self.codec.encode(
+            "VoltageCommand", {"voltage_cmd": voltage, "controller_mode": MODE_NAMES[mode]}
+        )
+        counter = msg.data[1] & 0x0F
+        self.bus.send(msg)
+        self._send_ns[counter] = time.monotonic_ns()
+        self.sent += 1
+        return counter
+
+    def _send_heartbeat(self, state: str, fault: str = "none") -> None:
+        status = {"state": state, "fault_code": _STATUS_FAULT[fault], "cycle_count": self.loop.sample % 2**32}
+        self.bus.send(self.codec.encode("ControllerStatus", status))
+        segment = self.loop.segment
+        mass, spring, damper = self.loop.gains
+        telemetry = {
+            "mass": min(max(mass, 0.01), 20.0),
+            "spring": min(max(spring, 0.01), 20.0),
+            "damper": min(max(damper, 1.0), 700.0),
+            "controller_mode": MODE_NAMES[self.loop.last_mode],
+            "pso_iteration": max(segment.iteration, 0) % 64 if segment else 0,
+            "pso_particle": max(segment.particle, 0) % 64 if segment else 0,
+        }
+        self.bus.send(self.codec.encode("ControllerTelemetry", telemetry))
+        self.sent += 2
+
+    # --------------------------------------------------------------- segments
+    def _poll_link(self, block: bool = False) -> None:
+        if self.link is None:
+            return
+        try:
+            while block or self.link.poll():
+                message = self.link.recv()
+                block = False
+                if isinstance(message, Stop):
+                    self._stop_requested = True
+                elif isinstance(message, Segment):
+                    self._queue.append(message)
+        except (EOFError, OSError) as err:
+            raise _Stopped("supervisor_lost", f"the supervisor link closed: {err or 'EOF'}") from None
+
+    def _next_segment(self, *, wait: bool) -> None:
+        """Start the next planned segment, or hold; in lockstep, wait for the plan instead."""
+        if self.link is None:  # standalone: the profile with fixed gains, for duration or forever
+            window = self.system.window_samples
+            remaining = (
+                window if self._standalone_samples is None else self._standalone_samples - self.loop.sample
+            )
+            if remaining <= 0:
+                self._stop_requested = True
+                return
+            self.loop.begin(Segment("run", self.loop.gains, remaining, 0))
+            return
+        self._poll_link()
+        while wait and not self._queue and not self._stop_requested and self.link is not None:
+            self._poll_link(block=True)
+        if self._queue:
+            self.loop.begin(self._queue.pop(0))
+        elif not self._stop_requested:
+            self.loop.begin_hold()
+
+    def _close_segment(self) -> None:
+        result = self.loop.finish()
+        if self.link is not None:
+            try:
+                self.link.send(result)
+            except (BrokenPipeError, OSError) as err:
+                raise _Stopped("supervisor_lost", f"the supervisor link closed: {err}") from None
+
+    # ------------------------------------------------------------------ cycle
+    def _cycle(self, frame: Any) -> None:
+        fresh = frame is not None
+        if fresh:
+            self._misses = 0
+            force, position = float(frame.signals["force"]), float(frame.signals["position"])
+        else:
+            self._misses += 1
+            if self._misses >= self.config.runtime.force_timeout_periods:
+                raise _Stopped(
+                    "force_timeout",
+                    f"no valid force frame for {self._misses} cycles "
+                    f"({1e3 * self._misses / self.config.loop.rate_hz:g} ms)",
+                )
+            force = position = 0.0
+        if self._plant_watchdog:
+            raise _Stopped("plant_watchdog", "the drive reported its command watchdog tripped")
+        u, law_mode = self.loop.cycle(force, position, fresh)
+        self._last_counter = self._send_command(u, law_mode)
+        if self.loop.sample % self._heartbeat_every == 0:
+            self._send_heartbeat("running")
+
+    def _after_cycle(self, *, wait: bool) -> None:
+        if self.loop.segment_done:
+            self._close_segment()
+            self._next_segment(wait=wait)
+        elif self.loop.sample % self._heartbeat_every == 0:
+            self._poll_link()
+            if self._stop_requested and self.loop.segment is not None and self.loop.segment.kind == "hold":
+                self._close_segment()
+        if self._stop_requested and self.loop.segment is None:
+            raise _Stopped("none", "stopped by the supervisor")
+
+    def _wait_first_measurement(self) -> Any:
+        deadline = time.monotonic() + max(5.0, self.config.runtime.lockstep_timeout)
+        while time.monotonic() < deadline:
+            self._check_signal()
+            self._receive_for(0.05)
+            frame = self._take_newest_measurement()
+            if frame is not None:
+                return frame
+        raise _Stopped("force_timeout", "no force frame from the plant within 5 s of start")
+
+    def _check_signal(self) -> None:
+        if self._signalled:
+            raise _Stopped("user_stop", f"stopped by signal {self._signalled}")
+
+    def _run_realtime(self) -> None:
+        frame = self._wait_first_measurement()
+        scheduler = FixedRateScheduler(
+            self.config.loop.rate_hz, spin_s=self.config.runtime.spin_us * 1e-6, sleep=self._receive_for
+        )
+        offset = round(self.config.runtime.phase_offset * self.period_ns)
+        scheduler.start(time.monotonic_ns() + offset - self.period_ns)
+        self._next_segment(wait=False)
+        while True:
+            timing = scheduler.wait_next()
+            start = time.monotonic_ns()
+            self.stats.record_wake(timing.period_error_ns, timing.lateness_ns, timing.missed)
+            self._check_signal()
+            frame = self._take_newest_measurement()
+            self._cycle(frame)
+            self.stats.record_exec_ns(time.monotonic_ns() - start)
+            self._after_cycle(wait=False)
+
+    def _run_lockstep(self) -> None:
+        frame = self._wait_first_measurement()
+        self._next_segment(wait=True)
+        timeout_ns = int(self.config.runtime.lockstep_timeout * _NS)
+        while True:
+            self._check_signal()
+            start = time.monotonic_ns()
+            self._cycle(frame)
+            self.stats.record_exec_ns(time.monotonic_ns() - start)
+            self._after_cycle(wait=True)
+            frame = self._await_answer(self._last_counter, timeout_ns)
+
+    def _await_answer(self, counter: int, timeout_ns: int) -> Any:
+        """Lockstep: the force frame that reports our last command as applied."""
+        deadline = time.monotonic_ns() + timeout_ns
+        while True:
+            remaining = deadline - time.monotonic_ns()
+            if remaining <= 0:
+                raise _Stopped(
+                    "force_timeout",
+                    f"lockstep: no answer to command {counter} within {timeout_ns / _NS:g} s",
+                )
+            msg = self.bus.recv(timeout=min(remaining / _NS, 0.1))
+            self._check_signal()
+            if msg is None:
+                continue
+            self._stash.append((msg, time.monotonic_ns()))
+            frame = self._take_newest_measurement()
+            if frame is not None and int(frame.signals["applied_command_counter"]) == counter:
+                return frame
+            if self._plant_watchdog:
+                raise _Stopped("plant_watchdog", "the drive reported its command watchdog tripped")
+
+    # ------------------------------------------------------------------- run
+    def _enter_safe_state(self, fault: str) -> None:
+        for _ in range(_SAFE_REPEATS):
+            try:
+                self.bus.send(
+                    self.codec.encode("VoltageCommand", {"voltage_cmd": 0.0, "controller_mode": "safe"})
+                )
+                self.sent += 1
+            except can.CanError:
+                break
+        self.loop.last_command, self.loop.last_mode = 0.0, MODE_SAFE
+        with contextlib.suppress(can.CanError):
+            self._send_heartbeat("safe" if fault != "none" else "stopped", fault)
+
+    def run(self, on_signal: Callable[[], None] | None = None) -> ControllerReport:
+        """Run until stopped; always ends with 0 V commanded and a report."""
+        self._signalled = 0
+        previous = {sig: signal.signal(sig, self._handle_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        rt = RtConfig(
+            fifo=self.config.runtime.sched_fifo and self.mode == "realtime",
+            priority=self.config.runtime.priority,
+            cpus=self.config.runtime.cpus or None,
+            lock_memory=self.config.runtime.lock_memory and self.mode == "realtime",
+        )
+        fault, reason = "none", "done"
+        with realtime_section(rt) as setup:
+            try:
+                self._run_realtime() if self.mode == "realtime" else self._run_lockstep()
+            except _Stopped as stop:
+                fault, reason = stop.fault, stop.reason
+            except can.CanError as err:
+                fault, reason = "bus_error", f"bus error: {err}"
+        last_cycles = self.loop.last_cycles()
+        if self.loop.segment is not None and self.loop.index > 0:
+            with contextlib.suppress(_Stopped):
+                self._close_segment()
+        self._enter_safe_state(fault)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        return ControllerReport(
+            exit_reason=reason,
+            fault=fault,
+            cycles=self.loop.sample,
+            frames={"sent": self.sent, **self.rx.stats},
+            loop=self.stats.to_dict(),
+            rt_setup=setup.to_dict(),
+            last_cycles=last_cycles if fault != "none" else [],
+        )
+
+    def _handle_signal(self, signum: int, _frame: object) -> None:
+        self._signalled = signum

@@ -1,0 +1,130 @@
+"""The controller's cycle logic, free of I/O: segments, gain switches, recording.
+
+``ControlLoop.cycle`` is what the real-time loop calls between "read the newest measurement"
+and "send the command": the same ``controller_step`` as the offline simulator, plus the
+bookkeeping of the segment (window) being run. Nothing here allocates per cycle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtforce.laws import MODE_SAFE, controller_step, new_state, rebase_state
+from rtforce.protocol import Segment, SegmentResult
+from rtforce.reference import reference_samples
+from rtforce.system import ControlSystem
+
+__all__ = ["HOLD_CHUNK", "ControlLoop"]
+
+HOLD_CHUNK = 1000  # samples per recorded hold segment
+
+
+class ControlLoop:
+    """Runs segments back to back on one controller state."""
+
+    def __init__(self, system: ControlSystem, gains: tuple[float, float, float]) -> None:
+        self.system = system
+        self.state = new_state()
+        self.gains = gains
+        self.imp = system.impedance(*gains)
+        n = system.window_samples
+        self._profile = reference_samples(system.config.reference, system.ts, n)
+        self.sample = 0  # cycles since start
+        self.segment: Segment | None = None
+        self.index = 0  # cycle within the segment
+        self.start_sample = 0
+        self.last_position = 0.0
+        self.last_force = 0.0
+        self.last_command = 0.0
+        self.last_mode = MODE_SAFE
+        self._hold_tag = -1
+        self._alloc(1)
+
+    def _alloc(self, n: int) -> None:
+        self._ref = np.zeros(n)
+        self._force = np.zeros(n)
+        self._position = np.zeros(n)
+        self._command = np.zeros(n)
+        self._mode = np.zeros(n, dtype=np.int8)
+        self._fresh = np.zeros(n, dtype=bool)
+
+    @property
+    def segment_done(self) -> bool:
+        return self.segment is not None and self.index >= self.segment.samples
+
+    def begin(self, segment: Segment) -> None:
+        """Start a segment: switch gains bumplessly and reset the segment's recording."""
+        if segment.gains != self.gains:
+            self.imp = self.system.impedance(*segment.gains)
+            self.gains = segment.gains
+        rebase_state(self.state, self.last_position)
+        self.segment = segment
+        self.index = 0
+        self.start_sample = self.sample
+        self._alloc(segment.samples + 2)
+        if segment.kind in ("run", "evaluate"):
+            n = len(self._profile)
+            self._ref[:] = self._profile[np.arange(segment.samples + 2) % n]
+
+    def begin_hold(self) -> None:
+        """Nothing planned: hold 0 N with the current gains (recorded as a 'hold' segment)."""
+        self.begin(Segment("hold", self.gains, HOLD_CHUNK, self._hold_tag))
+
+    def cycle(self, force: float, position: float, fresh: bool) -> tuple[float, int]:
+        """One control cycle. Without a fresh measurement the last command is repeated."""
+        i = self.index
+        if fresh:
+            self.last_force, self.last_position = force, position
+            u, mode = controller_step(
+                self.state, self.imp, self.system.loop, force, position, self._ref[i], self._ref[i + 2]
+            )
+        else:
+            u, mode = self.last_command, self.last_mode
+        self._force[i] = self.last_force
+        self._position[i] = self.last_position
+        self._command[i] = u
+        self._mode[i] = mode
+        self._fresh[i] = fresh
+        self.last_command, self.last_mode = u, mode
+        self.index = i + 1
+        self.sample += 1
+        return u, mode
+
+    def finish(self) -> SegmentResult:
+        """Close the current segment (possibly early) and hand over its samples."""
+        assert self.segment is not None
+        n = self.index
+        segment = self.segment
+        if n != segment.samples:
+            segment = Segment(
+                segment.kind, segment.gains, max(n, 1), segment.tag, segment.iteration, segment.particle
+            )
+        result = SegmentResult(
+            segment=segment,
+            start_sample=self.start_sample,
+            reference=self._ref[:n].copy(),
+            force=self._force[:n].copy(),
+            position=self._position[:n].copy(),
+            command=self._command[:n].copy(),
+            mode=self._mode[:n].copy(),
+            fresh=self._fresh[:n].copy(),
+        )
+        self.segment = None
+        return result
+
+    def last_cycles(self, count: int = 20) -> list[dict]:
+        """The most recent cycles of the current segment, for a fault report."""
+        end = self.index
+        start = max(0, end - count)
+        return [
+            {
+                "sample": self.start_sample + i,
+                "reference": float(self._ref[i]),
+                "force": float(self._force[i]),
+                "position": float(self._position[i]),
+                "command": float(self._command[i]),
+                "mode": int(self._mode[i]),
+                "fresh": bool(self._fresh[i]),
+            }
+            for i in range(start, end)
+        ]

@@ -1,0 +1,69 @@
+"""Messages between the supervisor and the controller process (a multiprocessing pipe).
+
+The supervisor plans *segments*; the controller runs them back to back on the live loop and
+reports each one's samples when it ends. New gains therefore reach the loop only at a segment
+(window) boundary. When the controller has no segment queued it holds (0 N reference, last
+gains) rather than stop, in real time; in lockstep it waits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ControllerReport", "Segment", "SegmentResult", "Stop"]
+
+SEGMENT_KINDS = ("run", "evaluate", "settle", "hold")
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Run ``samples`` cycles with ``gains`` (M, K, B); ``run``/``evaluate`` follow the reference
+    profile from its start, ``settle`` holds 0 N."""
+
+    kind: str
+    gains: tuple[float, float, float]
+    samples: int
+    tag: int
+    iteration: int = -1
+    particle: int = -1
+
+    def __post_init__(self) -> None:
+        if self.kind not in SEGMENT_KINDS:
+            raise ValueError(f"segment kind must be one of {SEGMENT_KINDS}, got {self.kind!r}")
+        if self.samples < 1:
+            raise ValueError(f"a segment needs at least one sample, got {self.samples}")
+
+
+@dataclass
+class SegmentResult:
+    """The samples of one finished segment, as the controller measured and commanded them."""
+
+    segment: Segment
+    start_sample: int
+    reference: np.ndarray
+    force: np.ndarray
+    position: np.ndarray
+    command: np.ndarray
+    mode: np.ndarray
+    fresh: np.ndarray  # True where a new measurement arrived for the cycle
+
+
+@dataclass(frozen=True)
+class Stop:
+    reason: str = "done"
+
+
+@dataclass
+class ControllerReport:
+    """What the controller says when it stops."""
+
+    exit_reason: str
+    fault: str
+    cycles: int
+    frames: dict[str, Any]
+    loop: dict[str, Any]
+    rt_setup: dict[str, Any] = field(default_factory=dict)
+    last_cycles: list[dict[str, Any]] = field(default_factory=list)

@@ -1,0 +1,153 @@
+"""The supervisor: plans segments for the live loop and scores them; PSO runs here, never in
+the controller process (so the loop never shares a GIL with it).
+
+Online tuning follows the paper's learning period: each particle is evaluated on the live loop
+for one evaluation window of the reference profile. A particle reaches the loop only if the
+screen (the stability gate) accepts it; a rejected one is scored with the penalty and takes no
+window. With ``[pso] evaluation = "from_rest"`` a settle segment at 0 N under the incumbent
+(best so far, or the initial) gains precedes each window, so the window starts near rest as
+in the offline tuner.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+
+import numpy as np
+
+from rtforce.config import Config
+from rtforce.metrics import tracking_metrics_of
+from rtforce.protocol import ControllerReport, Segment, SegmentResult, Stop
+from rtforce.pso import ParticleSwarm, bounds_of
+from rtforce.tune import Screen
+
+__all__ = ["OnlineTuneResult", "Supervisor"]
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class OnlineTuneResult:
+    best: tuple[float, float, float]
+    best_fitness: float
+    history: list[float]
+    evaluations: int
+    rejected: int
+    windows: int
+
+
+@dataclass
+class _Collector:
+    """Everything the controller reported, in order."""
+
+    segments: list[SegmentResult] = field(default_factory=list)
+    report: ControllerReport | None = None
+
+
+class ControllerGone(Exception):
+    """The controller stopped (fault or exit) before the plan was done."""
+
+
+class Supervisor:
+    def __init__(self, config: Config, link: Connection, *, progress: Progress | None = None) -> None:
+        self.config = config
+        self.link = link
+        self.progress = progress or (lambda _line: None)
+        self.collected = _Collector()
+        self._tag = 0
+
+    # --------------------------------------------------------------- link
+    def _send(self, kind: str, gains: tuple[float, float, float], samples: int, **where: int) -> int:
+        self._tag += 1
+        self.link.send(Segment(kind, tuple(float(g) for g in gains), samples, self._tag, **where))
+        return self._tag
+
+    def _receive(self, timeout: float | None = None) -> SegmentResult | None:
+        """The next segment result; raises ControllerGone when the controller reported its end."""
+        if timeout is not None and not self.link.poll(timeout):
+            return None
+        try:
+            message = self.link.recv()
+        except (EOFError, OSError) as err:
+            raise ControllerGone(f"the controller link closed: {err or 'EOF'}") from None
+        if isinstance(message, ControllerReport):
+            self.collected.report = message
+            raise ControllerGone(message.exit_reason)
+        self.collected.segments.append(message)
+        return message
+
+    def _await_tag(self, tag: int) -> SegmentResult:
+        while True:
+            result = self._receive()
+            if result is not None and result.segment.tag == tag:
+                return result
+
+    def stop(self, timeout: float = 10.0) -> ControllerReport | None:
+        """Ask the controller to stop; collect what it still sends, up to its report."""
+        with contextlib.suppress(BrokenPipeError, OSError):
+            self.link.send(Stop())
+        deadline = time.monotonic() + timeout
+        while self.collected.report is None and time.monotonic() < deadline:
+            try:
+                self._receive(timeout=max(0.0, deadline - time.monotonic()))
+            except ControllerGone:
+                break
+        return self.collected.report
+
+    # ---------------------------------------------------------------- jobs
+    def run_fixed(self, gains: tuple[float, float, float], samples: int) -> SegmentResult:
+        """One run segment with fixed gains (the plain HIL run)."""
+        tag = self._send("run", gains, samples)
+        self.progress(f"running {samples} cycles with M, K, B = {gains}")
+        return self._await_tag(tag)
+
+    def _score(self, result: SegmentResult) -> float:
+        config = self.config
+        metrics = tracking_metrics_of(result.force, result.reference, result.mode, config.loop.ts, config)
+        return float(metrics["fitness"][0])
+
+    def run_tune(self, seed: int | None, screen: Screen | None = None) -> OnlineTuneResult:
+        """The paper's PSO, each accepted particle evaluated online for one window."""
+        config = self.config
+        swarm = ParticleSwarm(bounds_of(config.pso), config.pso, seed=seed)
+        window = round(config.reference.window * config.loop.rate_hz)
+        settle = round(config.pso.settle * config.loop.rate_hz)
+        from_rest = config.pso.evaluation == "from_rest" and settle > 0
+        incumbent = config.gains.initial
+        evaluations = rejected = windows = 0
+        while not swarm.done:
+            iteration = swarm.iteration
+            positions = swarm.ask()
+            allowed = np.ones(len(positions), bool) if screen is None else np.asarray(screen(positions))
+            scores = np.full(len(positions), config.fitness.penalty)
+            tags = {}
+            for i in np.flatnonzero(allowed):
+                if from_rest:
+                    self._send("settle", incumbent, settle, iteration=iteration, particle=int(i))
+                tags[self._send("evaluate", positions[i], window, iteration=iteration, particle=int(i))] = i
+            best = swarm.best_fitness
+            for tag, i in tags.items():
+                scores[i] = self._score(self._await_tag(tag))
+                windows += 1
+                best = min(best, scores[i])
+                self.progress(
+                    f"iteration {iteration + 1}/{config.pso.iterations} particle {i + 1}/{len(positions)} "
+                    f"fitness {scores[i]:.6g} best {best:.6g}"
+                )
+            swarm.tell(scores)
+            evaluations += len(positions)
+            rejected += int(np.count_nonzero(~allowed))
+            if np.isfinite(swarm.best_fitness) and swarm.best_fitness < config.fitness.penalty:
+                incumbent = tuple(float(v) for v in swarm.best_position)
+        return OnlineTuneResult(
+            best=tuple(float(v) for v in swarm.best_position),
+            best_fitness=float(swarm.best_fitness),
+            history=[float(h) for h in swarm.history],
+            evaluations=evaluations,
+            rejected=rejected,
+            windows=windows,
+        )
