@@ -80,6 +80,12 @@ def test_impossible_affinity_is_reported() -> None:
     assert os.sched_getaffinity(0) == before
 
 
+@linux_sched
+def test_negative_cpu_is_reported() -> None:
+    with realtime_section(RtConfig(fifo=False, lock_memory=False, cpus=(-1,))) as setup:
+        assert setup.affinity_error is not None
+
+
 def test_nothing_requested_changes_nothing() -> None:
     before = _state()
     config = RtConfig(fifo=False, lock_memory=False, freeze_gc=False, timer_slack_ns=None)

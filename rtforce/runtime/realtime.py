@@ -190,6 +190,9 @@ def _set_affinity(cpus: tuple[int, ...], setup: RtSetup, saved: _Saved) -> None:
     except OSError as exc:
         setup.affinity_error = _explain("affinity", exc)
         return
+    except (ValueError, OverflowError) as exc:  # negative or absurd CPU numbers
+        setup.affinity_error = f"invalid cpus {list(cpus)}: {exc}"
+        return
     saved.affinity = previous
 
 
@@ -274,6 +277,15 @@ def frozen_gc() -> Iterator[None]:
 def _apply(config: RtConfig) -> tuple[RtSetup, _Saved]:
     setup = RtSetup(requested=asdict(config))
     saved = _Saved()
+    try:
+        _apply_steps(config, setup, saved)
+    except BaseException:
+        _restore(saved)  # undo the steps already taken, then let the unexpected error through
+        raise
+    return setup, saved
+
+
+def _apply_steps(config: RtConfig, setup: RtSetup, saved: _Saved) -> None:
     if config.lock_memory:
         _lock_memory(setup, saved)
     if config.cpus is not None:
@@ -286,7 +298,6 @@ def _apply(config: RtConfig) -> tuple[RtSetup, _Saved]:
     if config.freeze_gc:
         _freeze_gc(saved)
         setup.gc_frozen = True
-    return setup, saved
 
 
 def _restore(saved: _Saved) -> None:
