@@ -85,7 +85,7 @@ def _result(
         "timer": timer,
         "rate_hz": rate_hz,
         "duration_s": duration_s,
-        "spin_us": None if spin_s is None else spin_s * 1e6,
+        "spin_us": None if spin_s is None else round(spin_s * 1e6, 3),
         "cycles": stats.cycles,
         "expected_cycles": round(rate_hz * duration_s),
         "overruns": stats.overruns,
