@@ -6,6 +6,9 @@ import errno
 import gc
 import json
 import os
+import shutil
+import subprocess
+import sys
 
 import pytest
 
@@ -115,3 +118,27 @@ def test_frozen_gc_restores_enabled_state() -> None:
 def test_config_rejects_priority_out_of_range(priority: int) -> None:
     with pytest.raises(ValueError):
         RtConfig(priority=priority)
+
+
+_UNPRIVILEGED_CHILD = """
+from rtforce.runtime import RtConfig, realtime_section
+with realtime_section(RtConfig()) as setup:
+    print(setup.describe())
+"""
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "geteuid") or os.geteuid() != 0 or shutil.which("setpriv") is None,
+    reason="needs root and setpriv to run a child without capabilities",
+)
+def test_without_capabilities_the_section_reports_and_does_not_raise() -> None:
+    drop = ["setpriv", "--bounding-set", "-all", "--inh-caps", "-all", "--"]
+    child = subprocess.run(
+        [*drop, sys.executable, "-c", _UNPRIVILEGED_CHILD], capture_output=True, text=True, check=False
+    )
+    if child.returncode != 0 and "setpriv" in child.stderr:
+        pytest.skip(f"setpriv cannot drop capabilities here: {child.stderr.strip()}")
+    assert child.returncode == 0, child.stderr
+    line = child.stdout.strip()
+    assert line.startswith("SCHED_OTHER")
+    assert "SCHED_FIFO: EPERM" in line
