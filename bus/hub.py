@@ -143,8 +143,10 @@ class Hub:
         port: int = 0,
         channel: str = DEFAULT_HUB_CHANNEL,
         start_timeout: float = HUB_START_TIMEOUT_S,
+        fifo_priority: int | None = None,
     ) -> None:
         _require_loopback(host)
+        self._fifo_priority = fifo_priority
         self._host = host
         self._requested_port = port
         self._channel = channel
@@ -189,6 +191,7 @@ class Hub:
             # its own session: a terminal's Ctrl-C reaches the owner, which stops the hub last,
             # after the nodes have sent their safe-state frames through it
             start_new_session=True,
+            preexec_fn=self._preexec if self._fifo_priority else None,
         )
         try:
             self._port = self._read_port(self._process)
@@ -205,6 +208,11 @@ class Hub:
             "--channel", self._channel,
             "--exit-with-parent",
         ]  # fmt: skip
+
+    def _preexec(self) -> None:
+        """In the child, before exec: SCHED_FIFO for the hub and every thread it starts, if allowed."""
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._fifo_priority))
 
     @staticmethod
     def _child_env() -> dict[str, str]:

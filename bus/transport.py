@@ -105,8 +105,7 @@ def parse_bus_spec(spec: str) -> BusSpec:
         raise BusSpecError(_REFUSED_INTERFACES[interface])
     if interface not in can.VALID_INTERFACES:
         raise BusSpecError(
-            f"unknown interface {interface!r} in bus spec {spec!r}; "
-            f"valid: {', '.join(valid_interfaces())}"
+            f"unknown interface {interface!r} in bus spec {spec!r}; valid: {', '.join(valid_interfaces())}"
         )
     if interface == "remote":
         channel = _normalize_remote_url(channel, spec)
@@ -183,8 +182,9 @@ def _auto_spec_without_hub() -> BusSpec:
     )
 
 
-def resolve_auto() -> tuple[str, Hub | None]:
-    """Spec for the ``auto`` transport: ``socketcan:vcan0`` when it exists, else a hub.
+def resolve_auto(fifo_priority: int | None = None) -> tuple[str, Hub | None]:
+    """Spec for the ``auto`` transport: ``socketcan:vcan0`` when it exists, else a hub
+    (started with SCHED_FIFO ``fifo_priority`` when given and allowed).
 
     Returns ``(spec, hub)``: ``hub`` is None for SocketCAN, else a started
     :class:`bus.hub.Hub` that the caller owns and must stop (it is a context manager).
@@ -193,7 +193,7 @@ def resolve_auto() -> tuple[str, Hub | None]:
         return f"socketcan:{DEFAULT_VCAN}", None
     from bus.hub import Hub
 
-    hub = Hub().start()
+    hub = Hub(fifo_priority=fifo_priority).start()
     return hub.spec, hub
 
 
@@ -240,9 +240,7 @@ class _TimedWebSocket(WebSocket):
         self.socket = conn.sock
 
 
-def _upgrade(
-    conn: HTTPConnection, path: str, protocols: list[str], headers: dict[str, str] | None
-) -> str:
+def _upgrade(conn: HTTPConnection, path: str, protocols: list[str], headers: dict[str, str] | None) -> str:
     """Send the WebSocket upgrade request; return the protocol the hub picked."""
     key = base64.b64encode(os.urandom(16)).decode()
     request_headers = {
@@ -309,9 +307,7 @@ class BoundedRemoteBus(RemoteBus):
             try:
                 event = self.remote_protocol.recv(left)
             except (WebsocketClosed, OSError, ValueError) as exc:
-                raise can.CanOperationError(
-                    f"connection to hub {self.channel} lost: {exc}"
-                ) from exc
+                raise can.CanOperationError(f"connection to hub {self.channel} lost: {exc}") from exc
             if isinstance(event, can.Message):
                 return event
             if deadline is not None:

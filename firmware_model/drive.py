@@ -11,7 +11,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["drive_voltage", "plant_step", "quantize"]
+__all__ = ["compile_now", "drive_voltage", "plant_step", "quantize"]
 
 
 @njit
@@ -49,3 +49,10 @@ def plant_step(ad: np.ndarray, bd: np.ndarray, x: np.ndarray, voltage: float) ->
     x[0] = ad[0, 0] * x0 + ad[0, 1] * x1 + ad[0, 2] * x2 + bd[0] * voltage
     x[1] = ad[1, 0] * x0 + ad[1, 1] * x1 + ad[1, 2] * x2 + bd[1] * voltage
     x[2] = ad[2, 0] * x0 + ad[2, 1] * x1 + ad[2, 2] * x2 + bd[2] * voltage
+
+
+def compile_now() -> None:
+    """Compile the functions above (numba compiles on first call: ~50 ms each, not in a tick)."""
+    drive_voltage(0.0, 0.0, 1.0, 0.0)
+    quantize(0.0, 0.0)
+    plant_step(np.eye(3), np.zeros(3), np.zeros(3), 0.0)

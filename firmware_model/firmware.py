@@ -102,23 +102,27 @@ class DriveFirmware:
             applied_counter=self._latched_counter,
         )
 
-    def tick(self) -> Measurement:
-        """Advance one sample: physics under the applied voltage, latch, watchdog, measure."""
+    def tick(self, *, excused: bool = False) -> Measurement:
+        """Advance one sample: physics under the applied voltage, latch, watchdog, measure.
+
+        ``excused``: the node itself overran (a CPU stall), so a missing command on this tick
+        says nothing about the controller and does not count toward the watchdog.
+        """
         plant_step(self._ad, self._bd, self.x, self.applied)
         self.sample += 1
-        self._latch()
+        self._latch(excused)
         return self.measure()
 
     def stop(self) -> None:
         self.applied = 0.0
         self.state = DriveState.STOPPED
 
-    def _latch(self) -> None:
+    def _latch(self, excused: bool) -> None:
         if self.state in (DriveState.WATCHDOG_FAULT, DriveState.STOPPED):
             self.applied = 0.0
             return
         if self._pending is None:
-            self._ticks_without_command += 1
+            self._ticks_without_command += 0 if excused else 1
             if self.state == DriveState.RUNNING and self._ticks_without_command >= self._watchdog_periods:
                 self.state = DriveState.WATCHDOG_FAULT
                 self.applied = 0.0

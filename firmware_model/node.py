@@ -19,10 +19,11 @@ from dataclasses import dataclass
 import can
 
 from bus.codec import FrameCodec, FrameReceiver
+from firmware_model.drive import compile_now
 from firmware_model.firmware import DriveFirmware, DriveState, Measurement
 from firmware_model.plant import discretize, motor_parameters
 from rtforce.config import Config
-from rtforce.runtime import FixedRateScheduler
+from rtforce.runtime import FixedRateScheduler, RtConfig, realtime_section
 
 __all__ = ["PlantNode", "PlantReport", "build_firmware"]
 
@@ -75,6 +76,7 @@ class PlantNode:
             ["VoltageCommand", "ControllerStatus", "ControllerTelemetry"], codec=self.codec
         )
         self.firmware = build_firmware(config)
+        compile_now()
         self.sent = 0
         self._signalled = 0
         self._heartbeat_every = max(1, round(config.loop.rate_hz / config.firmware.heartbeat_hz))
@@ -117,11 +119,13 @@ class PlantNode:
             self._accept(msg)
 
     def _run_realtime(self) -> None:
-        scheduler = FixedRateScheduler(self.config.loop.rate_hz, sleep=self._receive_for)
+        scheduler = FixedRateScheduler(
+            self.config.loop.rate_hz, spin_s=self.config.runtime.spin_us * 1e-6, sleep=self._receive_for
+        )
         self._publish(self.firmware.measure())
         while not self._signalled:
-            scheduler.wait_next()
-            self._publish(self.firmware.tick())
+            timing = scheduler.wait_next()
+            self._publish(self.firmware.tick(excused=timing.missed > 0))
 
     def _run_lockstep(self) -> None:
         first = self.firmware.measure()
@@ -138,8 +142,10 @@ class PlantNode:
 
     def run(self) -> PlantReport:
         previous = {sig: signal.signal(sig, self._handle_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        rt = RtConfig(fifo=self.mode == "realtime", priority=self.config.firmware.priority, lock_memory=False)
         try:
-            self._run_realtime() if self.mode == "realtime" else self._run_lockstep()
+            with realtime_section(rt):
+                self._run_realtime() if self.mode == "realtime" else self._run_lockstep()
         finally:
             self.firmware.stop()
             with contextlib.suppress(can.CanError):

@@ -191,11 +191,16 @@ class GateConfig:
 
 @dataclass(frozen=True)
 class RuntimeConfig:
-    force_timeout_periods: int = _spec(3, _range(1, 1000), "cycles without a new force frame -> safe state")
+    force_timeout_periods: int = _spec(
+        10, _range(1, 1000), "consecutive cycles without a new force frame -> safe state (each sends 0 V)"
+    )
     lockstep_timeout: float = _spec(
         2.0, _range(0.0, 60.0, open_lo=True), "lockstep: max wait for a frame (s)"
     )
-    phase_offset: float = _spec(0.25, _range(0.0, 0.9), "wake this fraction of a period after force arrives")
+    phase_offset: float = _spec(0.1, _range(0.0, 0.9), "wake this fraction of a period after force arrives")
+    frame_grace: float = _spec(
+        0.5, _range(0.0, 0.9), "no new force frame at the wake: wait this share of a period"
+    )
     spin_us: float = _spec(200.0, _range(0.0, 5000.0), "busy-wait before each deadline (us)")
     heartbeat_hz: float = _spec(10.0, _range(0.1, 1000.0), "status and telemetry frame rate (Hz)")
     sched_fifo: bool = _spec(True, None, "try SCHED_FIFO for the loop (reported when not allowed)")
@@ -206,8 +211,12 @@ class RuntimeConfig:
 
 @dataclass(frozen=True)
 class FirmwareConfig:
-    watchdog_periods: int = _spec(3, _range(1, 1000), "drive periods without a valid command -> 0 V, fault")
+    watchdog_periods: int = _spec(
+        10, _range(1, 1000), "drive periods without a valid command -> 0 V, latched fault"
+    )
     heartbeat_hz: float = _spec(10.0, _range(0.1, 1000.0), "PlantStatus frame rate (Hz)")
+    priority: int = _spec(75, _range(1, 99), "SCHED_FIFO priority of the emulator in real time")
+    hub_priority: int = _spec(85, _range(1, 99), "SCHED_FIFO priority of the local hub (it never spins)")
 
 
 @dataclass(frozen=True)

@@ -93,9 +93,12 @@ class ControllerNode:
 
     def _warm_up(self) -> None:
         """Compile the law (numba) before the first deadline, not inside it."""
-        from rtforce.laws import controller_step, new_state
+        from rtforce.laws import controller_step, hold_step, new_state, rebase_state
 
-        controller_step(new_state(), self.loop.imp, self.system.loop, 0.0, 0.0, 0.0, 0.0)
+        state = new_state()
+        controller_step(state, self.loop.imp, self.system.loop, 0.0, 0.0, 0.0, 0.0)
+        rebase_state(state, 0.0)
+        hold_step(state, self.system.loop)
 
     # ----------------------------------------------------------------- frames
     def _receive_for(self, seconds: float) -> None:
@@ -125,9 +128,21 @@ class ControllerNode:
         self._stash.clear()
         return newest
 
+    def _wait_for_frame(self, until_ns: int) -> Any:
+        """No new force frame at the deadline: wait for one until ``until_ns`` (bus jitter)."""
+        while (remaining := until_ns - time.monotonic_ns()) > 0:
+            msg = self.bus.recv(timeout=remaining / _NS)
+            if msg is None:
+                return None
+            self._stash.append((msg, time.monotonic_ns()))
+            frame = self._take_newest_measurement()
+            if frame is not None:
+                return frame
+        return None
+
     def _record_rtt(self, counter: int, arrival_ns: int) -> None:
         sent_ns = self._send_ns[counter]
-        if sent_ns:
+        if sent_ns and arrival_ns > sent_ns:
             self.stats.record_rtt_ns(arrival_ns - sent_ns)
             self._send_ns[counter] = 0
 
@@ -201,13 +216,15 @@ class ControllerNode:
                 raise _Stopped("supervisor_lost", f"the supervisor link closed: {err}") from None
 
     # ------------------------------------------------------------------ cycle
-    def _cycle(self, frame: Any) -> None:
+    def _cycle(self, frame: Any, *, excused: bool = False) -> None:
+        """``excused``: this process itself overran (a CPU stall); a missing frame then says
+        nothing about the plant and is not counted toward the force timeout."""
         fresh = frame is not None
         if fresh:
             self._misses = 0
             force, position = float(frame.signals["force"]), float(frame.signals["position"])
         else:
-            self._misses += 1
+            self._misses += 0 if excused else 1
             if self._misses >= self.config.runtime.force_timeout_periods:
                 raise _Stopped(
                     "force_timeout",
@@ -234,12 +251,20 @@ class ControllerNode:
             raise _Stopped("none", "stopped by the supervisor")
 
     def _wait_first_measurement(self) -> Any:
+        """The first force frame that arrives after any backlog queued while we started up."""
         deadline = time.monotonic() + max(5.0, self.config.runtime.lockstep_timeout)
+        while self.bus.recv(timeout=0.0) is not None and time.monotonic() < deadline:
+            pass  # frames the plant sent before we were ready
         while time.monotonic() < deadline:
             self._check_signal()
-            self._receive_for(0.05)
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            arrival = time.monotonic_ns()
+            self._stash.append((msg, arrival))
             frame = self._take_newest_measurement()
             if frame is not None:
+                self._first_arrival_ns = arrival
                 return frame
         raise _Stopped("force_timeout", "no force frame from the plant within 5 s of start")
 
@@ -249,19 +274,23 @@ class ControllerNode:
 
     def _run_realtime(self) -> None:
         frame = self._wait_first_measurement()
+        self._next_segment(wait=False)
         scheduler = FixedRateScheduler(
             self.config.loop.rate_hz, spin_s=self.config.runtime.spin_us * 1e-6, sleep=self._receive_for
         )
+        # phase-lock once: wake phase_offset of a period after the plant's frames arrive
         offset = round(self.config.runtime.phase_offset * self.period_ns)
-        scheduler.start(time.monotonic_ns() + offset - self.period_ns)
-        self._next_segment(wait=False)
+        scheduler.start(self._first_arrival_ns + offset - self.period_ns)
+        grace_ns = round(self.config.runtime.frame_grace * self.period_ns)
         while True:
             timing = scheduler.wait_next()
             start = time.monotonic_ns()
             self.stats.record_wake(timing.period_error_ns, timing.lateness_ns, timing.missed)
             self._check_signal()
-            frame = self._take_newest_measurement()
-            self._cycle(frame)
+            if frame is None:
+                frame = self._take_newest_measurement() or self._wait_for_frame(start + grace_ns)
+            self._cycle(frame, excused=timing.missed > 0)
+            frame = None
             self.stats.record_exec_ns(time.monotonic_ns() - start)
             self._after_cycle(wait=False)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtforce.laws import MODE_SAFE, controller_step, new_state, rebase_state
+from rtforce.laws import MODE_SAFE, controller_step, hold_step, new_state, rebase_state
 from rtforce.protocol import Segment, SegmentResult
 from rtforce.reference import reference_samples
 from rtforce.system import ControlSystem
@@ -71,7 +71,7 @@ class ControlLoop:
         self.begin(Segment("hold", self.gains, HOLD_CHUNK, self._hold_tag))
 
     def cycle(self, force: float, position: float, fresh: bool) -> tuple[float, int]:
-        """One control cycle. Without a fresh measurement the last command is repeated."""
+        """One control cycle. Without a fresh measurement: 0 V, which holds the force still."""
         i = self.index
         if fresh:
             self.last_force, self.last_position = force, position
@@ -79,7 +79,7 @@ class ControlLoop:
                 self.state, self.imp, self.system.loop, force, position, self._ref[i], self._ref[i + 2]
             )
         else:
-            u, mode = self.last_command, self.last_mode
+            u, mode = hold_step(self.state, self.system.loop)
         self._force[i] = self.last_force
         self._position[i] = self.last_position
         self._command[i] = u

@@ -92,14 +92,14 @@ def controller_main(
 
 
 @contextlib.contextmanager
-def _bus_for(spec: str, progress: Progress) -> Iterator[str]:
+def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[str]:
     if spec != "auto":
         parse_bus_spec(spec)
         if spec.startswith("virtual:"):
             raise UsageError("--bus virtual:... is in-process only; hil needs auto, remote: or socketcan:")
         yield spec
         return
-    resolved, hub = resolve_auto()
+    resolved, hub = resolve_auto(fifo_priority=hub_priority)
     if hub is None:
         yield resolved
         return
@@ -160,7 +160,10 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     interrupted = None
     started = time.monotonic()
     try:
-        with _bus_for(options.bus, progress) as spec, _bus_log(spec, report_dir / "bus.log"):
+        with (
+            _bus_for(options.bus, progress, config.firmware.hub_priority) as spec,
+            _bus_log(spec, report_dir / "bus.log"),
+        ):
             progress(f"bus {spec}, mode {options.mode}, {config.loop.rate_hz:g} Hz")
             plant = _start_plant(spec, options, config_file, report_dir)
             ctx = multiprocessing.get_context("spawn")
@@ -230,6 +233,7 @@ def _build_report(
 ) -> dict:
     traces = _concatenate(segments)
     samples = len(traces["force"])
+    tracked = _concatenate([s for s in segments if s.segment.kind in ("run", "evaluate")])
     report: dict[str, Any] = {
         "mode": options.mode,
         "bus": spec,
@@ -237,11 +241,13 @@ def _build_report(
         "cycles": controller.cycles if controller else samples,
         "samples": samples,
     }
-    if samples:
+    if len(tracked["force"]):
+        # tracking metrics over the reference-following segments; hold/settle cycles are in traces.csv
         metrics = tracking_metrics_of(
-            traces["force"], traces["reference"], traces["mode"], config.loop.ts, config
+            tracked["force"], tracked["reference"], tracked["mode"], config.loop.ts, config
         )
         report.update(metrics_to_json({k: v[0] for k, v in metrics.items()}))
+        report["tracked_samples"] = report.pop("samples")
         report["samples"] = samples
     report["frames"] = controller.frames if controller else {}
     report["faults"] = _faults(controller, interrupted, plant_rc)

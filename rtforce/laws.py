@@ -39,6 +39,7 @@ __all__ = [
     "MODE_SAFE",
     "STATE_SIZE",
     "controller_step",
+    "hold_step",
     "impedance_coefficients",
     "impedance_step",
     "loop_parameters",
@@ -215,6 +216,20 @@ def _hybrid(
     if predicted_error_coast > 0.0:
         return loop[L_VBB], MODE_BANG_UP
     return -loop[L_VBB], MODE_BANG_DOWN
+
+
+@njit
+def hold_step(state: np.ndarray, loop: np.ndarray) -> tuple[float, int]:
+    """A cycle without a fresh measurement: command 0 V and keep the predictor's model moving.
+
+    With the spring model of eq. (8) the force is proportional to the motor angle, and 0 V stops
+    the motor within a fraction of a millisecond: zero volts holds the force where it is, the
+    safest command while the controller is blind.
+    """
+    _, z1_next, z2_next = _predict(loop, state)
+    state[S_Z1], state[S_Z2] = z1_next, z2_next
+    state[S_INFLIGHT] = 0.0
+    return 0.0, MODE_SAFE
 
 
 @njit
