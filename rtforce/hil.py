@@ -92,20 +92,27 @@ def controller_main(
 
 
 @contextlib.contextmanager
-def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[str]:
-    if spec != "auto":
+def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[tuple[str, int | None]]:
+    """The bus spec to give every node, and the pid of the hub this started (if any)."""
+    if spec not in ("auto", "hub"):
         parse_bus_spec(spec)
         if spec.startswith("virtual:"):
             raise UsageError("--bus virtual:... is in-process only; hil needs auto, remote: or socketcan:")
-        yield spec
+        yield spec, None
         return
-    resolved, hub = resolve_auto(fifo_priority=hub_priority)
+    if spec == "hub":
+        from bus.hub import Hub
+
+        hub = Hub(fifo_priority=hub_priority).start()
+        resolved = hub.spec
+    else:
+        resolved, hub = resolve_auto(fifo_priority=hub_priority)
     if hub is None:
-        yield resolved
+        yield resolved, None
         return
     progress(f"python-can-remote hub on 127.0.0.1:{hub.port} (pid {hub.pid})")
     try:
-        yield resolved
+        yield resolved, hub.pid
     finally:
         hub.stop()
 
@@ -161,7 +168,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     started = time.monotonic()
     try:
         with (
-            _bus_for(options.bus, progress, config.firmware.hub_priority) as spec,
+            _bus_for(options.bus, progress, config.firmware.hub_priority) as (spec, hub_pid),
             _bus_log(spec, report_dir / "bus.log"),
         ):
             progress(f"bus {spec}, mode {options.mode}, {config.loop.rate_hz:g} Hz")
@@ -175,6 +182,12 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
             )
             controller.start()
             child.close()
+            processes = {
+                "supervisor": os.getpid(),
+                "controller": controller.pid,
+                "plant": plant.pid,
+                "hub": hub_pid,
+            }
             supervisor = Supervisor(config, parent, progress=progress)
             try:
                 if options.tune:
@@ -198,6 +211,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     report = _build_report(
         config, options, spec, supervisor.collected.segments, controller_report, tune, interrupted, plant_rc
     )
+    report["processes"] = processes
     report["wall_s"] = time.monotonic() - started
     _write_outputs(report_dir, report, supervisor.collected.segments, config)
     return report

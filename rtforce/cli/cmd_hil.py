@@ -50,7 +50,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     try:
-        if args.bus != "auto":
+        if args.bus not in ("auto", "hub"):
             parse_bus_spec(args.bus)
         if args.dbc:
             FrameCodec(args.dbc)

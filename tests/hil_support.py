@@ -1,0 +1,55 @@
+"""Helpers for the multi-process HIL tests: run the real CLI, read its outputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.vcan_support import VCAN_CHANNEL, requires_vcan
+
+# The same tests run over every multi-process bus this machine offers: the python-can-remote
+# hub always, SocketCAN when the vcan interface exists (natively, or in the CI VM).
+BUSES = [
+    pytest.param("hub", id="hub"),
+    pytest.param(f"socketcan:{VCAN_CHANNEL}", id="vcan", marks=list(requires_vcan)),
+]
+
+WIRE_TOML = """
+# the frame quantization of bus/rtforce.dbc, so the simulator sees exactly what the wire carries
+[sensor]
+force_resolution = 0.0001
+position_resolution = 1e-6
+[drive]
+command_resolution = 0.001
+"""
+
+
+def rtforce(*args: str, timeout: float = 240, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "rtforce.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def read_traces(folder: Path) -> dict[str, np.ndarray]:
+    with (folder / "traces.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    out = {
+        key: np.array([float(r[key]) for r in rows]) for key in ("reference", "force", "position", "command")
+    }
+    out["segment"] = np.array([r["segment"] for r in rows])
+    out["sample"] = np.array([int(r["sample"]) for r in rows])
+    return out
+
+
+def read_report(folder: Path) -> dict:
+    return json.loads((folder / "report.json").read_text())

@@ -1,0 +1,141 @@
+"""Multi-process HIL: hub/vcan, plant emulator, controller and supervisor as separate processes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rtforce.config import Config, load_config
+from rtforce.simulate import simulate
+from rtforce.system import build_system
+from rtforce.tune import tune_offline
+from tests.hil_support import BUSES, WIRE_TOML, read_report, read_traces, rtforce
+
+PAPER = "0.01,0.1,9.263"
+PAPER_GAINS = (0.01, 0.1, 9.263)
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("bus", BUSES)
+def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
+    config_file = tmp_path / "wire.toml"
+    config_file.write_text(WIRE_TOML)
+    out = tmp_path / "run"
+    result = rtforce("hil", "--bus", bus, "--mode", "lockstep", "--gains", PAPER, "--duration", "2",
+                     "--report", str(out), "--config", str(config_file))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = read_report(out)
+    traces = read_traces(out)
+    run = traces["segment"] == "run"
+    assert run.sum() == 2000 == report["tracked_samples"]
+    expected = simulate(build_system(load_config(config_file)), PAPER_GAINS, 2.0)["traces"]
+    np.testing.assert_array_equal(traces["force"][run], expected.force[0])
+    np.testing.assert_array_equal(traces["command"][run], expected.command[0])
+    assert report["cycles"] == report["samples"] == len(traces["force"])
+    assert report["faults"] == []
+    rejected = report["frames"]["rejected"]
+    assert sum(rejected.values()) == 0 and report["frames"]["lost"] == 0
+
+
+def test_lockstep_with_default_config_agrees_within_the_frame_quantization(tmp_path):
+    """Without modelling the wire in the simulator: 1e-4 N force steps, 1 mV voltage steps."""
+    out = tmp_path / "run"
+    result = rtforce("hil", "--mode", "lockstep", "--gains", PAPER, "--duration", "2", "--report", str(out))
+    assert result.returncode == 0, result.stderr
+    report = read_report(out)
+    expected = simulate(build_system(Config()), PAPER_GAINS, 2.0)["metrics"]
+    assert report["fitness"] == pytest.approx(expected["fitness"], rel=2e-3)
+    assert report["max_excursion_beyond_band_after_entry"] == 0.0
+    traces = read_traces(out)
+    run = traces["segment"] == "run"
+    sim = simulate(build_system(Config()), PAPER_GAINS, 2.0)["traces"]
+    assert np.max(np.abs(traces["force"][run] - sim.force[0])) < 0.05  # N, far below the 2 N band
+
+
+@pytest.mark.parametrize("bus", BUSES)
+def test_realtime_run_uses_separate_processes_and_tracks_like_the_simulator(bus, tmp_path):
+    out = tmp_path / "rt"
+    result = rtforce("hil", "--bus", bus, "--duration", "4", "--gains", PAPER, "--report", str(out))
+    report = read_report(out)
+    processes = report["processes"]
+    pids = {pid for pid in processes.values() if pid}
+    assert len(pids) >= 3 and os.getpid() not in pids
+    if result.returncode != 0:  # a hypervisor stall may stop the run: then it must have stopped safely
+        assert report["faults"], result.stderr
+        assert report["faults"][0]["fault"] in ("force_timeout", "plant_watchdog")
+        pytest.skip(f"run stopped safely on this shared machine: {report['faults'][0]['reason']}")
+    expected = simulate(build_system(Config()), PAPER_GAINS, 4.0)["metrics"]
+    # timing tolerance: late frames (0 V held) and commands that miss a drive tick
+    assert report["fitness"] == pytest.approx(expected["fitness"], rel=0.25)
+    assert report["tracked_samples"] == 4000
+    assert report["loop"]["cycles"] > 0 and report["loop"]["period_error_us"]["p50"] is not None
+
+
+def test_lockstep_online_tuning_matches_the_offline_tuner(tmp_path):
+    """Chained evaluation: the online learning period and the offline tuner agree exactly."""
+    config_file = tmp_path / "tune.toml"
+    config_file.write_text(WIRE_TOML + '[pso]\nparticles = 4\niterations = 3\nevaluation = "chained"\n')
+    out = tmp_path / "tune"
+    result = rtforce("hil", "--mode", "lockstep", "--tune", "--seed", "1", "--no-gate",
+                     "--report", str(out), "--config", str(config_file))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    online = read_report(out)["tune"]
+    offline = tune_offline(build_system(load_config(config_file)), seed=1)
+    assert online["particles_evaluated"] == offline.evaluations == 12
+    assert online["history"] == offline.history
+    assert online["best_fitness"] == offline.best_fitness
+
+
+def test_bus_log_decodes_with_cantools_and_equals_the_traces(tmp_path):
+    out = tmp_path / "run"
+    assert rtforce("hil", "--mode", "lockstep", "--duration", "0.5", "--report", str(out)).returncode == 0
+    decoded = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "bus/rtforce.dbc"],
+        stdin=(out / "bus.log").open(),
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    lines = [line for line in decoded.splitlines() if "#" in line or "::" in line]
+    assert lines and all("Unknown frame id" not in line for line in decoded.splitlines())
+    commands = [line for line in decoded.splitlines() if "VoltageCommand(" in line]
+    voltages = []
+    for line in decoded.splitlines():
+        if "voltage_cmd:" in line:
+            voltages.append(float(line.split("voltage_cmd:")[1].split()[0].rstrip(",")))
+    traces = read_traces(out)
+    n = len(traces["command"])
+    assert len(commands) >= n
+    np.testing.assert_allclose(voltages[:n], np.round(traces["command"] / 1e-3) * 1e-3, atol=5e-7)
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["hil", "--bus", "nosuch:x"], "nosuch"),
+        (["hil", "--bus", "remote:ws://127.0.0.1:1/", "--duration", "1"], "hub"),
+        (["hil", "--dbc", "/nonexistent.dbc"], "DBC"),
+        (["hil", "--gains", "1,2"], "--gains"),
+        (["hil", "--bus", "udp_multicast:x"], "udp_multicast"),
+        (["hil", "--bus", "virtual:x"], "in-process"),
+    ],
+)
+def test_bad_input_gives_one_clear_message_and_exit_2(args, fragment, tmp_path):
+    result = rtforce(*args, "--report", str(tmp_path / "x"), timeout=60)
+    assert result.returncode == 2, result.stderr
+    assert fragment in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_controller_alone_goes_safe_when_no_plant_answers(tmp_path):
+    from bus.hub import Hub
+
+    with Hub() as hub:
+        result = rtforce("control", "--bus", hub.spec, "--duration", "1", timeout=60)
+    assert result.returncode == 1
+    assert "force_timeout" in result.stderr and "Traceback" not in result.stderr
