@@ -1,0 +1,214 @@
+"""The stability gate: no (M, K, B) is applied unless a convex certificate proves it stable, with margin.
+
+A candidate is accepted only if, for every environment stiffness it will meet (``[plant] k_env``
+and, with ``[gate] check_schedule``, every value of ``k_env_schedule``), one solve of
+:class:`~rtforce.stability.certificates.CertificateProblem` returned
+
+1. a Lyapunov matrix P, checked in float64, proving that every mode decays faster than
+   ``rho = exp(-decay_rate * ts)`` per sample, and
+2. a matrix Q, checked likewise, proving ``||S||_inf <= gamma`` with ``gamma <= 1 / min_modulus_margin``,
+   where S = e / r is the sensitivity at the force measurement.
+
+A cheap pre-filter rejects at once a candidate whose spectral radius is >= rho (no certificate can
+exist); it never accepts. The eigenvalues and python-control's margins are reported beside the
+certificate as cross-checks; they do not decide.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from firmware_model.plant import DiscretePlant, discretize, motor_parameters
+from rtforce.config import Config
+from rtforce.errors import ConfigError
+from rtforce.stability.certificates import CertificateProblem
+from rtforce.stability.margins import certified_margins, classical_margins
+from rtforce.stability.model import balance, closed_loop
+
+__all__ = ["VERDICT_KEYS", "StabilityGate", "Verdict", "make_gate_screen"]
+
+# the keys of the CLI's verdict, in order; Verdict.to_json() has these and a few more
+VERDICT_KEYS = (
+    "accepted",
+    "reason",
+    "spectral_radius",
+    "rho",
+    "gamma",
+    "modulus_margin",
+    "gain_margin",
+    "phase_margin_deg",
+    "solve_ms",
+)
+
+_HINF_MARGIN = 1e-6  # strictness of the bounded-real LMI (its Q is not normalised)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The gate's answer for one gain set; worst case over the stiffnesses checked.
+
+    ``gamma`` is the certified bound on ||S||_inf (inf when none was proved) and the three margins
+    follow from it: modulus 1/gamma, gain gamma/(gamma-1), phase 2 asin(1/(2 gamma)). ``solve_ms``
+    is the time in cvxpy and the solver (0 when the pre-filter answered), ``check_ms`` the whole
+    check. The ``pc_`` fields are python-control's margins of the same loop (NaN when not computed).
+    """
+
+    accepted: bool
+    reason: str
+    mass: float
+    spring: float
+    damper: float
+    spectral_radius: float
+    rho: float
+    gamma: float
+    modulus_margin: float
+    gain_margin: float
+    phase_margin_deg: float
+    solve_ms: float
+    solver: str
+    k_env: float
+    check_ms: float = math.nan
+    pc_gain_margin: float = math.nan
+    pc_phase_margin_deg: float = math.nan
+    pc_modulus_margin: float = math.nan
+
+    def to_json(self) -> dict:
+        """Strict-JSON-ready: the CLI's keys first; non-finite numbers become None."""
+        raw = asdict(self)
+        ordered = {key: raw.pop(key) for key in VERDICT_KEYS} | raw
+        return {key: _finite_or_none(value) for key, value in ordered.items()}
+
+
+def _finite_or_none(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class StabilityGate:
+    """Built once per configuration (the cvxpy problem is compiled on the first check)."""
+
+    def __init__(self, config: Config) -> None:
+        gate = config.gate
+        self.config = config
+        self.ts = config.loop.ts
+        self.rho = math.exp(-gate.decay_rate * self.ts)
+        self.max_gamma = math.inf if gate.min_modulus_margin == 0.0 else 1.0 / gate.min_modulus_margin
+        floor = config.pi.ki / config.pi.kp
+        if gate.decay_rate >= floor:
+            raise ConfigError(
+                f"[gate] decay_rate: must be < Ki/Kp = {floor:.4g} 1/s (every loop of this structure keeps "
+                f"a mode near the PI zero, so nothing could be accepted), got {gate.decay_rate!r}"
+            )
+        self.plant: DiscretePlant = discretize(motor_parameters(config.plant.model), self.ts)
+        stiffness = [config.plant.k_env]
+        if gate.check_schedule:
+            stiffness += [k for _, k in config.plant.k_env_schedule]
+        self.stiffnesses = tuple(sorted(set(stiffness)))
+        solvers = [gate.solver.upper()]
+        if gate.fallback_solver != "none" and gate.fallback_solver != gate.solver:
+            solvers.append(gate.fallback_solver.upper())
+        self.problem = CertificateProblem(
+            lmi_margin=gate.lmi_margin, hinf_margin=_HINF_MARGIN, solvers=tuple(solvers)
+        )
+
+    def loop(self, mass: float, spring: float, damper: float, k_env: float | None = None):
+        """The closed loop (:class:`~rtforce.stability.model.ClosedLoop`) of one gain set."""
+        return closed_loop(
+            self.plant,
+            kp=self.config.pi.kp,
+            ki=self.config.pi.ki,
+            k_env=self.config.plant.k_env if k_env is None else k_env,
+            mass=mass,
+            spring=spring,
+            damper=damper,
+        )
+
+    def check(self, mass: float, spring: float, damper: float, *, cross_check: bool = True) -> Verdict:
+        """The verdict for (M, K, B); ``cross_check`` adds python-control's margins (about 10 ms)."""
+        start = time.perf_counter()
+        gains = (float(mass), float(spring), float(damper))
+        if not all(math.isfinite(g) and g > 0 for g in gains):
+            verdict = self._verdict(gains, False, "gains must be finite and > 0", math.nan, math.inf)
+            return _replace(verdict, check_ms=(time.perf_counter() - start) * 1e3)
+        verdicts = []
+        for k_env in self.stiffnesses:
+            verdicts.append(self._check_one(gains, k_env, cross_check))
+            if not verdicts[-1].accepted:
+                break  # one stiffness without a certificate is enough
+        rejected = [v for v in verdicts if not v.accepted]
+        worst = rejected[0] if rejected else max(verdicts, key=lambda v: v.gamma)
+        extra = "" if len(self.stiffnesses) == 1 or not rejected else f" (of k_env {list(self.stiffnesses)})"
+        return _replace(
+            worst,
+            reason=worst.reason + extra,
+            spectral_radius=max(v.spectral_radius for v in verdicts),
+            solve_ms=sum(v.solve_ms for v in verdicts),
+            check_ms=(time.perf_counter() - start) * 1e3,
+        )
+
+    def _check_one(self, gains, k_env: float, cross_check: bool) -> Verdict:
+        loop = self.loop(*gains, k_env=k_env)
+        balanced = balance(loop)
+        radius = balanced.spectral_radius()
+        pc = classical_margins(loop) if cross_check else None
+        if not radius < self.rho:
+            what = "unstable" if not radius < 1.0 else "too slow"
+            reason = f"{what}: spectral radius {radius:.7f} >= rho {self.rho:.7f} (at k_env {k_env:g})"
+            return self._verdict(gains, False, reason, radius, math.inf, k_env=k_env, pc=pc)
+        cert = self.problem.solve(balanced, self.rho)
+        if not cert.decay:
+            reason = f"no certificate at rho {self.rho:.7f} ({cert.status}: {cert.detail}) at k_env {k_env:g}"
+            verdict = self._verdict(gains, False, reason, radius, math.inf, k_env=k_env, pc=pc)
+            return _replace(verdict, solver=cert.solver, solve_ms=cert.solve_ms)
+        if cert.gamma > self.max_gamma:
+            reason = (
+                f"modulus margin {1.0 / cert.gamma:.4f} < {1.0 / self.max_gamma:.4f} "
+                f"(||S||inf <= {cert.gamma:.4f}) at k_env {k_env:g}"
+            )
+            accepted = False
+        else:
+            reason, accepted = "certified", True
+        verdict = self._verdict(gains, accepted, reason, radius, cert.gamma, k_env=k_env, pc=pc)
+        return _replace(verdict, solver=cert.solver, solve_ms=cert.solve_ms)
+
+    def _verdict(self, gains, accepted, reason, radius, gamma, *, k_env=None, pc=None) -> Verdict:
+        modulus, gain, phase = certified_margins(gamma)
+        return Verdict(
+            accepted=accepted,
+            reason=reason,
+            mass=gains[0],
+            spring=gains[1],
+            damper=gains[2],
+            spectral_radius=float(radius),
+            rho=self.rho,
+            gamma=float(gamma),
+            modulus_margin=modulus,
+            gain_margin=gain,
+            phase_margin_deg=phase,
+            solve_ms=0.0,
+            solver="",
+            k_env=self.config.plant.k_env if k_env is None else k_env,
+            pc_gain_margin=pc.gain_margin if pc else math.nan,
+            pc_phase_margin_deg=pc.phase_margin_deg if pc else math.nan,
+            pc_modulus_margin=pc.modulus_margin if pc else math.nan,
+        )
+
+    def screen(self, positions: np.ndarray) -> np.ndarray:
+        """Which rows (M, K, B) of ``positions`` may be applied: tune_offline's ``screen``."""
+        positions = np.atleast_2d(np.asarray(positions, dtype=float))
+        return np.array([self.check(*row, cross_check=False).accepted for row in positions], dtype=bool)
+
+
+def _replace(verdict: Verdict, **changes) -> Verdict:
+    return replace(verdict, **changes)
+
+
+def make_gate_screen(config: Config) -> Callable[[np.ndarray], np.ndarray]:
+    """A ``screen(positions) -> bool mask`` for :func:`rtforce.tune.tune_offline`, gating with ``config``."""
+    return StabilityGate(config).screen
