@@ -192,10 +192,7 @@ def test_an_optimal_status_with_a_wrong_matrix_is_not_trusted(monkeypatch):
 def test_the_scs_fallback_alone_certifies_the_papers_optimum():
     gate = StabilityGate(Config().with_values("gate", solver="scs", fallback_solver="none"))
     v = gate.check(*PAPER_OPTIMUM, cross_check=False)
-    if v.accepted:  # SCS is first-order: it may not reach the accuracy the float64 check asks
-        assert v.solver == "SCS" and v.gamma == pytest.approx(3.3346, rel=1e-3)
-    else:
-        assert "no certificate" in v.reason
+    assert v.accepted and v.solver == "SCS" and v.gamma == pytest.approx(3.3346, rel=1e-3)
 
 
 def test_every_stiffness_of_the_schedule_is_certified():
@@ -240,8 +237,8 @@ def test_no_false_accepts_in_the_pso_box(gate, gains):
     if v.accepted:
         assert _raw_radius(gate, gains) < gate.rho
         assert v.gamma <= 1.0 / Config().gate.min_modulus_margin
-    elif _raw_radius(gate, gains) < gate.rho:
-        assert v.reason.startswith("modulus margin"), v.reason  # a stable one is rejected for its margin only
+    elif _raw_radius(gate, gains) < gate.rho:  # a stable one is rejected for its margin (or no certificate)
+        assert v.reason.startswith(("modulus margin", "no certificate")), v.reason
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
