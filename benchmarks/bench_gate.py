@@ -5,7 +5,9 @@
 Reports three figures: every candidate (as ``screen`` sees them: the eigenvalue pre-filter answers
 the unstable ones without a solve), only the candidates that reach the solver, and the cvxpy +
 solver part alone. Wall-clock and CPU times are both printed; on a shared machine the wall-clock
-figures are noisy (the load average is printed with them).
+figures are noisy (the load average is printed with them). Run it with OPENBLAS_NUM_THREADS=1 too:
+on a loaded 2-core machine a multi-threaded OpenBLAS turns some 3x3 LAPACK calls (scipy's expm in
+``impedance_coefficients``) into several milliseconds each.
 
 ``--tightness`` also prints how close the certified margins come to python-control's margins of
 the same loop, over the accepted candidates (the table in docs/stability.md).
@@ -72,6 +74,7 @@ def main() -> None:
     print(
         f"cross-check {'on' if args.cross_check else 'off'}; load average {load:.2f} on {os.cpu_count()} CPUs"
     )
+    print(f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', '(unset)')}")
     print(f"construction + first check (cvxpy compile): {first_ms:.0f} ms")
     print(_line("per candidate, wall", wall))
     print(_line("per candidate, CPU", cpu))
