@@ -7,6 +7,8 @@ bookkeeping of the segment (window) being run. Nothing here allocates per cycle.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from rtforce.laws import MODE_SAFE, controller_step, hold_step, new_state, rebase_state
@@ -55,7 +57,10 @@ class ControlLoop:
     def begin(self, segment: Segment) -> None:
         """Start a segment: switch gains bumplessly and reset the segment's recording."""
         if segment.gains != self.gains:
-            self.imp = self.system.impedance(*segment.gains)
+            if segment.impedance is not None:
+                self.imp = np.array(segment.impedance)
+            else:
+                self.imp = self.system.impedance(*segment.gains)
             self.gains = segment.gains
         rebase_state(self.state, self.last_position)
         self.segment = segment
@@ -96,9 +101,7 @@ class ControlLoop:
         n = self.index
         segment = self.segment
         if n != segment.samples:
-            segment = Segment(
-                segment.kind, segment.gains, max(n, 1), segment.tag, segment.iteration, segment.particle
-            )
+            segment = dataclasses.replace(segment, samples=max(n, 1))
         result = SegmentResult(
             segment=segment,
             start_sample=self.start_sample,

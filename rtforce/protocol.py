@@ -29,6 +29,9 @@ class Segment:
     tag: int
     iteration: int = -1
     particle: int = -1
+    # the impedance filter's coefficients for ``gains``, computed by the sender (off the
+    # real-time path: scipy's expm can take milliseconds on a loaded machine)
+    impedance: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in SEGMENT_KINDS:

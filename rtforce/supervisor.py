@@ -20,6 +20,7 @@ from multiprocessing.connection import Connection
 import numpy as np
 
 from rtforce.config import Config
+from rtforce.laws import impedance_coefficients
 from rtforce.metrics import tracking_metrics_of
 from rtforce.protocol import ControllerReport, Segment, SegmentResult, Stop
 from rtforce.pso import ParticleSwarm, bounds_of
@@ -63,7 +64,9 @@ class Supervisor:
     # --------------------------------------------------------------- link
     def _send(self, kind: str, gains: tuple[float, float, float], samples: int, **where: int) -> int:
         self._tag += 1
-        self.link.send(Segment(kind, tuple(float(g) for g in gains), samples, self._tag, **where))
+        gains = tuple(float(g) for g in gains)
+        impedance = tuple(impedance_coefficients(*gains, self.config.loop.ts).tolist())
+        self.link.send(Segment(kind, gains, samples, self._tag, impedance=impedance, **where))
         return self._tag
 
     def _receive(self, timeout: float | None = None) -> SegmentResult | None:

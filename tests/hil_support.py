@@ -9,16 +9,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
-
-from tests.vcan_support import VCAN_CHANNEL, requires_vcan
-
-# The same tests run over every multi-process bus this machine offers: the python-can-remote
-# hub always, SocketCAN when the vcan interface exists (natively, or in the CI VM).
-BUSES = [
-    pytest.param("hub", id="hub"),
-    pytest.param(f"socketcan:{VCAN_CHANNEL}", id="vcan", marks=list(requires_vcan)),
-]
 
 WIRE_TOML = """
 # the frame quantization of bus/rtforce.dbc, so the simulator sees exactly what the wire carries

@@ -13,7 +13,15 @@ from rtforce.config import Config, load_config
 from rtforce.simulate import simulate
 from rtforce.system import build_system
 from rtforce.tune import tune_offline
-from tests.hil_support import BUSES, WIRE_TOML, read_report, read_traces, rtforce
+from tests.hil_support import WIRE_TOML, read_report, read_traces, rtforce
+from tests.vcan_support import VCAN_CHANNEL, requires_vcan
+
+# The same tests run over every multi-process bus this machine offers: the python-can-remote
+# hub always, SocketCAN when the vcan interface exists (natively, or in the CI VM).
+BUSES = [
+    pytest.param("hub", id="hub"),
+    pytest.param(f"socketcan:{VCAN_CHANNEL}", id="vcan", marks=list(requires_vcan)),
+]
 
 PAPER = "0.01,0.1,9.263"
 PAPER_GAINS = (0.01, 0.1, 9.263)
@@ -57,10 +65,10 @@ def test_lockstep_with_default_config_agrees_within_the_frame_quantization(tmp_p
     assert np.max(np.abs(traces["force"][run] - sim.force[0])) < 0.05  # N, far below the 2 N band
 
 
-@pytest.mark.parametrize("bus", BUSES)
-def test_realtime_run_uses_separate_processes_and_tracks_like_the_simulator(bus, tmp_path):
+def test_realtime_run_uses_separate_processes_and_tracks_like_the_simulator(tmp_path):
+    """1 kHz real time over the hub (vcan: see test_vcan_system, at a low rate for the VM)."""
     out = tmp_path / "rt"
-    result = rtforce("hil", "--bus", bus, "--duration", "4", "--gains", PAPER, "--report", str(out))
+    result = rtforce("hil", "--bus", "hub", "--duration", "4", "--gains", PAPER, "--report", str(out))
     report = read_report(out)
     processes = report["processes"]
     pids = {pid for pid in processes.values() if pid}

@@ -7,7 +7,9 @@ import sys
 from pathlib import Path
 
 from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, positive_float
+from rtforce.config import Config
 from rtforce.errors import UsageError
+from rtforce.tune import Screen
 
 __all__ = ["register"]
 
@@ -88,9 +90,7 @@ def _summary(report: dict, folder: Path) -> None:
         print(f"  fault: {fault['source']}: {fault['fault']}: {fault['reason']}", file=sys.stderr)
 
 
-def _gate_screen(config):
-    try:
-        from rtforce.stability import make_gate_screen
-    except ImportError:
-        return None
+def _gate_screen(config: Config) -> Screen:
+    from rtforce.stability import make_gate_screen
+
     return make_gate_screen(config)

@@ -6,7 +6,9 @@ import argparse
 import sys
 
 from rtforce.cli.common import add_config_argument, config_from_args, write_json
+from rtforce.config import Config
 from rtforce.errors import UsageError
+from rtforce.tune import Screen
 
 __all__ = ["register"]
 
@@ -59,9 +61,7 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _gate_screen(config):
-    try:
-        from rtforce.stability import make_gate_screen
-    except ImportError:
-        return None
+def _gate_screen(config: Config) -> Screen:
+    from rtforce.stability import make_gate_screen
+
     return make_gate_screen(config)

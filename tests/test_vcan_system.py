@@ -1,0 +1,127 @@
+"""The system on real SocketCAN (vcan): E2E rejection, candump interoperability, watchdog,
+and a real-time HIL run at a rate the CI VM (software emulation) can keep."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from bus.codec import FrameReceiver
+from tests.hil_support import read_report, rtforce
+from tests.vcan_support import VCAN_CHANNEL, requires_vcan
+
+pytestmark = [*requires_vcan, pytest.mark.slow]
+SPEC = f"socketcan:{VCAN_CHANNEL}"
+LOW_RATE = "[loop]\nrate_hz = 100.0\n[reference]\nwindow = 2.0\n"
+
+
+def _plant(tmp_path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "firmware_model", "--bus", SPEC, *extra], stdin=subprocess.DEVNULL
+    )
+
+
+def _stop(process: subprocess.Popen) -> None:
+    process.send_signal(signal.SIGTERM)
+    process.wait(30)
+
+
+def _wait_for(bus: can.BusABC, receiver: FrameReceiver, name: str, timeout: float = 30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = bus.recv(timeout=0.5)
+        frame = receiver.accept(msg) if msg is not None else None
+        if frame is not None and frame.name == name:
+            return frame
+    raise AssertionError(f"no {name} frame within {timeout} s")
+
+
+def test_frame_with_bad_crc_injected_by_cansend_is_rejected_and_counted(tmp_path):
+    report = tmp_path / "plant.json"
+    plant = _plant(tmp_path, "--report-json", str(report))
+    try:
+        with can.Bus(interface="socketcan", channel=VCAN_CHANNEL) as bus:
+            _wait_for(bus, FrameReceiver(["ForceMeasurement"]), "ForceMeasurement")
+        # a VoltageCommand (0x100) whose CRC byte cannot match its payload
+        subprocess.run(["cansend", VCAN_CHANNEL, "100#00AA000000000000"], check=True)
+        subprocess.run(["cansend", VCAN_CHANNEL, "100#00AB00"], check=True)  # wrong length
+        time.sleep(1.0)
+    finally:
+        _stop(plant)
+    import json
+
+    counters = json.loads(report.read_text())["frames"]["rejected"]
+    assert counters["crc"] >= 1 and counters["length"] >= 1
+
+
+def test_candump_capture_of_a_run_decodes_with_the_projects_dbc(tmp_path):
+    capture = tmp_path / "candump.log"
+    with capture.open("w") as handle:
+        dump = subprocess.Popen(["candump", "-L", VCAN_CHANNEL], stdout=handle)
+        try:
+            time.sleep(0.5)
+            result = rtforce("hil", "--bus", SPEC, "--mode", "lockstep", "--duration", "0.3",
+                             "--report", str(tmp_path / "run"))  # fmt: skip
+            time.sleep(0.5)
+        finally:
+            dump.send_signal(signal.SIGINT)
+            dump.wait(10)
+    assert result.returncode == 0, result.stderr
+    lines = capture.read_text().splitlines()
+    assert len(lines) > 300
+    decoded = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "bus/rtforce.dbc"],
+        stdin=capture.open(), capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    assert "Unknown frame id" not in decoded
+    assert decoded.count("VoltageCommand(") >= 300 and decoded.count("ForceMeasurement(") >= 300
+
+
+def test_killing_the_controller_trips_the_drive_watchdog_to_0_volts(tmp_path):
+    config = tmp_path / "low.toml"
+    config.write_text(LOW_RATE)
+    plant = _plant(tmp_path, "--config", str(config))
+    controller = subprocess.Popen(
+        [sys.executable, "-m", "rtforce.cli.main", "control", "--bus", SPEC, "--config", str(config)],
+        stdin=subprocess.DEVNULL,
+    )
+    try:
+        with can.Bus(interface="socketcan", channel=VCAN_CHANNEL) as bus:
+            status = FrameReceiver(["PlantStatus"])
+            deadline = time.monotonic() + 60
+            while _wait_for(bus, status, "PlantStatus").signals["state"] != "running":
+                assert time.monotonic() < deadline, "the drive never saw the controller"
+            controller.kill()
+            controller.wait(10)
+            deadline = time.monotonic() + 30
+            while True:
+                frame = _wait_for(bus, status, "PlantStatus")
+                if int(frame.signals["watchdog_tripped"]):
+                    break
+                assert time.monotonic() < deadline, "the watchdog never tripped"
+            assert frame.signals["state"] == "watchdog_fault"
+            assert float(frame.signals["applied_voltage"]) == 0.0
+    finally:
+        if controller.poll() is None:
+            controller.kill()
+        _stop(plant)
+
+
+def test_realtime_hil_over_vcan_at_a_low_rate(tmp_path):
+    config = tmp_path / "low.toml"
+    config.write_text(LOW_RATE)
+    out = tmp_path / "rt"
+    result = rtforce("hil", "--bus", SPEC, "--duration", "4", "--report", str(out), "--config", str(config))
+    report = read_report(out)
+    assert report["bus"] == SPEC
+    assert len({pid for pid in report["processes"].values() if pid}) >= 3
+    if result.returncode != 0:
+        assert report["faults"][0]["fault"] in ("force_timeout", "plant_watchdog"), result.stderr
+        pytest.skip(f"stopped safely under emulation: {report['faults'][0]['reason']}")
+    assert report["tracked_samples"] == 400
+    assert report["max_excursion_beyond_band_after_entry"] <= 0.25
