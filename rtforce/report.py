@@ -100,20 +100,27 @@ def write_reproduction(out_dir: str | Path = "docs", config: Config | None = Non
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     system = build_system(config)
-    result = tune_offline(system, seed=1)
+    from rtforce.stability import StabilityGate
+
+    gate = StabilityGate(config)
+    result = tune_offline(system, seed=1, screen=gate.screen)
+    paper_verdict = gate.check(*PAPER_OPTIMUM)
+    found_verdict = gate.check(*result.best)
     paper_fitness = float(swarm_fitness(system, np.array([PAPER_OPTIMUM]))[0])
     plot_convergence(result.history, figures / "fig5_convergence.png", reference=paper_fitness)
     learning = _learning_period(config, result, figures)
     learned = _learned_period(config, result.best, figures)
     paper = _learned_period(config, PAPER_OPTIMUM, figures / "paper")
     random = _random_particles(config)
-    text = _markdown(config, result, paper_fitness, learning, learned, paper, random)
+    text = _markdown(
+        config, result, paper_fitness, learning, learned, paper, random, (paper_verdict, found_verdict)
+    )
     path = out / "reproduction.md"
     path.write_text(text, encoding="utf-8")
     return path
 
 
-def _markdown(config, result, paper_fitness, learning, learned, paper, random) -> str:
+def _markdown(config, result, paper_fitness, learning, learned, paper, random, verdicts) -> str:
     header = (
         "| gains | M | K | B | fitness | ISE (N²) | SD (N) | overshoot % | settling (s) "
         "| excursion after entry (N) | bang-bang share |\n|---|---|---|---|---|---|---|---|---|---|---|"
@@ -164,11 +171,16 @@ PI position loop (Kp = {config.pi.kp:g}, Ki = {config.pi.ki:g}), impedance 1/(M 
 {header}
 {rows}
 
-The PSO (seed 1, {result.evaluations} evaluations, {result.wall_s:.2f} s) finds fitness
+The PSO (seed 1, {result.evaluations} evaluations, {result.rejected} of them rejected by the stability gate
+and scored with the penalty, {result.wall_s:.2f} s with the gate) finds fitness
 **{result.best_fitness:.1f}**, against **{paper_fitness:.1f}** for the paper's optimum under the same
 configuration. Like the paper, it drives the mass to its lower bound (M = {result.best[0]:.4g}); it differs in
 K and B because the fitness depends on choices the paper does not state (reference, window, weights, V,
 sample time): the paper's (K, B) = (0.1, 9.263) is an optimum of *its* unstated configuration, not of ours.
+
+The stability gate (docs/stability.md) certifies both: the paper's optimum with modulus margin
+{verdicts[0].modulus_margin:.3f} (gain margin ≥ {verdicts[0].gain_margin:.2f}, phase margin ≥ {verdicts[0].phase_margin_deg:.1f}°), the found
+optimum with {verdicts[1].modulus_margin:.3f} (≥ {verdicts[1].gain_margin:.2f}, ≥ {verdicts[1].phase_margin_deg:.1f}°).
 
 ![Fig. 5 equivalent: convergence](figures/fig5_convergence.png)
 

@@ -29,3 +29,21 @@ def test_a_screen_rejects_particles_with_the_penalty():
     rejected = np.concatenate(result.positions)[:, 2] >= 350.0
     assert result.rejected == int(rejected.sum()) > 0
     assert np.all(np.concatenate(result.fitness)[rejected] == system.config.fitness.penalty)
+
+
+def test_cli_tune_offline_seed_1_with_the_gate_beats_the_papers_optimum(tmp_path):
+    """The issue's contract: `rtforce tune --offline --seed 1` (gate on), 24 x 20, JSON keys."""
+    import json
+
+    from rtforce.cli.main import main
+
+    out = tmp_path / "tune.json"
+    assert main(["tune", "--offline", "--seed", "1", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert set(result) >= {"best", "best_fitness", "history", "evaluations", "wall_s"}
+    assert result["evaluations"] == 480 and len(result["history"]) == 20
+    assert all(b <= a for a, b in zip(result["history"], result["history"][1:], strict=False))
+    paper = float(swarm_fitness(build_system(Config()), np.array([PAPER_OPTIMUM]))[0])
+    assert result["best_fitness"] <= paper
+    best = result["best"]
+    assert set(best) == {"mass", "spring", "damper"}
