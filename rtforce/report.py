@@ -9,7 +9,7 @@ import numpy as np
 from rtforce.config import Config
 from rtforce.metrics import tracking_metrics
 from rtforce.plots import plot_comparison, plot_convergence
-from rtforce.simulate import simulate_swarm, swarm_fitness
+from rtforce.simulate import LoopState, simulate_swarm, swarm_fitness
 from rtforce.system import build_system
 from rtforce.tune import TuneResult, tune_offline
 
@@ -21,11 +21,11 @@ RANDOM_PARTICLES = 1000
 
 
 def _learning_period(config: Config, result: TuneResult, out: Path) -> dict:
-    """Fig. 3: the first particles of iteration 1, one window each, hybrid vs non-hybrid."""
+    """Fig. 3: the first particles of iteration 1, one window each, back to back as online."""
     particles = result.positions[0][:LEARNING_PARTICLES]
     series, stats = {}, {}
     for label, hybrid in (("non-hybrid", False), ("hybrid", True)):
-        traces = simulate_swarm(build_system(config, hybrid=hybrid), particles)
+        traces = simulate_swarm(build_system(config, hybrid=hybrid), particles, chained=LoopState())
         series[label] = traces.force.ravel()
         stats[label] = tracking_metrics(traces, config)
     reference = np.tile(traces.reference, LEARNING_PARTICLES)
@@ -186,8 +186,9 @@ optimum with {verdicts[1].modulus_margin:.3f} (≥ {verdicts[1].gain_margin:.2f}
 
 ## Learning period (Fig. 3) and learned period (Fig. 4)
 
-The learning period shows the first {LEARNING_PARTICLES} particles of the first iteration, one window each, in the
-order the PSO proposed them (not chosen): the same particles with and without the hybrid layer.
+The learning period shows the first {LEARNING_PARTICLES} particles of the first iteration, one window each, back
+to back as on the live loop (each starts where the previous one left the plant), in the order the PSO
+proposed them (not chosen): the same particles with and without the hybrid layer.
 
 ![Fig. 3 equivalent](figures/fig3_learning_period.png)
 
