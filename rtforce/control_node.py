@@ -12,6 +12,11 @@ Reactions (libfranka-style: each fault named, the report carries the last cycles
 no new force frame for ``force_timeout_periods`` cycles -> ``force_timeout``; the drive's
 watchdog tripped -> ``plant_watchdog``; supervisor gone -> ``supervisor_lost``;
 SIGTERM/SIGINT -> ``user_stop``. Each ends in the safe state: 0 V commanded, status safe.
+
+Timing (the report's ``loop``): ``exec_us`` is the control step alone (``ControlLoop.cycle``),
+``cycle_us`` the whole cycle from the wake to after the command was sent; per cycle the loop
+creates no container of its own (frames are stashed in preallocated buffers, the command's
+signal dict is reused); what python-can and the codec create per frame is theirs.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import time
+from array import array
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
@@ -46,6 +52,7 @@ _STATUS_FAULT = {  # our fault -> ControllerStatus.fault_code (DBC FaultCodeTabl
 }
 _NS = 1_000_000_000
 _SAFE_REPEATS = 3
+_STASH_SIZE = 64  # frames held between two cycles before the stash grows (only after a stall)
 
 
 class _Stopped(Exception):
@@ -82,7 +89,12 @@ class ControllerNode:
         self.sent = 0
         self._queue: list[Segment] = []
         self._standalone_samples = None if duration is None else round(duration * config.loop.rate_hz)
-        self._stash: list[tuple[can.Message, int]] = []
+        # frames received between two cycles, with their arrival times (preallocated: no tuple,
+        # no list growth per frame)
+        self._stash_msgs: list[can.Message | None] = [None] * _STASH_SIZE
+        self._stash_ns = array("q", bytes(8 * _STASH_SIZE))
+        self._stashed = 0
+        self._command_signals: dict[str, Any] = {"voltage_cmd": 0.0, "controller_mode": MODE_NAMES[MODE_SAFE]}
         self._send_ns = [0] * 16
         self._last_counter = -1
         self._misses = 0
@@ -101,6 +113,16 @@ class ControllerNode:
         hold_step(state, self.system.loop)
 
     # ----------------------------------------------------------------- frames
+    def _stash(self, msg: can.Message) -> None:
+        """Keep ``msg`` with its arrival time until the next cycle looks at it."""
+        n = self._stashed
+        if n == len(self._stash_msgs):  # a backlog (after a stall): grow, off the usual path
+            self._stash_msgs.extend([None] * n)
+            self._stash_ns.extend(array("q", bytes(8 * n)))
+        self._stash_msgs[n] = msg
+        self._stash_ns[n] = time.monotonic_ns()
+        self._stashed = n + 1
+
     def _receive_for(self, seconds: float) -> None:
         """Block on the bus for up to ``seconds``, stashing frames with their arrival time."""
         end = time.monotonic_ns() + int(seconds * _NS)
@@ -111,21 +133,25 @@ class ControllerNode:
             msg = self.bus.recv(timeout=remaining / _NS)
             if msg is None:
                 return
-            self._stash.append((msg, time.monotonic_ns()))
+            self._stash(msg)
 
     def _take_newest_measurement(self) -> Any:
         """Check every stashed frame; return the newest force frame (or None)."""
         newest = None
-        for msg, arrival_ns in self._stash:
-            frame = self.rx.accept(msg)
+        msgs, arrivals = self._stash_msgs, self._stash_ns
+        i, n = 0, self._stashed
+        while i < n:
+            frame = self.rx.accept(msgs[i])
+            msgs[i] = None
             if frame is None:
-                continue
-            if frame.name == "ForceMeasurement":
+                pass
+            elif frame.name == "ForceMeasurement":
                 newest = frame
-                self._record_rtt(int(frame.signals["applied_command_counter"]), arrival_ns)
+                self._record_rtt(int(frame.signals["applied_command_counter"]), arrivals[i])
             elif frame.name == "PlantStatus" and int(frame.signals["watchdog_tripped"]):
                 self._plant_watchdog = True
-        self._stash.clear()
+            i += 1
+        self._stashed = 0
         return newest
 
     def _wait_for_frame(self, until_ns: int) -> Any:
@@ -134,7 +160,7 @@ class ControllerNode:
             msg = self.bus.recv(timeout=remaining / _NS)
             if msg is None:
                 return None
-            self._stash.append((msg, time.monotonic_ns()))
+            self._stash(msg)
             frame = self._take_newest_measurement()
             if frame is not None:
                 return frame
@@ -147,9 +173,10 @@ class ControllerNode:
             self._send_ns[counter] = 0
 
     def _send_command(self, voltage: float, mode: int) -> int:
-        msg = self.codec.encode(
-            "VoltageCommand", {"voltage_cmd": voltage, "controller_mode": MODE_NAMES[mode]}
-        )
+        signals = self._command_signals  # reused (the codec copies it)
+        signals["voltage_cmd"] = voltage
+        signals["controller_mode"] = MODE_NAMES[mode]
+        msg = self.codec.encode("VoltageCommand", signals)
         counter = msg.data[1] & 0x0F
         self.bus.send(msg)
         self._send_ns[counter] = time.monotonic_ns()
@@ -234,7 +261,9 @@ class ControllerNode:
             force = position = 0.0
         if self._plant_watchdog:
             raise _Stopped("plant_watchdog", "the drive reported its command watchdog tripped")
+        step_start = time.monotonic_ns()
         u, law_mode = self.loop.cycle(force, position, fresh)
+        self.stats.record_exec_ns(time.monotonic_ns() - step_start)  # the control step alone
         self._last_counter = self._send_command(u, law_mode)
         if self.loop.sample % self._heartbeat_every == 0:
             self._send_heartbeat("running")
@@ -260,8 +289,8 @@ class ControllerNode:
             msg = self.bus.recv(timeout=0.05)
             if msg is None:
                 continue
-            arrival = time.monotonic_ns()
-            self._stash.append((msg, arrival))
+            self._stash(msg)
+            arrival = self._stash_ns[self._stashed - 1]
             frame = self._take_newest_measurement()
             if frame is not None:
                 self._first_arrival_ns = arrival
@@ -291,7 +320,7 @@ class ControllerNode:
                 frame = self._take_newest_measurement() or self._wait_for_frame(start + grace_ns)
             self._cycle(frame, excused=timing.missed > 0)
             frame = None
-            self.stats.record_exec_ns(time.monotonic_ns() - start)
+            self.stats.record_cycle_ns(time.monotonic_ns() - start)
             self._after_cycle(wait=False)
 
     def _run_lockstep(self) -> None:
@@ -302,7 +331,7 @@ class ControllerNode:
             self._check_signal()
             start = time.monotonic_ns()
             self._cycle(frame)
-            self.stats.record_exec_ns(time.monotonic_ns() - start)
+            self.stats.record_cycle_ns(time.monotonic_ns() - start)
             self._after_cycle(wait=True)
             frame = self._await_answer(self._last_counter, timeout_ns)
 
@@ -320,7 +349,7 @@ class ControllerNode:
             self._check_signal()
             if msg is None:
                 continue
-            self._stash.append((msg, time.monotonic_ns()))
+            self._stash(msg)
             frame = self._take_newest_measurement()
             if frame is not None and int(frame.signals["applied_command_counter"]) == counter:
                 return frame

@@ -12,7 +12,8 @@ if TYPE_CHECKING:
 
 _PANELS = (
     ("period_error_us", "period error (actual - nominal period) [us]"),
-    ("exec_us", "control step execution time [us]"),
+    ("exec_us", "control step (the law) execution time [us]"),
+    ("cycle_us", "whole cycle (wake to command sent) [us]"),
 )
 _MARKERS = (("p50", "tab:green"), ("p99", "tab:orange"), ("p999", "tab:red"))
 
@@ -43,7 +44,7 @@ def _draw_histogram(ax: Axes, recorder: LatencyRecorder, label: str, bins: int) 
 def plot_loop_histograms(
     stats: LoopStatistics, path: str | Path, *, bins: int = 100, title: str | None = None
 ) -> Path:
-    """Write a PNG with the period-error and exec-time histograms (log-scale counts).
+    """Write a PNG with the period-error, control-step and whole-cycle histograms (log counts).
 
     Uses the Agg canvas directly (no pyplot, no global backend change). Empty recorders get a
     "no samples" panel. Returns the path written.
@@ -51,7 +52,7 @@ def plot_loop_histograms(
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    figure = Figure(figsize=(10, 4), layout="constrained")
+    figure = Figure(figsize=(14, 4), layout="constrained")
     FigureCanvasAgg(figure)
     axes = figure.subplots(1, len(_PANELS))
     for ax, (name, label) in zip(axes, _PANELS, strict=True):

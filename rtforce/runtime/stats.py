@@ -4,8 +4,9 @@
   added, in O(1) memory.
 * :class:`LatencyRecorder`: a :class:`RunningStats` plus a preallocated ring buffer of the most
   recent ``capacity`` samples, for percentiles and histograms.
-* :class:`LoopStatistics`: the recorders a control loop keeps (period error, execution time,
-  frame round trip, wake latency) and its overrun count, with a JSON-ready :meth:`to_dict`.
+* :class:`LoopStatistics`: the recorders a control loop keeps (period error, wake latency,
+  control-step and whole-cycle execution time, frame round trip) and its overrun count, with
+  a JSON-ready :meth:`to_dict`.
 
 Units: recorders store whatever unit they are fed; the loop recorders (names ending in ``_us``)
 hold **microseconds**, and :meth:`LatencyRecorder.add_ns` converts nanoseconds on the way in.
@@ -190,7 +191,9 @@ class LoopStatistics:
     * ``period_error_us``: actual wake-to-wake period minus nominal period (signed; an overrun
       shows as ``missed * period`` extra).
     * ``wake_latency_us``: wake time minus the deadline it was scheduled for (>= 0).
-    * ``exec_us``: execution time of the control step (read state, law, write command).
+    * ``exec_us``: execution time of the control step alone (the law: ``ControlLoop.cycle``).
+    * ``cycle_us``: execution time of the whole cycle, from the wake to after the command was
+      sent (take the newest frame, decode it, the control step, encode, send).
     * ``rtt_us``: frame round trip over the bus (command sent to matching state received).
     * ``overruns``: grid deadlines missed (see
       :class:`~rtforce.runtime.scheduler.FixedRateScheduler`).
@@ -201,6 +204,7 @@ class LoopStatistics:
         self.period_error_us = LatencyRecorder(capacity)
         self.wake_latency_us = LatencyRecorder(capacity)
         self.exec_us = LatencyRecorder(capacity)
+        self.cycle_us = LatencyRecorder(capacity)
         self.rtt_us = LatencyRecorder(capacity)
         self.overruns = 0
         self.cycles = 0
@@ -213,8 +217,12 @@ class LoopStatistics:
         self.wake_latency_us.add(lateness_ns / 1000.0)
 
     def record_exec_ns(self, exec_ns: int) -> None:
-        """Record one control-step execution time."""
+        """Record one control-step execution time (the law alone)."""
         self.exec_us.add(exec_ns / 1000.0)
+
+    def record_cycle_ns(self, cycle_ns: int) -> None:
+        """Record one whole-cycle execution time (wake to command sent)."""
+        self.cycle_us.add(cycle_ns / 1000.0)
 
     def record_rtt_ns(self, rtt_ns: int) -> None:
         """Record one frame round trip."""
@@ -233,6 +241,7 @@ class LoopStatistics:
             "period_error_us": self.period_error_us,
             "wake_latency_us": self.wake_latency_us,
             "exec_us": self.exec_us,
+            "cycle_us": self.cycle_us,
             "rtt_us": self.rtt_us,
         }
 
