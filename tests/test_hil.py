@@ -116,10 +116,19 @@ def test_bus_log_decodes_with_cantools_and_equals_the_traces(tmp_path):
     for line in decoded.splitlines():
         if "voltage_cmd:" in line:
             voltages.append(float(line.split("voltage_cmd:")[1].split()[0].rstrip(",")))
+    forces = [float(line.split("force:")[1].split()[0]) for line in decoded.splitlines() if " force:" in line]
     traces = read_traces(out)
     n = len(traces["command"])
     assert len(commands) >= n
     np.testing.assert_allclose(voltages[:n], np.round(traces["command"] / 1e-3) * 1e-3, atol=5e-7)
+    # the plant repeats its first sample until the first command arrives: find where the run starts
+    decoded_forces = np.array(forces)
+    starts = [
+        i
+        for i in range(len(forces) - n + 1)
+        if np.allclose(decoded_forces[i : i + n], traces["force"], atol=5e-9)
+    ]
+    assert starts, "the force trace does not appear in the bus log"
 
 
 @pytest.mark.parametrize(
@@ -128,12 +137,17 @@ def test_bus_log_decodes_with_cantools_and_equals_the_traces(tmp_path):
         (["hil", "--bus", "nosuch:x"], "nosuch"),
         (["hil", "--bus", "remote:ws://127.0.0.1:1/", "--duration", "1"], "hub"),
         (["hil", "--dbc", "/nonexistent.dbc"], "DBC"),
+        (["hil", "--dbc", "MALFORMED"], "DBC"),
         (["hil", "--gains", "1,2"], "--gains"),
         (["hil", "--bus", "udp_multicast:x"], "udp_multicast"),
         (["hil", "--bus", "virtual:x"], "in-process"),
     ],
 )
 def test_bad_input_gives_one_clear_message_and_exit_2(args, fragment, tmp_path):
+    if "MALFORMED" in args:
+        bad = tmp_path / "bad.dbc"
+        bad.write_text('VERSION "x"\nBO_ nonsense here\n')
+        args = [str(bad) if a == "MALFORMED" else a for a in args]
     result = rtforce(*args, "--report", str(tmp_path / "x"), timeout=60)
     assert result.returncode == 2, result.stderr
     assert fragment in result.stderr
