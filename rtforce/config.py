@@ -77,6 +77,21 @@ def _auto_or_positive(value: Any) -> str | None:
     return 'must be "auto" or a number > 0'
 
 
+def _nonempty(value: str) -> str | None:
+    return None if value.strip() else "must not be empty"
+
+
+_LOG_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".txt")  # those can.SizedRotatingLogger rotates
+
+
+def _log_name(value: str) -> str | None:
+    if not value or "/" in value or value.startswith("."):
+        return "must be a plain file name such as bus.log"
+    if not value.lower().endswith(_LOG_SUFFIXES):
+        return f"must end in one of {list(_LOG_SUFFIXES)} (the suffix picks the format)"
+    return None
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     rate_hz: float = _spec(1000.0, _range(10.0, 20000.0), "controller sample rate (Hz)")
@@ -220,6 +235,29 @@ class FirmwareConfig:
 
 
 @dataclass(frozen=True)
+class GatewayConfig:
+    """``rtforce gateway``: the controller as a service on a real bus (docs/deployment.md)."""
+
+    bus: str = _spec(
+        "socketcan:can0", _nonempty, "bus spec: socketcan:can0, socketcan:vcan0, INTERFACE:CHANNEL"
+    )
+    bitrate: int = _spec(500000, _range(0, 8_000_000), "bit rate the interface must report (bit/s); 0 = any")
+    bus_wait: float = _spec(0.0, _range(0.0, 600.0), "start-up: wait this long for the bus to be up (s)")
+    gains_file: str = _spec(
+        "gains.json", _nonempty, "certified gains (rtforce certify); relative paths: from the config file"
+    )
+    log_dir: str = _spec("/var/log/rtforce", _nonempty, "folder of the rotating bus log")
+    log_name: str = _spec("bus.log", _log_name, "bus log name; suffix = format (.log = candump -L)")
+    log_max_bytes: int = _spec(16 * 2**20, _range(1024), "rotate the bus log at this size (bytes)")
+    log_count: int = _spec(8, _range(1, 10000), "bus log files kept, the one being written included")
+    status_file: str = _spec("/run/rtforce/status.json", _nonempty, "JSON status, rewritten atomically")
+    status_interval: float = _spec(1.0, _range(0.05, 60.0), "status file period (s)")
+    supervisor: bool = _spec(False, None, "also supervise: the profile in windows, each scored in the status")
+    require_rt: bool = _spec(False, None, "refuse to start unless SCHED_FIFO and mlockall are granted")
+    stop_timeout: float = _spec(5.0, _range(0.5, 60.0), "after SIGTERM: max wait for the safe state (s)")
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
@@ -234,6 +272,7 @@ class Config:
     gate: GateConfig = field(default_factory=GateConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
+    gateway: GatewayConfig = field(default_factory=GatewayConfig)
 
     def with_values(self, section: str, **values: Any) -> Config:
         """A copy with some values of one section replaced, validated like a file."""
