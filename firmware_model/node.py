@@ -140,8 +140,15 @@ class PlantNode:
                 started = True
                 self._publish(self.firmware.tick())
 
-    def run(self) -> PlantReport:
-        previous = {sig: signal.signal(sig, self._handle_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    def request_stop(self) -> None:
+        """Stop a running node from another thread (as SIGTERM does); it ends at its next tick."""
+        self._signalled = self._signalled or int(signal.SIGTERM)
+
+    def run(self, *, handle_signals: bool = True) -> PlantReport:
+        """Run until stopped. ``handle_signals=False`` for a node on a thread other than the main
+        one (Python delivers signals to the main thread only): stop it with :meth:`request_stop`."""
+        signals = (signal.SIGTERM, signal.SIGINT) if handle_signals else ()
+        previous = {sig: signal.signal(sig, self._handle_signal) for sig in signals}
         rt = RtConfig(fifo=self.mode == "realtime", priority=self.config.firmware.priority, lock_memory=False)
         try:
             with realtime_section(rt):
