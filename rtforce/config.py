@@ -212,6 +212,9 @@ class RuntimeConfig:
     lockstep_timeout: float = _spec(
         2.0, _range(0.0, 60.0, open_lo=True), "lockstep: max wait for a frame (s)"
     )
+    lockstep_retry: float = _spec(
+        0.05, _range(0.0, 60.0, open_lo=True), "lockstep: re-send the same command frame after this (s)"
+    )
     phase_offset: float = _spec(0.1, _range(0.0, 0.9), "wake this fraction of a period after force arrives")
     frame_grace: float = _spec(
         0.5, _range(0.0, 0.9), "no new force frame at the wake: wait this share of a period"
@@ -222,6 +225,25 @@ class RuntimeConfig:
     priority: int = _spec(80, _range(1, 99), "SCHED_FIFO priority")
     cpus: tuple[int, ...] = _spec((), None, "CPU affinity of the loop; [] = leave as is")
     lock_memory: bool = _spec(True, None, "mlockall the loop's memory")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The controller's checks on what it receives (docs/safety.md); each trip -> safe state."""
+
+    force_limit: float = _spec(
+        100.0, _range(0.0, 838.0, open_lo=True), "|force reading| above this (N) -> sensor_fault"
+    )
+    stuck_cycles: int = _spec(
+        5, _range(1, 100000), "force reading unchanged for this many fresh cycles while the commands..."
+    )
+    stuck_motion: float = _spec(
+        0.5, _range(0.0, open_lo=True), "...should have moved it this much (N, nominal plant) -> sensor_fault"
+    )
+    comm_quality_window: int = _spec(100, _range(1, 100000), "cycles over which the fresh-frame share counts")
+    comm_quality_min: float = _spec(
+        0.8, _range(0.0, 1.0), "share of cycles with a fresh valid force frame below which -> comm_quality"
+    )
 
 
 @dataclass(frozen=True)
@@ -271,6 +293,7 @@ class Config:
     gains: GainsConfig = field(default_factory=GainsConfig)
     gate: GateConfig = field(default_factory=GateConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
     gateway: GatewayConfig = field(default_factory=GatewayConfig)
 
@@ -367,6 +390,14 @@ def _check_cross_fields(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [gains] initial: M, K, B must be finite and > 0")
     if config.hybrid.margin >= config.hybrid.band:
         raise ConfigError(f"{source}: [hybrid] margin: must be < band ({config.hybrid.band})")
+    peak = max(abs(f) for _, f in steps) + config.hybrid.band
+    if config.safety.force_limit <= peak:
+        raise ConfigError(
+            f"{source}: [safety] force_limit: must exceed the largest reference force "
+            f"plus the band ({peak:g} N)"
+        )
+    if config.runtime.lockstep_retry >= config.runtime.lockstep_timeout:
+        raise ConfigError(f"{source}: [runtime] lockstep_retry: must be < lockstep_timeout")
 
 
 def load_config(path: str | Path | None) -> Config:
