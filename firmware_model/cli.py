@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,30 +23,59 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--dbc", metavar="PATH", help="frame definitions (default: the shipped bus/rtforce.dbc)"
     )
     parser.add_argument("--report-json", metavar="OUT", help="write the node's counters here when it stops")
+    parser.add_argument(
+        "--faults", metavar="SPEC", help="inject bus faults, e.g. tx.drop=0.05,seed=1 (docs/safety.md)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the node until SIGTERM/SIGINT; user errors raise UsageError (exit 2 in the CLI)."""
     from bus.codec import FrameCodec
     from bus.errors import BusError
+    from bus.faults import FaultyBus, parse_fault_spec
     from bus.transport import open_bus
     from firmware_model.node import PlantNode
     from rtforce.config import load_config
     from rtforce.errors import UsageError
 
     config = load_config(args.config)
+    if args.report_json:
+        check_writable(args.report_json, "--report-json")
     try:
         codec = FrameCodec(args.dbc) if args.dbc else FrameCodec()
+        faults = parse_fault_spec(args.faults) if args.faults else None
         bus = open_bus(args.bus)
     except BusError as err:
         raise UsageError(str(err)) from err
+    if faults is not None:
+        bus = FaultyBus(bus, faults, codec=codec)
     try:
         report = PlantNode(config, bus, mode=args.mode, codec=codec).run()
     finally:
         bus.shutdown()
     if args.report_json:
-        Path(args.report_json).write_text(json.dumps(dataclasses.asdict(report), indent=2) + "\n")
+        payload = dataclasses.asdict(report)
+        if isinstance(bus, FaultyBus):
+            payload["injected"] = bus.stats
+        try:
+            Path(args.report_json).write_text(json.dumps(payload, indent=2) + "\n")
+        except OSError as err:
+            raise UsageError(f"cannot write {args.report_json}: {err.strerror}") from None
     return 0
+
+
+def check_writable(path: str, option: str) -> None:
+    """A file can be created at ``path`` (its folder exists and is writable), or UsageError."""
+    from rtforce.errors import UsageError
+
+    target = Path(path)
+    folder = target.parent
+    if target.is_dir():
+        raise UsageError(f"{option}: {path} is a folder")
+    if not folder.is_dir():
+        raise UsageError(f"{option}: no folder {folder} for {path}")
+    if not os.access(folder, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        raise UsageError(f"{option}: cannot write {path} (permission denied)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -74,10 +74,24 @@ class DriveFirmware:
         self._pending: tuple[float, int] | None = None
         self._latched_counter = -1
         self._ticks_without_command = 0
+        self.last_command_sample = -1  # sample whose interval the last valid command started
+        self.watchdog_trip_sample = -1  # sample from which the watchdog forced 0 V
 
     @property
     def watchdog_tripped(self) -> bool:
         return self.state == DriveState.WATCHDOG_FAULT
+
+    def watchdog_report(self) -> dict:
+        """When the watchdog tripped: periods from the last valid command to 0 V (excused
+        ticks, the node's own overruns, included)."""
+        tripped = self.watchdog_trip_sample >= 0
+        return {
+            "tripped": tripped,
+            "watchdog_periods": self._watchdog_periods,
+            "last_command_sample": self.last_command_sample,
+            "trip_sample": self.watchdog_trip_sample,
+            "periods_to_zero": self.watchdog_trip_sample - self.last_command_sample if tripped else None,
+        }
 
     def k_env_now(self) -> float:
         """Environment stiffness at the current sample (the schedule is in sample times)."""
@@ -126,6 +140,7 @@ class DriveFirmware:
             if self.state == DriveState.RUNNING and self._ticks_without_command >= self._watchdog_periods:
                 self.state = DriveState.WATCHDOG_FAULT
                 self.applied = 0.0
+                self.watchdog_trip_sample = self.sample
             return
         voltage, counter = self._pending
         self._pending = None
@@ -135,3 +150,4 @@ class DriveFirmware:
             quantize(voltage, self._command_res), self.applied, self._limit, self._slew
         )
         self._latched_counter = counter
+        self.last_command_sample = self.sample

@@ -3,7 +3,10 @@
 - ``realtime``: ticks at the drive's own rate (absolute deadlines); between ticks it blocks on
   the bus and keeps the newest valid command, latched at the next tick.
 - ``lockstep``: one tick per valid command. Until the first command arrives it repeats its
-  first measurement every 50 ms, so a controller that starts later still finds it.
+  first measurement every 50 ms, so a controller that starts later still finds it. A frame
+  identical to the command last applied (the controller re-sends it when its answer is
+  late: the E2E check rejects it as a duplicate) is answered with the last measurement
+  again, without a tick: each command moves the plant exactly once, whichever frame was lost.
 
 It publishes ForceMeasurement every tick and PlantStatus at ``heartbeat_hz``; SIGTERM/SIGINT
 stop it with 0 V applied and a final 'stopped' status.
@@ -14,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import can
 
@@ -43,6 +46,8 @@ class PlantReport:
     state: str
     frames: dict
     sent: int
+    watchdog: dict = field(default_factory=dict)  # DriveFirmware.watchdog_report()
+    republished: int = 0  # lockstep: answers repeated for a re-sent command
 
 
 def build_firmware(config: Config) -> DriveFirmware:
@@ -78,6 +83,9 @@ class PlantNode:
         self.firmware = build_firmware(config)
         compile_now()
         self.sent = 0
+        self.republished = 0
+        self._command_id = self.codec.message("VoltageCommand").frame_id
+        self._last_command_data = b""
         self._signalled = 0
         self._heartbeat_every = max(1, round(config.loop.rate_hz / config.firmware.heartbeat_hz))
 
@@ -85,7 +93,8 @@ class PlantNode:
         signals = {
             "force": measurement.force,
             "position": measurement.position,
-            "applied_command_counter": max(measurement.applied_counter, 0),
+            # before the first command: 15, the counter before the controller's first (0)
+            "applied_command_counter": measurement.applied_counter % 16,
         }
         self.bus.send(self.codec.encode("ForceMeasurement", signals))
         self.sent += 1
@@ -108,7 +117,16 @@ class PlantNode:
         if frame is None or frame.name != "VoltageCommand":
             return False
         self.firmware.command(float(frame.signals["voltage_cmd"]), int(frame.counter))
+        self._last_command_data = bytes(msg.data)
         return True
+
+    def _is_repeat(self, msg: can.Message) -> bool:
+        """The very frame of the command applied last (a re-send, or a duplicate on the bus)."""
+        return (
+            msg.arbitration_id == self._command_id
+            and not msg.is_extended_id
+            and bytes(msg.data) == self._last_command_data
+        )
 
     def _receive_for(self, seconds: float) -> None:
         end = time.monotonic_ns() + int(seconds * _NS)
@@ -128,17 +146,23 @@ class PlantNode:
             self._publish(self.firmware.tick(excused=timing.missed > 0))
 
     def _run_lockstep(self) -> None:
-        first = self.firmware.measure()
+        last = self.firmware.measure()
         next_announce = 0.0
         started = False
         while not self._signalled:
             if not started and time.monotonic() >= next_announce:
-                self._publish(first)
+                self._publish(last)
                 next_announce = time.monotonic() + _ANNOUNCE_S
             msg = self.bus.recv(timeout=_ANNOUNCE_S)
-            if msg is not None and self._accept(msg):
+            if msg is None:
+                continue
+            if self._accept(msg):
                 started = True
-                self._publish(self.firmware.tick())
+                last = self.firmware.tick()
+                self._publish(last)
+            elif started and self._is_repeat(msg):
+                self.republished += 1
+                self._publish(last)
 
     def request_stop(self) -> None:
         """Stop a running node from another thread (as SIGTERM does); it ends at its next tick."""
@@ -159,7 +183,14 @@ class PlantNode:
                 self._publish_status()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-        return PlantReport(self.firmware.sample, _STATE_NAMES[self.firmware.state], self.rx.stats, self.sent)
+        return PlantReport(
+            self.firmware.sample,
+            _STATE_NAMES[self.firmware.state],
+            self.rx.stats,
+            self.sent,
+            self.firmware.watchdog_report(),
+            self.republished,
+        )
 
     def _handle_signal(self, signum: int, _frame: object) -> None:
         self._signalled = signum

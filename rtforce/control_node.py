@@ -9,9 +9,16 @@ Two modes over the very same bus and code:
   frame that carries its counter, so a run goes as fast as the bus allows.
 
 Reactions (libfranka-style: each fault named, the report carries the last cycles):
-no new force frame for ``force_timeout_periods`` cycles -> ``force_timeout``; the drive's
-watchdog tripped -> ``plant_watchdog``; supervisor gone -> ``supervisor_lost``;
-SIGTERM/SIGINT -> ``user_stop``. Each ends in the safe state: 0 V commanded, status safe.
+no new force frame for ``force_timeout_periods`` cycles -> ``force_timeout``; fewer than
+``[safety] comm_quality_min`` of the last ``comm_quality_window`` cycles with a fresh frame ->
+``comm_quality``; a force reading that is not finite, beyond ``force_limit``, or stuck while
+the commands should move it -> ``sensor_fault``; the drive's watchdog tripped ->
+``plant_watchdog``; supervisor gone -> ``supervisor_lost``; SIGTERM/SIGINT -> ``user_stop``.
+Each ends in the safe state: 0 V commanded, status safe (docs/safety.md). Every command is
+filtered before it is sent: a non-finite voltage becomes 0 V, any other is clipped to the
+drive's limit. In lockstep a lost frame is recovered by sending the very same command frame
+again (same E2E counter): the plant, which rejects it as a duplicate if the first one had
+arrived, then repeats its last answer instead of ticking twice.
 
 Timing (the report's ``loop``): ``exec_us`` is the control step alone (``ControlLoop.cycle``),
 ``cycle_us`` the whole cycle from the wake to after the command was sent; per cycle the loop
@@ -22,6 +29,7 @@ signal dict is reused); what python-can and the codec create per frame is theirs
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import time
 from array import array
@@ -41,10 +49,15 @@ from rtforce.system import build_system
 
 __all__ = ["FAULTS", "ControllerNode"]
 
-FAULTS = ("none", "force_timeout", "plant_watchdog", "supervisor_lost", "user_stop", "bus_error")
+FAULTS = (
+    "none", "force_timeout", "comm_quality", "sensor_fault", "plant_watchdog", "supervisor_lost",
+    "user_stop", "bus_error",
+)  # fmt: skip
 _STATUS_FAULT = {  # our fault -> ControllerStatus.fault_code (DBC FaultCodeTable)
     "none": "none",
     "force_timeout": "force_timeout",
+    "comm_quality": "comm_quality",
+    "sensor_fault": "sensor_fault",
     "plant_watchdog": "command_timeout",
     "supervisor_lost": "internal",
     "user_stop": "user_stop",
@@ -101,6 +114,20 @@ class ControllerNode:
         self._stop_requested = False
         self._heartbeat_every = max(1, round(config.loop.rate_hz / config.runtime.heartbeat_hz))
         self._plant_watchdog = False
+        self.resent = 0
+        self._last_command_msg: can.Message | None = None
+        safety = config.safety
+        # communication quality: 1 = a cycle without a fresh frame, over the last window cycles
+        self._quality_ring = bytearray(safety.comm_quality_window)
+        self._quality_at = 0
+        self._quality_misses = 0
+        self._quality_max_misses = int(safety.comm_quality_window * (1.0 - safety.comm_quality_min))
+        # stuck sensor: identical readings while the commands that acted on them should move it
+        self._force_per_volt = self.system.force_per_volt
+        self._last_reading = math.nan
+        self._stuck_run = 0
+        self._stuck_push = 0.0
+        self._u_prev1 = self._u_prev2 = 0.0  # commands of the last two cycles
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -173,11 +200,17 @@ class ControllerNode:
             self._send_ns[counter] = 0
 
     def _send_command(self, voltage: float, mode: int) -> int:
+        """Send one command through the safety filter: finite, within the drive's limit."""
+        limit = self.config.drive.voltage_limit
+        if not math.isfinite(voltage):
+            voltage, mode = 0.0, MODE_SAFE
+        voltage = min(max(voltage, -limit), limit)
         signals = self._command_signals  # reused (the codec copies it)
         signals["voltage_cmd"] = voltage
         signals["controller_mode"] = MODE_NAMES[mode]
         msg = self.codec.encode("VoltageCommand", signals)
         counter = msg.data[1] & 0x0F
+        self._last_command_msg = msg
         self.bus.send(msg)
         self._send_ns[counter] = time.monotonic_ns()
         self.sent += 1
@@ -242,6 +275,49 @@ class ControllerNode:
             except (BrokenPipeError, OSError) as err:
                 raise _Stopped("supervisor_lost", f"the supervisor link closed: {err}") from None
 
+    # ----------------------------------------------------------------- checks
+    def _check_reading(self, force: float, position: float) -> None:
+        """Sensor plausibility: finite, within the force limit, not stuck while pushed."""
+        safety = self.config.safety
+        if not (math.isfinite(force) and math.isfinite(position)):
+            raise _Stopped(
+                "sensor_fault", f"non-finite reading: force {force!r} N, position {position!r} rad"
+            )
+        if abs(force) > safety.force_limit:
+            raise _Stopped(
+                "sensor_fault",
+                f"force reading {force:g} N beyond the +-{safety.force_limit:g} N limit "
+                "([safety] force_limit)",
+            )
+        if force == self._last_reading:
+            # the command sent two cycles ago acted over the interval that ends at this reading
+            self._stuck_run += 1
+            self._stuck_push += abs(self._u_prev2) * self._force_per_volt
+            if self._stuck_run >= safety.stuck_cycles and self._stuck_push >= safety.stuck_motion:
+                raise _Stopped(
+                    "sensor_fault",
+                    f"force reading stuck at {force:g} N for {self._stuck_run} cycles while the commands "
+                    f"should have moved it {self._stuck_push:.3g} N "
+                    "(a frozen sensor, or a drive that does not act)",
+                )
+        else:
+            self._stuck_run, self._stuck_push = 0, 0.0
+        self._last_reading = force
+
+    def _track_quality(self, missed: bool) -> None:
+        """libfranka-like communication quality: fresh frames over the last window cycles."""
+        ring, at = self._quality_ring, self._quality_at
+        self._quality_misses += int(missed) - ring[at]
+        ring[at] = int(missed)
+        self._quality_at = (at + 1) % len(ring)
+        if self._quality_misses > self._quality_max_misses:
+            window = len(ring)
+            raise _Stopped(
+                "comm_quality",
+                f"communication quality {1 - self._quality_misses / window:.2f} over the last "
+                f"{window} cycles (< [safety] comm_quality_min {self.config.safety.comm_quality_min:g})",
+            )
+
     # ------------------------------------------------------------------ cycle
     def _cycle(self, frame: Any, *, excused: bool = False) -> None:
         """``excused``: this process itself overran (a CPU stall); a missing frame then says
@@ -250,6 +326,7 @@ class ControllerNode:
         if fresh:
             self._misses = 0
             force, position = float(frame.signals["force"]), float(frame.signals["position"])
+            self._check_reading(force, position)
         else:
             self._misses += 0 if excused else 1
             if self._misses >= self.config.runtime.force_timeout_periods:
@@ -259,12 +336,14 @@ class ControllerNode:
                     f"({1e3 * self._misses / self.config.loop.rate_hz:g} ms)",
                 )
             force = position = 0.0
+        self._track_quality(not fresh and not excused)
         if self._plant_watchdog:
             raise _Stopped("plant_watchdog", "the drive reported its command watchdog tripped")
         step_start = time.monotonic_ns()
         u, law_mode = self.loop.cycle(force, position, fresh)
         self.stats.record_exec_ns(time.monotonic_ns() - step_start)  # the control step alone
         self._last_counter = self._send_command(u, law_mode)
+        self._u_prev2, self._u_prev1 = self._u_prev1, u
         if self.loop.sample % self._heartbeat_every == 0:
             self._send_heartbeat("running")
 
@@ -337,15 +416,23 @@ class ControllerNode:
 
     def _await_answer(self, counter: int, timeout_ns: int) -> Any:
         """Lockstep: the force frame that reports our last command as applied."""
-        deadline = time.monotonic_ns() + timeout_ns
+        start = time.monotonic_ns()
+        deadline = start + timeout_ns
+        retry_ns = round(self.config.runtime.lockstep_retry * _NS)
+        next_retry = start + retry_ns
         while True:
-            remaining = deadline - time.monotonic_ns()
+            now = time.monotonic_ns()
+            remaining = deadline - now
             if remaining <= 0:
                 raise _Stopped(
                     "force_timeout",
                     f"lockstep: no answer to command {counter} within {timeout_ns / _NS:g} s",
                 )
-            msg = self.bus.recv(timeout=min(remaining / _NS, 0.1))
+            if now >= next_retry and self._last_command_msg is not None:
+                self.bus.send(self._last_command_msg)  # the same frame: a duplicate if it had arrived
+                self.resent += 1
+                next_retry = now + retry_ns
+            msg = self.bus.recv(timeout=min(remaining, next_retry - now, _NS // 10) / _NS)
             self._check_signal()
             if msg is None:
                 continue
@@ -399,7 +486,7 @@ class ControllerNode:
             exit_reason=reason,
             fault=fault,
             cycles=self.loop.sample,
-            frames={"sent": self.sent, **self.rx.stats},
+            frames={"sent": self.sent, "resent": self.resent, **self.rx.stats},
             loop=self.stats.to_dict(),
             rt_setup=setup.to_dict(),
             last_cycles=last_cycles if fault != "none" else [],

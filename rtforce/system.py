@@ -50,6 +50,11 @@ class ControlSystem:
     def window_samples(self) -> int:
         return round(self.config.reference.window / self.ts)
 
+    @property
+    def force_per_volt(self) -> float:
+        """Nominal force change per sample under 1 V, once the motor's fast states settled (N/V)."""
+        return self.config.plant.k_env * _steady_increment_per_volt(self.plant)
+
     def impedance(self, mass: float, spring: float, damper: float) -> np.ndarray:
         return impedance_coefficients(mass, spring, damper, self.ts)
 
