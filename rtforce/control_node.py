@@ -114,6 +114,7 @@ class ControllerNode:
         self._stop_requested = False
         self._heartbeat_every = max(1, round(config.loop.rate_hz / config.runtime.heartbeat_hz))
         self._plant_watchdog = False
+        self._signalled = 0
         self.resent = 0
         self._last_command_msg: can.Message | None = None
         safety = config.safety
@@ -458,8 +459,8 @@ class ControllerNode:
             self._send_heartbeat("safe" if fault != "none" else "stopped", fault)
 
     def run(self, on_signal: Callable[[], None] | None = None) -> ControllerReport:
-        """Run until stopped; always ends with 0 V commanded and a report."""
-        self._signalled = 0
+        """Run until stopped; always ends with 0 V commanded and a report. A stop requested
+        before (``request_stop``, e.g. a signal that came while the law compiled) is kept."""
         previous = {sig: signal.signal(sig, self._handle_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
         rt = RtConfig(
             fifo=self.config.runtime.sched_fifo and self.mode == "realtime",
@@ -491,6 +492,10 @@ class ControllerNode:
             rt_setup=setup.to_dict(),
             last_cycles=last_cycles if fault != "none" else [],
         )
+
+    def request_stop(self, signum: int = signal.SIGTERM) -> None:
+        """Stop as a signal would (user_stop at the next cycle); safe from a signal handler."""
+        self._signalled = self._signalled or int(signum)
 
     def _handle_signal(self, signum: int, _frame: object) -> None:
         self._signalled = signum
