@@ -4,7 +4,7 @@ Importing this package has no side effects (no scheduling change, no matplotlib 
 """
 
 from rtforce.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
-from rtforce.runtime.plot import plot_loop_histograms
+from rtforce.runtime.plot import plot_bench_runs, plot_loop_histograms
 from rtforce.runtime.realtime import RtConfig, RtSetup, frozen_gc, realtime_section
 from rtforce.runtime.scheduler import DEFAULT_SPIN_S, CycleTiming, FixedRateScheduler
 from rtforce.runtime.stats import LatencyRecorder, LoopStatistics, RunningStats
@@ -22,6 +22,7 @@ __all__ = [
     "frozen_gc",
     "measure_bare_timer",
     "measure_sleep_timer",
+    "plot_bench_runs",
     "plot_loop_histograms",
     "realtime_section",
 ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -64,4 +65,70 @@ def plot_loop_histograms(
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=100, format="png")
+    return out
+
+
+def _stairs_clipped(
+    ax: Axes, recorder: LatencyRecorder, value_range: tuple[float, float], bins: int, **style: object
+) -> int:
+    """Histogram of the stored samples inside ``value_range``; returns how many fell outside."""
+    if not recorder.stored:
+        return 0
+    counts, edges = recorder.histogram(bins=bins, value_range=value_range)
+    ax.stairs(counts, edges, **style)
+    return recorder.stored - int(counts.sum())
+
+
+def _upper(recorders: Sequence[LatencyRecorder]) -> float:
+    """A display range end that holds the body of the distributions (p99.9, at least 1 us)."""
+    tops = [r.percentiles((99.9,))[0] for r in recorders if r.stored]
+    return max([1.0, *(1.5 * t for t in tops if t is not None)])
+
+
+def plot_bench_runs(
+    runs: Sequence[tuple[str, LoopStatistics, LoopStatistics]], path: str | Path, *, bins: int = 120
+) -> Path:
+    """One row per ``(title, loop, bare_timer)``: period error of the loop over the bare timer's
+    (within +-1 period; stalls beyond are counted in the panel title), the control step, the
+    whole cycle and the frame round trip (each up to 1.5 x its p99.9). Log-scale counts."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(16, 3.2 * max(1, len(runs))), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(max(1, len(runs)), 4, squeeze=False)
+    for row, (title, loop, bare) in zip(axes, runs, strict=False):
+        period_us = 1e6 / loop.rate_hz if loop.rate_hz else 1000.0
+        ax = row[0]
+        outside_bare = _stairs_clipped(
+            ax, bare.period_error_us, (-period_us, period_us), bins, color="tab:gray", label="bare timer"
+        )
+        outside_loop = _stairs_clipped(
+            ax, loop.period_error_us, (-period_us, period_us), bins, color="tab:blue", label="loop"
+        )
+        ax.set_title(f"{title}: beyond +-T loop {outside_loop}, bare {outside_bare}", fontsize=9)
+        ax.set_xlabel("period error [us]")
+        panels = (
+            (row[1], loop.exec_us, "control step (the law) [us]"),
+            (row[2], loop.cycle_us, "whole cycle (wake to command sent) [us]"),
+            (row[3], loop.rtt_us, "frame round trip [us]"),
+        )
+        for ax_, recorder, label in panels:
+            top = _upper([recorder])
+            outside = _stairs_clipped(ax_, recorder, (0.0, top), bins, color="tab:blue", fill=True, alpha=0.6)
+            summary = recorder.summary()
+            for key, color in _MARKERS:
+                value = summary[key]
+                if value is not None and value <= top:
+                    ax_.axvline(value, color=color, linewidth=1, label=f"{key} {value:.1f}")
+            ax_.set_title(f"n={summary['count']}, beyond {top:.0f} us: {outside}", fontsize=9)
+            ax_.set_xlabel(label)
+        for ax_ in row:
+            ax_.set_yscale("log")
+            ax_.set_ylabel("count (log)")
+            if ax_.get_legend_handles_labels()[0]:
+                ax_.legend(fontsize=7)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=90, format="png")
     return out
