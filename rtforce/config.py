@@ -113,8 +113,12 @@ class PlantConfig:
 @dataclass(frozen=True)
 class SensorConfig:
     force_noise_std: float = _spec(0.0, _range(0.0), "force sensor noise, standard deviation (N)")
-    force_resolution: float = _spec(0.0, _range(0.0), "force quantization step (N); 0 = none")
-    position_resolution: float = _spec(0.0, _range(0.0), "encoder quantization step (rad)")
+    force_resolution: float = _spec(
+        1e-4, _range(0.0), "force quantization step (N); 0 = none; 1e-4 = the ForceMeasurement frame's"
+    )
+    position_resolution: float = _spec(
+        1e-6, _range(0.0), "encoder quantization step (rad); 1e-6 = the ForceMeasurement frame's"
+    )
     seed: int = _spec(0, _range(0), "seed of the sensor noise")
 
 
@@ -122,7 +126,9 @@ class SensorConfig:
 class DriveConfig:
     voltage_limit: float = _spec(12.0, _range(0.0, 1000.0, open_lo=True), "+-V at the drive (V)")
     slew_rate: float = _spec(0.0, _range(0.0), "max voltage change (V/s); 0 = unlimited")
-    command_resolution: float = _spec(0.0, _range(0.0), "voltage command quantization (V); 0 = none")
+    command_resolution: float = _spec(
+        1e-3, _range(0.0), "voltage command quantization (V); 0 = none; 1e-3 = the VoltageCommand frame's"
+    )
 
 
 @dataclass(frozen=True)
@@ -174,9 +180,9 @@ class PsoConfig:
     damper: tuple[float, float] = _spec((1.0, 700.0), _interval, "range of B (N s/m)")
     seed: int = _spec(1, _range(0), "random seed")
     evaluation: str = _spec(
-        "from_rest",
-        _choice("from_rest", "chained"),
-        "from_rest: each window from rest (online: after a settle period); chained: back to back",
+        "chained",
+        _choice("chained", "from_rest"),
+        "chained: windows back to back, as the paper's online learning; from_rest: each from rest",
     )
     settle: float = _spec(0.5, _range(0.0), "online from_rest: seconds at 0 N under the incumbent gains")
 
@@ -213,7 +219,7 @@ class RuntimeConfig:
         2.0, _range(0.0, 60.0, open_lo=True), "lockstep: max wait for a frame (s)"
     )
     lockstep_retry: float = _spec(
-        0.05, _range(0.0, 60.0, open_lo=True), "lockstep: re-send the same command frame after this (s)"
+        0.01, _range(0.0, 60.0, open_lo=True), "lockstep: re-send the same command frame after this (s)"
     )
     phase_offset: float = _spec(0.1, _range(0.0, 0.9), "wake this fraction of a period after force arrives")
     frame_grace: float = _spec(
@@ -250,6 +256,11 @@ class SafetyConfig:
 class FirmwareConfig:
     watchdog_periods: int = _spec(
         10, _range(1, 1000), "drive periods without a valid command -> 0 V, latched fault"
+    )
+    missing_command: str = _spec(
+        "zero",
+        _choice("zero", "hold"),
+        "a tick without a new valid command: zero = 0 V for it (holds the force); hold = the last again",
     )
     heartbeat_hz: float = _spec(10.0, _range(0.1, 1000.0), "PlantStatus frame rate (Hz)")
     priority: int = _spec(75, _range(1, 99), "SCHED_FIFO priority of the emulator in real time")

@@ -17,6 +17,8 @@ force_resolution = 0.0001
 position_resolution = 1e-6
 [drive]
 command_resolution = 0.001
+[runtime]
+lockstep_timeout = 30.0  # generous: the CI VM emulates its CPU
 """
 
 

@@ -223,9 +223,7 @@ def test_forced_counter_continues_the_sequence(codec: FrameCodec) -> None:
         ({"voltage_cmd": 1.0, "controller_mode": "safe", "crc": 0}, "crc"),
     ],
 )
-def test_encode_errors_name_the_signal(
-    codec: FrameCodec, signals: dict[str, object], named: str
-) -> None:
+def test_encode_errors_name_the_signal(codec: FrameCodec, signals: dict[str, object], named: str) -> None:
     with pytest.raises(FrameEncodeError, match=named) as caught:
         codec.encode("VoltageCommand", signals)
     assert isinstance(caught.value, BusError) and isinstance(caught.value, ValueError)
@@ -261,8 +259,7 @@ def _signal_values(message: Any) -> st.SearchStrategy[dict[str, object]]:
     """Random in-range physical values for every signal the caller provides."""
     strategies = {}
     for signal in message.signals:
-        if signal.name == "crc" or (signal.start == 8 and signal.length == 4 and
-                                    message.autosar is not None):
+        if signal.name == "crc" or (signal.start == 8 and signal.length == 4 and message.autosar is not None):
             continue
         if signal.choices:
             strategies[signal.name] = st.sampled_from([str(c) for c in signal.choices.values()])
@@ -333,15 +330,14 @@ def test_values_the_fast_path_declines_still_encode_like_cantools(codec: FrameCo
 
 def test_numpy_values(codec: FrameCodec) -> None:
     numpy = pytest.importorskip("numpy")
-    command = codec.encode(
-        "VoltageCommand", {"voltage_cmd": numpy.float64(1.5), "controller_mode": True}
-    )
+    command = codec.encode("VoltageCommand", {"voltage_cmd": numpy.float64(1.5), "controller_mode": True})
     decoded = receiver_for(codec, "VoltageCommand").accept(command)
     assert decoded is not None and decoded.signals["voltage_cmd"] == pytest.approx(1.5)
     assert decoded.signals["controller_mode"] == "bang_bang_up"
     with pytest.raises(FrameEncodeError, match='signal "cycle_count": cannot encode a uint32'):
-        codec.encode("ControllerStatus",
-                     {"state": "running", "fault_code": "none", "cycle_count": numpy.uint32(7)})
+        codec.encode(
+            "ControllerStatus", {"state": "running", "fault_code": "none", "cycle_count": numpy.uint32(7)}
+        )
 
 
 # --- the receiver's rejections --------------------------------------------------------------
@@ -457,9 +453,7 @@ def test_jump_beyond_max_delta_is_stale_and_resyncs(codec: FrameCodec) -> None:
     receiver = receiver_for(codec, max_delta_counter=DEFAULT_MAX_DELTA_COUNTER)
 
     def send(counter: int) -> DecodedFrame | None:
-        return receiver.accept(
-            codec.encode("VoltageCommand", SAMPLES["VoltageCommand"], counter=counter)
-        )
+        return receiver.accept(codec.encode("VoltageCommand", SAMPLES["VoltageCommand"], counter=counter))
 
     assert send(0) is not None
     assert send(DEFAULT_MAX_DELTA_COUNTER) is not None  # largest accepted jump

@@ -32,7 +32,12 @@ def _reference_closed_loop(mass: float, spring: float, damper: float, kp: float,
 
 @pytest.mark.parametrize("gains", [(0.01, 0.1, 9.263), (2.0, 5.0, 300.0), (0.5, 15.0, 40.0)])
 def test_linear_loop_matches_python_control(gains):
-    config = Config().with_values("drive", voltage_limit=1000.0)
+    # the linear loop: no saturation, no quantization of the wire, no bang-bang
+    config = (
+        Config()
+        .with_values("drive", voltage_limit=1000.0, command_resolution=0.0)
+        .with_values("sensor", force_resolution=0.0, position_resolution=0.0)
+    )
     system = build_system(config, hybrid=False)
     traces = simulate_swarm(system, np.array([gains]))
     assert not traces.diverged[0]

@@ -34,14 +34,15 @@ def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     config_file = tmp_path / "wire.toml"
     config_file.write_text(WIRE_TOML)
     out = tmp_path / "run"
-    result = rtforce("hil", "--bus", bus, "--mode", "lockstep", "--gains", PAPER, "--duration", "2",
-                     "--report", str(out), "--config", str(config_file))  # fmt: skip
+    seconds = 2.0 if bus == "hub" else 0.4  # the CI VM emulates its CPU: keep its run short
+    result = rtforce("hil", "--bus", bus, "--mode", "lockstep", "--gains", PAPER, "--duration", str(seconds),
+                     "--report", str(out), "--config", str(config_file), timeout=900)  # fmt: skip
     assert result.returncode == 0, result.stderr
     report = read_report(out)
     traces = read_traces(out)
     run = traces["segment"] == "run"
-    assert run.sum() == 2000 == report["tracked_samples"]
-    expected = simulate(build_system(load_config(config_file)), PAPER_GAINS, 2.0)["traces"]
+    assert run.sum() == round(seconds * 1000) == report["tracked_samples"]
+    expected = simulate(build_system(load_config(config_file)), PAPER_GAINS, seconds)["traces"]
     np.testing.assert_array_equal(traces["force"][run], expected.force[0])
     np.testing.assert_array_equal(traces["command"][run], expected.command[0])
     assert report["cycles"] == report["samples"] == len(traces["force"])
@@ -50,19 +51,35 @@ def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     assert sum(rejected.values()) == 0 and report["frames"]["lost"] == 0
 
 
-def test_lockstep_with_default_config_agrees_within_the_frame_quantization(tmp_path):
-    """Without modelling the wire in the simulator: 1e-4 N force steps, 1 mV voltage steps."""
+def test_lockstep_agrees_within_the_frame_quantization_when_the_simulator_ignores_the_wire(tmp_path):
+    """Sensor and command resolutions 0: only the frames quantize (1e-4 N, 1e-6 rad, 1 mV)."""
+    config_file = tmp_path / "no-wire.toml"
+    config_file.write_text(
+        "[sensor]\nforce_resolution = 0.0\nposition_resolution = 0.0\n[drive]\ncommand_resolution = 0.0\n"
+    )
     out = tmp_path / "run"
-    result = rtforce("hil", "--mode", "lockstep", "--gains", PAPER, "--duration", "2", "--report", str(out))
+    result = rtforce("hil", "--mode", "lockstep", "--gains", PAPER, "--duration", "2",
+                     "--report", str(out), "--config", str(config_file))  # fmt: skip
     assert result.returncode == 0, result.stderr
     report = read_report(out)
-    expected = simulate(build_system(Config()), PAPER_GAINS, 2.0)["metrics"]
-    assert report["fitness"] == pytest.approx(expected["fitness"], rel=2e-3)
+    config = load_config(config_file)
+    sim = simulate(build_system(config), PAPER_GAINS, 2.0)
+    assert report["fitness"] == pytest.approx(sim["metrics"]["fitness"], rel=2e-3)
     assert report["max_excursion_beyond_band_after_entry"] == 0.0
     traces = read_traces(out)
     run = traces["segment"] == "run"
-    sim = simulate(build_system(Config()), PAPER_GAINS, 2.0)["traces"]
-    assert np.max(np.abs(traces["force"][run] - sim.force[0])) < 0.05  # N, far below the 2 N band
+    assert np.max(np.abs(traces["force"][run] - sim["traces"].force[0])) < 0.05  # N, far below the band
+
+
+def test_lockstep_with_the_default_config_is_the_simulation(tmp_path):
+    """The default configuration models the wire's resolution: no difference at all."""
+    out = tmp_path / "run"
+    result = rtforce("hil", "--mode", "lockstep", "--gains", PAPER, "--duration", "1", "--report", str(out))
+    assert result.returncode == 0, result.stderr
+    traces = read_traces(out)
+    run = traces["segment"] == "run"
+    sim = simulate(build_system(Config()), PAPER_GAINS, 1.0)["traces"]
+    np.testing.assert_array_equal(traces["force"][run], sim.force[0])
 
 
 def test_realtime_run_uses_separate_processes_and_tracks_like_the_simulator(tmp_path):

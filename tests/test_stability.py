@@ -53,7 +53,11 @@ def _raw_radius(gate: StabilityGate, gains) -> float:
 )
 def test_the_linear_model_is_the_simulated_loop(overrides, gains):
     """Hybrid off and a voltage limit never reached: the simulator is linear, and it is this model."""
-    data = {"drive": {"voltage_limit": 1000.0}, "hybrid": {"enabled": False}} | overrides
+    data = {
+        "drive": {"voltage_limit": 1000.0, "command_resolution": 0.0},
+        "sensor": {"force_resolution": 0.0, "position_resolution": 0.0},
+        "hybrid": {"enabled": False},
+    } | overrides
     config = parse_config(data)
     system = build_system(config)
     traces = simulate_swarm(system, np.array([gains]), duration=1.5)

@@ -11,16 +11,24 @@ PAPER_OPTIMUM = (0.01, 0.1, 9.263)
 
 
 def test_seed_1_is_no_worse_than_the_papers_optimum():
+    """As `rtforce tune --offline` runs it: chained windows, particles screened by the gate."""
+    from rtforce.stability import make_gate_screen
+
     system = build_system(Config())
     paper = float(swarm_fitness(system, np.array([PAPER_OPTIMUM]))[0])
-    result = tune_offline(system, seed=1)
+    result = tune_offline(system, seed=1, screen=make_gate_screen(system.config))
     assert result.evaluations == 24 * 20
     assert len(result.history) == 20
     assert np.all(np.diff(result.history) <= 0)
     assert result.best_fitness <= paper
-    # the reported best is reproducible: re-simulating it gives the same fitness
-    again = float(swarm_fitness(system, np.array([result.best]))[0])
-    assert again == result.best_fitness
+    # the found gains are also better than the paper's when both start from rest
+    assert float(swarm_fitness(system, np.array([result.best]))[0]) <= paper
+
+
+def test_from_rest_evaluation_reproduces_the_best_exactly():
+    system = build_system(Config().with_values("pso", evaluation="from_rest", iterations=3))
+    result = tune_offline(system, seed=1)
+    assert float(swarm_fitness(system, np.array([result.best]))[0]) == result.best_fitness
 
 
 def test_a_screen_rejects_particles_with_the_penalty():

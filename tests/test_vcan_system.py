@@ -17,7 +17,8 @@ from tests.vcan_support import VCAN_CHANNEL, requires_vcan
 
 pytestmark = [*requires_vcan, pytest.mark.slow]
 SPEC = f"socketcan:{VCAN_CHANNEL}"
-LOW_RATE = "[loop]\nrate_hz = 100.0\n[reference]\nwindow = 2.0\n"
+# the CI VM emulates its CPU: a low rate, and generous timeouts for the processes to start
+LOW_RATE = "[loop]\nrate_hz = 100.0\n[runtime]\nlockstep_timeout = 30.0\n"
 
 
 def _plant(tmp_path, *extra: str) -> subprocess.Popen:
@@ -31,7 +32,7 @@ def _stop(process: subprocess.Popen) -> None:
     process.wait(30)
 
 
-def _wait_for(bus: can.BusABC, receiver: FrameReceiver, name: str, timeout: float = 30.0):
+def _wait_for(bus: can.BusABC, receiver: FrameReceiver, name: str, timeout: float = 120.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         msg = bus.recv(timeout=0.5)
@@ -66,7 +67,7 @@ def test_candump_capture_of_a_run_decodes_with_the_projects_dbc(tmp_path):
         try:
             time.sleep(0.5)
             result = rtforce("hil", "--bus", SPEC, "--mode", "lockstep", "--duration", "0.3",
-                             "--report", str(tmp_path / "run"))  # fmt: skip
+                             "--report", str(tmp_path / "run"), timeout=900)  # fmt: skip
             time.sleep(0.5)
         finally:
             dump.send_signal(signal.SIGINT)
@@ -93,12 +94,12 @@ def test_killing_the_controller_trips_the_drive_watchdog_to_0_volts(tmp_path):
     try:
         with can.Bus(interface="socketcan", channel=VCAN_CHANNEL) as bus:
             status = FrameReceiver(["PlantStatus"])
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + 180
             while _wait_for(bus, status, "PlantStatus").signals["state"] != "running":
                 assert time.monotonic() < deadline, "the drive never saw the controller"
             controller.kill()
             controller.wait(10)
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + 60
             while True:
                 frame = _wait_for(bus, status, "PlantStatus")
                 if int(frame.signals["watchdog_tripped"]):
@@ -116,12 +117,15 @@ def test_realtime_hil_over_vcan_at_a_low_rate(tmp_path):
     config = tmp_path / "low.toml"
     config.write_text(LOW_RATE)
     out = tmp_path / "rt"
-    result = rtforce("hil", "--bus", SPEC, "--duration", "4", "--report", str(out), "--config", str(config))
+    result = rtforce(
+        "hil", "--bus", SPEC, "--duration", "4", "--report", str(out), "--config", str(config), timeout=900
+    )
     report = read_report(out)
-    assert report["bus"] == SPEC
+    assert report["bus"] == SPEC and report["mode"] == "realtime"
     assert len({pid for pid in report["processes"].values() if pid}) >= 3
+    assert report["cycles"] == report["samples"]
     if result.returncode != 0:
         assert report["faults"][0]["fault"] in ("force_timeout", "plant_watchdog"), result.stderr
         pytest.skip(f"stopped safely under emulation: {report['faults'][0]['reason']}")
-    assert report["tracked_samples"] == 400
-    assert report["max_excursion_beyond_band_after_entry"] <= 0.25
+    # functional only: timing under software emulation means nothing, so no tracking bound here
+    assert report["tracked_samples"] == 400 and report["stable"]

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from tests.vcan_support import VCAN_CHANNEL, have_vcan  # noqa: E402
 
-VM_TIMEOUT_S = 600
+VM_TIMEOUT_S = 1500  # the goal is < 5 min; this bound only keeps a hung VM from eating CI
 PYTEST_NO_TESTS = 5
 VCAN_USE = re.compile(r"vcan_support|mark\.vcan\b")
 
