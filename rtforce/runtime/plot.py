@@ -80,17 +80,19 @@ def _stairs_clipped(
 
 
 def _upper(recorders: Sequence[LatencyRecorder]) -> float:
-    """A display range end that holds the body of the distributions (p99.9, at least 1 us)."""
-    tops = [r.percentiles((99.9,))[0] for r in recorders if r.stored]
-    return max([1.0, *(1.5 * t for t in tops if t is not None)])
+    """A display range end that holds the body of the distributions (3 x p99, at least 1 us);
+    on this kind of machine p99.9 is often a stall and would squeeze the body into one bin."""
+    tops = [r.percentiles((99.0,))[0] for r in recorders if r.stored]
+    return max([1.0, *(3.0 * t for t in tops if t is not None)])
 
 
 def plot_bench_runs(
     runs: Sequence[tuple[str, LoopStatistics, LoopStatistics]], path: str | Path, *, bins: int = 120
 ) -> Path:
     """One row per ``(title, loop, bare_timer)``: period error of the loop over the bare timer's
-    (within +-1 period; stalls beyond are counted in the panel title), the control step, the
-    whole cycle and the frame round trip (each up to 1.5 x its p99.9). Log-scale counts."""
+    (from -1 to +1.5 periods, so that one skipped deadline, +1 period, shows; the samples beyond
+    are counted in the panel title), the control step, the whole cycle and the frame round trip
+    (each up to 3 x its p99, the rest counted). Log-scale counts."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -100,13 +102,12 @@ def plot_bench_runs(
     for row, (title, loop, bare) in zip(axes, runs, strict=False):
         period_us = 1e6 / loop.rate_hz if loop.rate_hz else 1000.0
         ax = row[0]
+        window = (-period_us, 1.5 * period_us)
         outside_bare = _stairs_clipped(
-            ax, bare.period_error_us, (-period_us, period_us), bins, color="tab:gray", label="bare timer"
+            ax, bare.period_error_us, window, bins, color="tab:gray", label="bare timer"
         )
-        outside_loop = _stairs_clipped(
-            ax, loop.period_error_us, (-period_us, period_us), bins, color="tab:blue", label="loop"
-        )
-        ax.set_title(f"{title}: beyond +-T loop {outside_loop}, bare {outside_bare}", fontsize=9)
+        outside_loop = _stairs_clipped(ax, loop.period_error_us, window, bins, color="tab:blue", label="loop")
+        ax.set_title(f"{title}: beyond 1.5 T loop {outside_loop}, bare {outside_bare}", fontsize=9)
         ax.set_xlabel("period error [us]")
         panels = (
             (row[1], loop.exec_us, "control step (the law) [us]"),
