@@ -365,10 +365,11 @@ def run_bench(
 # ------------------------------------------------------------------------------------- table
 BENCH_COLUMNS = (
     "bus", "rate Hz", "timer", "policy", "p50 us", "p99 us", "p99.9 us", "max us", "overruns",
-    "cycles", "step p50", "step p99", "cycle p50", "cycle p99", "rtt p50", "rtt p99",
+    "cycles", "step p50", "step p99", "cycle p50", "cycle p99", "rtt p50", "rtt p99", "load",
 )  # fmt: skip
 """Columns of :func:`format_bench_table`: period error (p50..max) then, for the loop, the
-control step (``exec_us``), the whole cycle (``cycle_us``) and the frame round trip, in us."""
+control step (``exec_us``), the whole cycle (``cycle_us``) and the frame round trip, in us;
+``load`` is the 1-minute load average when that timer or loop started."""
 
 
 def _fmt(value: Any, digits: int = 1) -> str:
@@ -413,6 +414,7 @@ def _rows(record: dict[str, Any]) -> list[tuple[str, ...]]:
                     if is_loop
                     else ("",) * 6
                 ),
+                _fmt((r.get("loadavg_before") or [None])[0], 2),
             )
         )
     return rows
