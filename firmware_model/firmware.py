@@ -42,6 +42,11 @@ class DriveFirmware:
 
     Safe mode (moteus-like): when no valid command arrived for ``watchdog_periods`` ticks the
     output drops to 0 V and stays there (latched ``WATCHDOG_FAULT``) until the node restarts.
+
+    A single tick without a new command (lost, corrupted or late) applies ``missing_command``:
+    ``"zero"``, 0 V for that interval (in this plant 0 V holds the force where it is, as the
+    controller's own blind cycle does), or ``"hold"``, the last command again (a zero-order
+    hold: fine for a smooth command, but a lost bang-bang reversal then keeps pushing).
     """
 
     def __init__(
@@ -54,6 +59,7 @@ class DriveFirmware:
         slew_per_tick: float,
         command_resolution: float = 0.0,
         watchdog_periods: int,
+        missing_command: str = "zero",
         force_resolution: float = 0.0,
         position_resolution: float = 0.0,
         force_noise_std: float = 0.0,
@@ -64,6 +70,9 @@ class DriveFirmware:
         self._schedule = tuple((round(t / plant.ts), k) for t, k in k_env_schedule)
         self._limit, self._slew, self._command_res = voltage_limit, slew_per_tick, command_resolution
         self._watchdog_periods = watchdog_periods
+        if missing_command not in ("zero", "hold"):
+            raise ValueError(f"missing_command must be 'zero' or 'hold', got {missing_command!r}")
+        self._zero_when_missing = missing_command == "zero"
         self._force_res, self._pos_res = force_resolution, position_resolution
         self._noise_std = force_noise_std
         self._rng = np.random.default_rng(seed)
@@ -141,6 +150,8 @@ class DriveFirmware:
                 self.state = DriveState.WATCHDOG_FAULT
                 self.applied = 0.0
                 self.watchdog_trip_sample = self.sample
+            elif self._zero_when_missing and self.state == DriveState.RUNNING:
+                self.applied = drive_voltage(0.0, self.applied, self._limit, self._slew)
             return
         voltage, counter = self._pending
         self._pending = None

@@ -61,6 +61,7 @@ def build_firmware(config: Config) -> DriveFirmware:
         slew_per_tick=config.drive.slew_rate * ts,
         command_resolution=config.drive.command_resolution,
         watchdog_periods=config.firmware.watchdog_periods,
+        missing_command=config.firmware.missing_command,
         force_resolution=config.sensor.force_resolution,
         position_resolution=config.sensor.position_resolution,
         force_noise_std=config.sensor.force_noise_std,

@@ -246,9 +246,9 @@ class SafetyConfig:
     stuck_motion: float = _spec(
         0.5, _range(0.0, open_lo=True), "...should have moved it this much (N, nominal plant) -> sensor_fault"
     )
-    comm_quality_window: int = _spec(100, _range(1, 100000), "cycles over which the fresh-frame share counts")
+    comm_quality_window: int = _spec(100, _range(1, 100000), "cycles over which comm_quality_min counts")
     comm_quality_min: float = _spec(
-        0.8, _range(0.0, 1.0), "share of cycles with a fresh valid force frame below which -> comm_quality"
+        0.6, _range(0.0, 1.0), "share of cycles with a fresh force frame and our command applied in time"
     )
 
 

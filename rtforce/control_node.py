@@ -116,15 +116,20 @@ class ControllerNode:
         self._plant_watchdog = False
         self._signalled = 0
         self.resent = 0
+        self.late = 0  # fresh frames that showed our previous command had not been applied in time
         self._last_command_msg: can.Message | None = None
         safety = config.safety
         # communication quality: 1 = a cycle without a fresh frame, over the last window cycles
         self._quality_ring = bytearray(safety.comm_quality_window)
         self._quality_at = 0
         self._quality_misses = 0
-        self._quality_max_misses = int(safety.comm_quality_window * (1.0 - safety.comm_quality_min))
+        self._quality_max_misses = math.floor(
+            safety.comm_quality_window * (1.0 - safety.comm_quality_min) + 1e-9
+        )
         # stuck sensor: identical readings while the commands that acted on them should move it
         self._force_per_volt = self.system.force_per_volt
+        self._drive_zero_when_missing = config.firmware.missing_command == "zero"
+        self._volt_step = float(self.codec.message("VoltageCommand").get_signal_by_name("voltage_cmd").scale)
         self._last_reading = math.nan
         self._stuck_run = 0
         self._stuck_push = 0.0
@@ -291,9 +296,12 @@ class ControllerNode:
                 "([safety] force_limit)",
             )
         if force == self._last_reading:
-            # the command sent two cycles ago acted over the interval that ends at this reading
-            self._stuck_run += 1
-            self._stuck_push += abs(self._u_prev2) * self._force_per_volt
+            # the command sent two cycles ago acted over the interval that ends at this reading;
+            # count the readings it should have moved (as the wire carried it: 0 V stays put)
+            push = abs(round(self._u_prev2 / self._volt_step)) * self._volt_step * self._force_per_volt
+            if push > 0.0:
+                self._stuck_run += 1
+                self._stuck_push += push
             if self._stuck_run >= safety.stuck_cycles and self._stuck_push >= safety.stuck_motion:
                 raise _Stopped(
                     "sensor_fault",
@@ -304,6 +312,20 @@ class ControllerNode:
         else:
             self._stuck_run, self._stuck_push = 0, 0.0
         self._last_reading = force
+
+    def _command_in_time(self, applied_counter: int) -> bool:
+        """Did the drive latch our last command at this tick? If it was lost or late, the drive
+        applies 0 V (``[firmware] missing_command = "zero"``) or the command before (``hold``)
+        over this interval; when that differs from what we sent, the law's prediction is off by
+        it, and this cycle holds (0 V) instead of acting on a wrong prediction."""
+        if self._last_counter < 0 or applied_counter == self._last_counter:
+            return True
+        step = self._volt_step
+        instead = 0.0 if self._drive_zero_when_missing else self._u_prev2
+        if round(self._u_prev1 / step) == round(instead / step):
+            return True  # the drive did the same all the same
+        self.late += 1
+        return False
 
     def _track_quality(self, missed: bool) -> None:
         """libfranka-like communication quality: fresh frames over the last window cycles."""
@@ -324,10 +346,12 @@ class ControllerNode:
         """``excused``: this process itself overran (a CPU stall); a missing frame then says
         nothing about the plant and is not counted toward the force timeout."""
         fresh = frame is not None
+        in_time = True
         if fresh:
             self._misses = 0
             force, position = float(frame.signals["force"]), float(frame.signals["position"])
             self._check_reading(force, position)
+            in_time = self._command_in_time(int(frame.signals["applied_command_counter"]))
         else:
             self._misses += 0 if excused else 1
             if self._misses >= self.config.runtime.force_timeout_periods:
@@ -337,11 +361,14 @@ class ControllerNode:
                     f"({1e3 * self._misses / self.config.loop.rate_hz:g} ms)",
                 )
             force = position = 0.0
-        self._track_quality(not fresh and not excused)
+        self._track_quality(not (fresh and in_time) and not excused)
         if self._plant_watchdog:
             raise _Stopped("plant_watchdog", "the drive reported its command watchdog tripped")
         step_start = time.monotonic_ns()
-        u, law_mode = self.loop.cycle(force, position, fresh)
+        if in_time:
+            u, law_mode = self.loop.cycle(force, position, fresh)
+        else:
+            u, law_mode = self.loop.hold_fresh(force, position)
         self.stats.record_exec_ns(time.monotonic_ns() - step_start)  # the control step alone
         self._last_counter = self._send_command(u, law_mode)
         self._u_prev2, self._u_prev1 = self._u_prev1, u
@@ -487,7 +514,7 @@ class ControllerNode:
             exit_reason=reason,
             fault=fault,
             cycles=self.loop.sample,
-            frames={"sent": self.sent, "resent": self.resent, **self.rx.stats},
+            frames={"sent": self.sent, "resent": self.resent, "late_commands": self.late, **self.rx.stats},
             loop=self.stats.to_dict(),
             rt_setup=setup.to_dict(),
             last_cycles=last_cycles if fault != "none" else [],

@@ -75,11 +75,14 @@ class ControlLoop:
         """Nothing planned: hold 0 N with the current gains (recorded as a 'hold' segment)."""
         self.begin(Segment("hold", self.gains, HOLD_CHUNK, self._hold_tag))
 
-    def cycle(self, force: float, position: float, fresh: bool) -> tuple[float, int]:
-        """One control cycle. Without a fresh measurement: 0 V, which holds the force still."""
+    def cycle(self, force: float, position: float, fresh: bool, act: bool = True) -> tuple[float, int]:
+        """One control cycle. Without a fresh measurement: 0 V, which holds the force still.
+        ``act=False``: the fresh measurement is recorded, but the cycle holds (0 V) all the same
+        (see :meth:`hold_fresh`)."""
         i = self.index
         if fresh:
             self.last_force, self.last_position = force, position
+        if fresh and act:
             u, mode = controller_step(
                 self.state, self.imp, self.system.loop, force, position, self._ref[i], self._ref[i + 2]
             )
@@ -94,6 +97,11 @@ class ControlLoop:
         self.index = i + 1
         self.sample += 1
         return u, mode
+
+    def hold_fresh(self, force: float, position: float) -> tuple[float, int]:
+        """A fresh measurement that the law must not act on (the drive did not apply the last
+        command in time, so the prediction is off): recorded, and 0 V as for a missing one."""
+        return self.cycle(force, position, True, act=False)
 
     def finish(self) -> SegmentResult:
         """Close the current segment (possibly early) and hand over its samples."""

@@ -4,7 +4,9 @@ Processes: the python-can-remote hub (unless SocketCAN is used), the plant emula
 (``python -m firmware_model``), the controller (a spawned process with its own interpreter and
 GIL) and this one, which supervises (PSO, stability gate), logs the bus and writes the report.
 Each child runs in its own session, so a terminal's Ctrl-C reaches only this process, which
-then stops the others in order: controller (safe state), plant, logger, hub.
+then stops the others in order: controller (safe state), plant, logger, hub, and writes the
+report. Fault injection (``HilOptions.faults``, ``plant_faults``: bus.faults SPEC strings)
+wraps the controller's or the plant's bus; docs/safety.md lists the reactions.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -53,14 +56,43 @@ class HilOptions:
     gains: tuple[float, float, float] | None = None
     report_dir: Path = Path("out")
     dbc: Path | None = None
+    faults: str | None = None  # the controller's bus (tx: its commands; rx: force, plant status)
+    plant_faults: str | None = None  # the plant's bus (tx: force, status; rx: commands)
 
 
-class _Interrupted(Exception):
-    pass
+class _SignalForwarder:
+    """SIGTERM/SIGINT to ``rtforce hil``: remember the first, pass a SIGTERM to the controller
+    (its user_stop: safe state, last segment and report sent), then shut down in order. The
+    handler never raises, so no shutdown step is cut short; later signals only count."""
 
+    def __init__(self) -> None:
+        self.name: str | None = None
+        self.number = 0
+        self._pid: int | None = None
+        self._previous: dict[int, Any] = {}
 
-def _raise_interrupt(signum: int, _frame: object) -> None:
-    raise _Interrupted(signal.Signals(signum).name)
+    def __enter__(self) -> _SignalForwarder:
+        self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGTERM, signal.SIGINT)}
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def forward_to(self, pid: int | None) -> None:
+        self._pid = pid
+        if self.name is not None:
+            self._forward()
+
+    def _forward(self) -> None:
+        if self._pid is not None:
+            with contextlib.suppress(OSError):
+                os.kill(self._pid, signal.SIGTERM)
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        if self.name is None:
+            self.name, self.number = signal.Signals(signum).name, signum
+            self._forward()
 
 
 def controller_main(
@@ -70,22 +102,42 @@ def controller_main(
     gains: tuple[float, float, float],
     link: Any,
     dbc: str | None,
+    faults: str | None = None,
 ) -> None:
     """Entry point of the controller process (spawned: a fresh interpreter, its own GIL)."""
     os.setpgrp()  # out of the terminal's process group: the supervisor decides when to stop
+    node = None
+    pending: list[int] = []
+
+    def early_stop(signum: int, _frame: object) -> None:  # before run() installs its own handler
+        if node is not None:
+            node.request_stop(signum)
+        else:
+            pending.append(signum)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, early_stop)
     from bus.codec import FrameCodec
+    from bus.faults import FaultyBus
     from bus.transport import open_bus
     from rtforce.control_node import ControllerNode
 
     try:
         codec = FrameCodec(dbc) if dbc else FrameCodec()
         bus = open_bus(spec)
+        if faults:
+            bus = FaultyBus(bus, faults, codec=codec)
     except BusError as err:
         link.send(ControllerReport("bus_error", "bus_error", 0, {}, {}))
         print(f"rtforce control: error: {err}", file=sys.stderr)
         return
     try:
-        report = ControllerNode(config, bus, link, mode=mode, gains=gains, codec=codec).run()
+        node = ControllerNode(config, bus, link, mode=mode, gains=gains, codec=codec)
+        if pending:
+            node.request_stop(pending[0])
+        report = node.run()
+        if isinstance(bus, FaultyBus):
+            report.injected = bus.stats
         link.send(report)
     finally:
         bus.shutdown()
@@ -117,15 +169,43 @@ def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[tuple
         hub.stop()
 
 
+class _PlantWatch(can.Listener):
+    """Follows the drive's PlantStatus on the logger's bus (its watchdog, its state)."""
+
+    def __init__(self) -> None:
+        from bus.codec import FrameReceiver
+
+        self._rx = FrameReceiver(["PlantStatus"])
+        self._safe = threading.Event()
+        self.status: dict[str, Any] = {}
+
+    def on_message_received(self, msg: can.Message) -> None:
+        frame = self._rx.accept(msg)
+        if frame is None:
+            return
+        self.status = {
+            "state": str(frame.signals["state"]),
+            "watchdog_tripped": bool(frame.signals["watchdog_tripped"]),
+            "applied_voltage": float(frame.signals["applied_voltage"]),
+        }
+        if self.status["watchdog_tripped"] or self.status["state"] in ("watchdog_fault", "stopped"):
+            self._safe.set()
+
+    def wait_safe(self, timeout: float) -> bool:
+        """True once the drive reported 0 V for good (watchdog tripped or stopped)."""
+        return self._safe.wait(timeout)
+
+
 @contextlib.contextmanager
-def _bus_log(spec: str, path: Path) -> Iterator[None]:
+def _bus_log(spec: str, path: Path) -> Iterator[_PlantWatch]:
     from bus.transport import open_bus
 
     bus = open_bus(spec)
     writer = open_bus_log(path, channel=parse_bus_spec(spec).channel.rsplit("/", 1)[-1] or "can0")
-    notifier = can.Notifier(bus, [writer], timeout=0.1)
+    watch = _PlantWatch()
+    notifier = can.Notifier(bus, [writer, watch], timeout=0.1)
     try:
-        yield
+        yield watch
     finally:
         time.sleep(0.2)  # let the last safe-state frames arrive
         notifier.stop()
@@ -141,6 +221,8 @@ def _start_plant(spec: str, options: HilOptions, config_file: Path, report_dir: 
     ]  # fmt: skip
     if options.dbc:
         command += ["--dbc", str(options.dbc)]
+    if options.plant_faults:
+        command += ["--faults", options.plant_faults]
     return subprocess.Popen(command, start_new_session=True, stdin=subprocess.DEVNULL)
 
 
@@ -155,77 +237,118 @@ def _stop_plant(plant: subprocess.Popen) -> int:
     return plant.returncode
 
 
-def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress: Progress = print) -> dict:
-    """Run the system, write DIR/report.json, DIR/bus.log, DIR/traces.csv; return the report."""
-    report_dir = Path(options.report_dir)
-    report_dir.mkdir(parents=True, exist_ok=True)
-    config_file = report_dir / "config.toml"
-    config_file.write_text(render_config(config, "effective configuration of this run"), encoding="utf-8")
-    gains = options.gains or config.gains.initial
-    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGTERM, signal.SIGINT)}
-    tune: OnlineTuneResult | None = None
-    interrupted = None
-    started = time.monotonic()
+def prepare_report_dir(path: Path) -> None:
+    """Create the report folder, or raise UsageError saying why it cannot be used."""
     try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UsageError(f"report folder {path}: a file of that name exists") from None
+    except OSError as err:
+        raise UsageError(f"report folder {path}: cannot create it: {err.strerror}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise UsageError(f"report folder {path}: not writable")
+
+
+def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress: Progress = print) -> dict:
+    """Run the system, write DIR/report.json, DIR/bus.log, DIR/traces.csv; return the report.
+
+    SIGTERM/SIGINT stop the run in order (controller safe state, plant, logger, hub) and the
+    outputs are still written; ``report["faults"]`` then holds a ``user``/``interrupted`` entry.
+    """
+    report_dir = Path(options.report_dir)
+    prepare_report_dir(report_dir)
+    config_file = report_dir / "config.toml"
+    _write_atomic(config_file, render_config(config, "effective configuration of this run"))
+    gains = options.gains or config.gains.initial
+    tune: OnlineTuneResult | None = None
+    controller_report: ControllerReport | None = None
+    controller_rc: int | None = None
+    plant_rc = 0
+    processes: dict[str, int | None] = {"supervisor": os.getpid()}
+    segments: list[SegmentResult] = []
+    spec = options.bus
+    started = time.monotonic()
+    with _SignalForwarder() as signals:
         with (
             _bus_for(options.bus, progress, config.firmware.hub_priority) as (spec, hub_pid),
-            _bus_log(spec, report_dir / "bus.log"),
+            _bus_log(spec, report_dir / "bus.log") as watch,
         ):
+            processes["hub"] = hub_pid
             progress(f"bus {spec}, mode {options.mode}, {config.loop.rate_hz:g} Hz")
             plant = _start_plant(spec, options, config_file, report_dir)
-            ctx = multiprocessing.get_context("spawn")
-            parent, child = ctx.Pipe()
-            controller = ctx.Process(
-                target=controller_main,
-                args=(config, spec, options.mode, gains, child, str(options.dbc) if options.dbc else None),
-                name="rtforce-controller",
-            )
-            controller.start()
-            child.close()
-            processes = {
-                "supervisor": os.getpid(),
-                "controller": controller.pid,
-                "plant": plant.pid,
-                "hub": hub_pid,
-            }
-            supervisor = Supervisor(config, parent, progress=progress)
+            processes["plant"] = plant.pid
             try:
-                if options.tune:
-                    tune = supervisor.run_tune(options.seed, screen)
-                else:
-                    supervisor.run_fixed(gains, round(options.duration * config.loop.rate_hz))
-            except ControllerGone as gone:
-                progress(f"controller stopped: {gone}")
-            except _Interrupted as sig:
-                interrupted = str(sig)
-                progress(f"{interrupted}: stopping")
-            with _ignore_signals():
-                controller_report = supervisor.stop()
-                controller.join(_STOP_TIMEOUT_S)
-                if controller.is_alive():
-                    controller.kill()
+                if signals.name is None:
+                    controller_report, controller_rc, tune, segments = _run_controller(
+                        config, options, spec, gains, screen, progress, signals, processes
+                    )
+                if controller_report is None and plant.poll() is None:
+                    # no safe state from the controller: the drive's watchdog must bring 0 V
+                    wait = (
+                        3.0 / config.firmware.heartbeat_hz
+                        + 3.0 * config.firmware.watchdog_periods * config.loop.ts
+                    )
+                    if not watch.wait_safe(max(1.0, wait)):
+                        progress("the drive did not report 0 V (watchdog) before the plant was stopped")
+            finally:
                 plant_rc = _stop_plant(plant)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    report = _build_report(
-        config, options, spec, supervisor.collected.segments, controller_report, tune, interrupted, plant_rc
-    )
-    report["processes"] = processes
-    report["wall_s"] = time.monotonic() - started
-    _write_outputs(report_dir, report, supervisor.collected.segments, config)
+        report = _build_report(
+            config, options, spec, segments, controller_report, tune, signals.name, plant_rc, controller_rc
+        )
+        report["processes"] = processes
+        report["wall_s"] = time.monotonic() - started
+        _write_outputs(report_dir, report, segments, config)
     return report
 
 
-@contextlib.contextmanager
-def _ignore_signals() -> Iterator[None]:
-    """Shutting down in order must not be cut short by a second Ctrl-C."""
-    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGTERM, signal.SIGINT)}
+def _run_controller(
+    config: Config,
+    options: HilOptions,
+    spec: str,
+    gains: tuple[float, float, float],
+    screen: Any,
+    progress: Progress,
+    signals: _SignalForwarder,
+    processes: dict[str, int | None],
+) -> tuple[ControllerReport | None, int | None, OnlineTuneResult | None, list[SegmentResult]]:
+    """Spawn the controller, supervise it until done or stopped; its report and exit status."""
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe()
+    dbc = str(options.dbc) if options.dbc else None
+    controller = ctx.Process(
+        target=controller_main,
+        args=(config, spec, options.mode, gains, child, dbc, options.faults),
+        name="rtforce-controller",
+    )
+    controller.start()
+    child.close()
+    processes["controller"] = controller.pid
+    signals.forward_to(controller.pid)
+    supervisor = Supervisor(config, parent, progress=progress)
+    tune = None
     try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        if options.tune:
+            tune = supervisor.run_tune(options.seed, screen)
+        else:
+            supervisor.run_fixed(gains, round(options.duration * config.loop.rate_hz))
+    except ControllerGone as gone:
+        progress(f"controller stopped: {gone}")
+    if signals.name is not None:
+        progress(f"{signals.name}: stopped")
+    report = supervisor.stop()
+    controller.join(_STOP_TIMEOUT_S)
+    if controller.is_alive():
+        controller.kill()
+        controller.join()
+    signals.forward_to(None)
+    return report, controller.exitcode, tune, supervisor.collected.segments
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Readers never see a half-written file: write a sibling, then rename it over ``path``."""
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(text, encoding="utf-8")
+    os.replace(partial, path)
 
 
 def _concatenate(segments: list[SegmentResult]) -> dict[str, np.ndarray]:
@@ -244,6 +367,7 @@ def _build_report(
     tune: OnlineTuneResult | None,
     interrupted: str | None,
     plant_rc: int,
+    controller_rc: int | None = None,
 ) -> dict:
     traces = _concatenate(segments)
     samples = len(traces["force"])
@@ -264,9 +388,10 @@ def _build_report(
         report["tracked_samples"] = report.pop("samples")
         report["samples"] = samples
     report["frames"] = controller.frames if controller else {}
-    report["faults"] = _faults(controller, interrupted, plant_rc)
+    report["faults"] = _faults(controller, interrupted, plant_rc, controller_rc)
     report["loop"] = controller.loop if controller else {}
     report["rt_setup"] = controller.rt_setup if controller else {}
+    report["injected"] = {"controller": controller.injected if controller else {}}
     report["missed_measurements"] = int(np.count_nonzero(~traces["fresh"].astype(bool))) if samples else 0
     if tune is not None:
         report["tune"] = {
@@ -280,11 +405,14 @@ def _build_report(
     return report
 
 
-def _faults(controller: ControllerReport | None, interrupted: str | None, plant_rc: int) -> list[dict]:
+def _faults(
+    controller: ControllerReport | None, interrupted: str | None, plant_rc: int, controller_rc: int | None
+) -> list[dict]:
     faults = []
     if controller is None:
+        status = "" if controller_rc is None else f" (it exited with status {controller_rc})"
         faults.append(
-            {"source": "controller", "fault": "no_report", "reason": "the controller sent no report"}
+            {"source": "controller", "fault": "no_report", "reason": f"the controller sent no report{status}"}
         )
     elif controller.fault != "none":
         faults.append(
@@ -307,8 +435,9 @@ def _write_outputs(report_dir: Path, report: dict, segments: list[SegmentResult]
     if plant_json.exists():
         with contextlib.suppress(ValueError, OSError):
             report["plant"] = json.loads(plant_json.read_text())
-    (report_dir / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+            report["injected"]["plant"] = report["plant"].get("injected", {})
     _write_traces(report_dir / "traces.csv", segments, config.loop.ts)
+    _write_atomic(report_dir / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     if segments:
         _plot(report_dir / "force.png", segments, config)
 
@@ -317,7 +446,8 @@ _TRACE_VALUES = ("reference", "force", "position", "command")
 
 
 def _write_traces(path: Path, segments: list[SegmentResult], ts: float) -> None:
-    with path.open("w", newline="") as handle:
+    partial = path.with_name(path.name + ".partial")
+    with partial.open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(
             [
@@ -341,6 +471,7 @@ def _write_traces(path: Path, segments: list[SegmentResult], ts: float) -> None:
                     + [repr(float(getattr(seg, name)[i])) for name in _TRACE_VALUES]
                     + [MODE_NAMES[int(seg.mode[i])], int(bool(seg.fresh[i]))]
                 )
+    os.replace(partial, path)
 
 
 def _plot(path: Path, segments: list[SegmentResult], config: Config) -> None:

@@ -70,3 +70,4 @@ class ControllerReport:
     loop: dict[str, Any]
     rt_setup: dict[str, Any] = field(default_factory=dict)
     last_cycles: list[dict[str, Any]] = field(default_factory=list)
+    injected: dict[str, Any] = field(default_factory=dict)  # bus.faults.FaultyBus.stats, if any

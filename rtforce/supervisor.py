@@ -66,7 +66,10 @@ class Supervisor:
         self._tag += 1
         gains = tuple(float(g) for g in gains)
         impedance = tuple(impedance_coefficients(*gains, self.config.loop.ts).tolist())
-        self.link.send(Segment(kind, gains, samples, self._tag, impedance=impedance, **where))
+        try:
+            self.link.send(Segment(kind, gains, samples, self._tag, impedance=impedance, **where))
+        except (BrokenPipeError, OSError) as err:
+            raise ControllerGone(f"the controller link closed: {err}") from None
         return self._tag
 
     def _receive(self, timeout: float | None = None) -> SegmentResult | None:

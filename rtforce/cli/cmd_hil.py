@@ -33,6 +33,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--no-gate", action="store_true", help="with --tune: do not screen particles with the gate"
     )
+    parser.add_argument(
+        "--faults",
+        metavar="SPEC",
+        help="inject faults on the controller's bus: tx = its commands, rx = what it receives, "
+        "e.g. drop=0.05,rx.burst=5@2,seed=1 (grammar: docs/safety.md)",
+    )
+    parser.add_argument(
+        "--plant-faults", metavar="SPEC", help="inject faults on the plant's bus (same grammar)"
+    )
     add_config_argument(parser)
     parser.set_defaults(handler=_run)
 
@@ -44,8 +53,9 @@ def _progress(line: str) -> None:
 def _run(args: argparse.Namespace) -> int:
     from bus.codec import FrameCodec
     from bus.errors import BusError
+    from bus.faults import parse_fault_spec
     from bus.transport import parse_bus_spec
-    from rtforce.hil import HilOptions, run_hil
+    from rtforce.hil import HilOptions, prepare_report_dir, run_hil
 
     config = config_from_args(args)
     gains = parse_gains(args.gains) if args.gains else None
@@ -56,21 +66,39 @@ def _run(args: argparse.Namespace) -> int:
             parse_bus_spec(args.bus)
         if args.dbc:
             FrameCodec(args.dbc)
+        for option, spec in (("--faults", args.faults), ("--plant-faults", args.plant_faults)):
+            if spec is not None:
+                try:
+                    parse_fault_spec(spec)
+                except BusError as err:
+                    raise BusError(f"{option}: {err}") from err
     except BusError as err:
         raise UsageError(str(err)) from err
+    prepare_report_dir(Path(args.report))
     screen = None
     if args.tune and not args.no_gate:
         screen = _gate_screen(config)
     options = HilOptions(
         bus=args.bus, mode=args.mode, duration=args.duration, tune=args.tune, seed=args.seed,
         gains=gains, report_dir=Path(args.report), dbc=Path(args.dbc) if args.dbc else None,
+        faults=args.faults, plant_faults=args.plant_faults,
     )  # fmt: skip
     try:
         report = run_hil(config, options, screen=screen, progress=_progress)
     except BusError as err:
         raise UsageError(str(err)) from err
     _summary(report, Path(args.report))
-    return 1 if any(f["source"] != "user" for f in report["faults"]) else 0
+    return exit_code(report)
+
+
+def exit_code(report: dict) -> int:
+    """0 done, 1 stopped by a fault, 128 + signal number when stopped by SIGINT/SIGTERM."""
+    import signal
+
+    for fault in report["faults"]:
+        if fault["source"] == "user":
+            return 128 + int(signal.Signals[fault["reason"]])
+    return 1 if report["faults"] else 0
 
 
 def _summary(report: dict, folder: Path) -> None:
