@@ -26,6 +26,8 @@ SUBCOMMANDS = (
     "control",
     "hil",
     "bench",
+    "certify",
+    "gateway",
 )
 
 

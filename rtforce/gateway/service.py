@@ -1,0 +1,584 @@
+"""``rtforce gateway``: the controller as a long-running service on a configured CAN bus.
+
+Processes: this one (the service: start-up checks, bus log, status file, the supervisor when
+configured) and the controller (spawned: :mod:`rtforce.gateway.controller`, its own interpreter
+and GIL, real-time set-up, never cvxpy). No plant emulator: the drive is on the bus.
+
+Start-up, in order, each check printing one line or refusing with one clear message (exit 2):
+configuration, certified gains file (intact, certified for this configuration), bus present and
+up, bit rate, the stability gate re-run on the gains (in a one-shot process, so cvxpy never stays
+in the service), log folder and status file writable, real time (the controller reports what
+:func:`realtime_section` achieved; refused only under ``[gateway] require_rt``).
+
+Running: the controller follows the reference profile with the certified gains and sends its
+heartbeat (ControllerStatus) and telemetry at ``[runtime] heartbeat_hz``; this process logs every
+frame of the bus (rotating) and rewrites the status file every ``status_interval``.
+
+Stop: SIGTERM or SIGINT -> SIGTERM to the controller (repeated until it answers) -> it commands
+0 V and sends ControllerStatus 'safe' (fault user_stop) -> final status, exit 0. A controller
+fault (no force frames, the drive's watchdog, bus error) also ends in the safe state, exit 1, for
+systemd to restart the service (docs/deployment.md).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import datetime as _dt
+import multiprocessing
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+
+from bus.errors import BusError
+from bus.transport import BusSpec, open_bus, parse_bus_spec
+from rtforce import __version__
+from rtforce.certify import CertifiedGains, load_certified, recheck
+from rtforce.config import Config
+from rtforce.errors import UsageError
+from rtforce.gateway.buslog import RotatingBusLog, log_files
+from rtforce.gateway.checks import check_bitrate, check_socketcan_up
+from rtforce.gateway.monitor import BusMonitor
+from rtforce.gateway.status import write_status
+
+__all__ = ["Gateway", "GatewayPaths", "resolve_paths"]
+
+Progress = Callable[[str], None]
+_RT_TIMEOUT_S = 120.0  # spawn + imports + numba compile of the controller, on a slow gateway
+_RESIGNAL_S = 0.5
+_LAST_FRAMES_S = 5.0  # the most to wait for them (a loaded hub can lag by seconds)
+_CONNECT_RETRY_S = 0.5
+EXIT_STOPPED, EXIT_FAULT = 0, 1
+
+
+@dataclass(frozen=True)
+class GatewayPaths:
+    config: Path | None
+    gains_file: Path
+    log_dir: Path
+    status_file: Path
+
+
+def resolve_paths(config: Config, config_path: str | Path | None) -> GatewayPaths:
+    """[gateway] paths; relative ones are relative to the configuration file's folder."""
+    base = Path(config_path).resolve().parent if config_path else Path.cwd()
+    gateway = config.gateway
+
+    def where(text: str) -> Path:
+        path = Path(text).expanduser()
+        return path if path.is_absolute() else base / path
+
+    return GatewayPaths(
+        Path(config_path).resolve() if config_path else None,
+        where(gateway.gains_file),
+        where(gateway.log_dir),
+        where(gateway.status_file),
+    )
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+
+
+def _normal_priority() -> None:
+    """One-shot workers (the gate re-check) leave the service's real-time class, if any."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _in_fresh_process(function: Callable[..., Any], *args: Any) -> Any:
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context, initializer=_normal_priority) as pool:
+        return pool.submit(function, *args).result()
+
+
+def probe_realtime(config: Config) -> dict[str, Any]:
+    """What realtime_section achieves with the loop's settings in a process like the controller."""
+    from rtforce.gateway.controller import rt_config_of
+    from rtforce.runtime import realtime_section
+
+    with realtime_section(rt_config_of(config)) as setup:
+        pass
+    return setup.to_dict()
+
+
+class Gateway:
+    """One service run: ``check()`` then ``run()``; both raise UsageError to refuse (exit 2)."""
+
+    def __init__(
+        self,
+        config: Config,
+        config_path: str | Path | None = None,
+        *,
+        dbc: str | None = None,
+        progress: Progress | None = None,
+    ) -> None:
+        self.config = config
+        self.paths = resolve_paths(config, config_path)
+        self.dbc = dbc
+        self.progress = progress or (lambda line: print(f"rtforce gateway: {line}", flush=True))
+        self.checks: list[dict[str, str]] = []
+        self.spec: BusSpec | None = None
+        self.cert: CertifiedGains | None = None
+        self.bus: can.BusABC | None = None
+        self._state = "checking"
+        self._started = time.monotonic()
+        self._rt: dict[str, Any] | None = None
+        self._report: Any = None
+        self._faults: list[dict[str, Any]] = []
+        self._signal = 0
+        self._windows: dict[str, Any] = {"windows": 0}
+        self._controller_pid: int | None = None
+        self._gate_passed = False
+
+    # ------------------------------------------------------------------ checks
+    def _passed(self, name: str, detail: str) -> None:
+        self.checks.append({"check": name, "result": detail})
+        self.progress(f"{name}: {detail}")
+
+    def check(self, *, probe_rt: bool = False) -> None:
+        """Every start-up check that needs no controller; ``probe_rt`` adds the real-time probe."""
+        self._static_checks()
+        self._gate_check()
+        self._check_outputs()
+        if probe_rt:
+            setup = _in_fresh_process(probe_realtime, self.config)
+            self._passed("real time", setup["describe"])
+
+    def _static_checks(self) -> None:
+        """The quick ones: configuration, gains file, bus; opens the service's bus connection."""
+        self.spec = self._check_config()
+        self.cert = load_certified(self.paths.gains_file)
+        self.cert.check_for(self.config)
+        mass, spring, damper = self.cert.gains
+        self._passed(
+            "gains",
+            f"M={mass:g} K={spring:g} B={damper:g} from {self.paths.gains_file}: certificate intact "
+            f"({self.cert.hash[:19]}), certified for this configuration",
+        )
+        self.bus = self._check_bus(self.spec)
+
+    def _gate_check(self) -> None:
+        """The stability gate re-run on the gains, in a one-shot process (cvxpy never stays here)."""
+        verdict = _in_fresh_process(recheck, self.config, self.cert.gains)
+        if not verdict["accepted"]:
+            raise UsageError(
+                f"gains {self.paths.gains_file}: the stability gate rejects them now: {verdict['reason']}"
+            )
+        self._passed(
+            "gate re-check",
+            f"certified (||S||inf <= {verdict['gamma']:.4f}, "
+            f"modulus margin >= {verdict['modulus_margin']:.4f}; {verdict['check_ms']:.0f} ms)",
+        )
+        self._gate_passed = True
+
+    def _check_config(self) -> BusSpec:
+        where = self.paths.config or "defaults"
+        try:
+            spec = parse_bus_spec(self.config.gateway.bus)
+        except BusError as err:
+            raise UsageError(f"[gateway] bus: {err}") from err
+        if spec.interface == "auto":
+            raise UsageError("[gateway] bus: name the bus (socketcan:can0, socketcan:vcan0, ...), not auto")
+        if spec.interface == "virtual":
+            raise UsageError(
+                "[gateway] bus: virtual: is in-process only; the gateway needs a bus the drive shares "
+                "(socketcan:can0, ...)"
+            )
+        self._passed("config", f"{where}: valid; bus {spec}, {self.config.loop.rate_hz:g} Hz")
+        return spec
+
+    def _check_bus(self, spec: BusSpec) -> can.BusABC:
+        gateway = self.config.gateway
+        if spec.interface == "socketcan":
+            self._passed("bus", check_socketcan_up(spec.channel, gateway.bitrate, gateway.bus_wait))
+            self._passed("bit rate", check_bitrate(spec.channel, gateway.bitrate))
+            return self._open(spec)
+        bus = self._open(spec, retry_for=gateway.bus_wait)
+        self._passed("bus", f"{spec} opened")
+        self._passed("bit rate", f"not reported by the {spec.interface} interface (not checked)")
+        return bus
+
+    def _open(self, spec: BusSpec, retry_for: float = 0.0) -> can.BusABC:
+        deadline = time.monotonic() + retry_for
+        while True:
+            try:
+                return open_bus(spec)
+            except BusError as err:
+                if time.monotonic() >= deadline:
+                    raise UsageError(f"bus {spec}: {err}") from err
+            time.sleep(_CONNECT_RETRY_S)
+
+    def _check_outputs(self) -> None:
+        """Both folders writable (a probe file each; a running service's status file is left alone)."""
+        paths = self.paths
+        for key, folder in (("log_dir", paths.log_dir), ("status_file", paths.status_file.parent)):
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                probe = folder / f".rtforce-write-test-{os.getpid()}"
+                probe.write_text("")
+                probe.unlink()
+            except OSError as err:
+                raise UsageError(f"[gateway] {key}: {folder} is not writable: {err.strerror}") from None
+        self._passed(
+            "outputs", f"bus log {paths.log_dir / self.config.gateway.log_name}, status {paths.status_file}"
+        )
+
+    # ------------------------------------------------------------------ status
+    def _status(
+        self, monitor: BusMonitor | None = None, buslog: RotatingBusLog | None = None
+    ) -> dict[str, Any]:
+        seen = monitor.snapshot() if monitor else {}
+        heartbeat = seen.get("controller")
+        cert = self.cert
+        payload: dict[str, Any] = {
+            "service": "rtforce gateway",
+            "version": __version__,
+            "state": self._state,
+            "updated_utc": _utc_now(),
+            "uptime_s": round(time.monotonic() - self._started, 3),
+            "pid": os.getpid(),
+            "controller_pid": self._controller_pid,
+            "config": str(self.paths.config) if self.paths.config else None,
+            "bus": str(self.spec) if self.spec else self.config.gateway.bus,
+            "rate_hz": self.config.loop.rate_hz,
+            "cycles": heartbeat["cycle_count"] if heartbeat else 0,
+            "gains": None
+            if cert is None
+            else {
+                **dict(zip(("mass", "spring", "damper"), cert.gains, strict=True)),
+                "file": str(cert.path),
+                "hash": cert.hash,
+                "certified_for": {k: cert.certified_for.get(k) for k in ("rate_hz", "k_env", "plant_model")},
+            },
+            "heartbeat": heartbeat,
+            "telemetry": seen.get("telemetry"),
+            "drive": seen.get("drive"),
+            "last_command": seen.get("last_command"),
+            "frames": seen.get("frames"),
+            "faults": self._current_faults(seen),
+            "rt_setup": self._rt,
+            "checks": self.checks,
+        }
+        if buslog is not None:
+            payload["logs"] = {
+                "dir": str(buslog.folder),
+                "current": str(buslog.current),
+                "rotations": buslog.rotations,
+                "deleted": buslog.deleted,
+                "files": len(log_files(buslog.folder, buslog.name)),
+            }
+        if self.config.gateway.supervisor:
+            payload["supervisor"] = self._windows
+        if self._report is not None:
+            report = self._report
+            payload["cycles"] = report.cycles
+            payload["exit"] = {
+                "fault": report.fault,
+                "reason": report.exit_reason,
+                "cycles": report.cycles,
+                "frames": report.frames,
+                "loop": report.loop,
+                "rt_setup": report.rt_setup,
+                "last_cycles": report.last_cycles,
+            }
+        return payload
+
+    def _current_faults(self, seen: dict[str, Any]) -> list[dict[str, Any]]:
+        faults = list(self._faults)
+        heartbeat, drive = seen.get("controller"), seen.get("drive")
+        if heartbeat and heartbeat["fault_code"] != "none":
+            faults.append({"source": "controller", "fault": heartbeat["fault_code"], "reason": "heartbeat"})
+        if drive and drive["watchdog_tripped"]:
+            faults.append({"source": "drive", "fault": "watchdog_tripped", "reason": "PlantStatus"})
+        if heartbeat and self._state == "running" and heartbeat["age_s"] > 1.0:
+            faults.append(
+                {"source": "controller", "fault": "heartbeat_stale", "reason": f"{heartbeat['age_s']:.1f} s"}
+            )
+        return faults
+
+    def _write_status(self, monitor: BusMonitor | None = None, buslog: RotatingBusLog | None = None) -> None:
+        write_status(self.paths.status_file, self._status(monitor, buslog))
+
+    # --------------------------------------------------------------------- run
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self._signal = signum
+
+    def run(self) -> int:
+        """Run until SIGTERM/SIGINT or a controller fault; 0 stopped, 1 fault; UsageError to refuse.
+
+        The controller is spawned once the quick checks passed and compiles its law while the gate
+        re-check runs; it starts its loop only when told to ("go"), after every check passed.
+        """
+        if self.bus is None:
+            self._static_checks()
+        gateway = self.config.gateway
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        context = multiprocessing.get_context("spawn")
+        link, child = context.Pipe()
+        from rtforce.gateway.controller import controller_main
+
+        process = context.Process(
+            target=controller_main,
+            args=(
+                self.config,
+                str(self.spec),
+                self.cert.gains,
+                child,
+                self.dbc,
+                gateway.supervisor,
+                os.getpid(),
+            ),
+            name="rtforce-controller",
+        )
+        self._state = "starting"
+        outputs: tuple[Any, ...] = (None, None, None)
+        refused = None
+        try:
+            process.start()
+            child.close()
+            self._controller_pid = process.pid
+            try:
+                if not self._gate_passed:
+                    self._gate_check()
+                self._check_outputs()
+                self._write_status()
+            except UsageError as err:
+                refused = str(err)
+            if refused is not None or self._signal:
+                with contextlib.suppress(BrokenPipeError, OSError):
+                    link.send(("abort",))
+                process.join(1.0)
+                if process.is_alive():  # still compiling: it has not sent a single frame
+                    process.kill()
+                if refused is None:
+                    self._state = "stopped"
+                    self.progress("stopped before the controller started")
+            else:
+                outputs = self._start_logging()
+                link.send(("go",))
+                refused = self._serve(process, link, outputs[1], outputs[0])
+        finally:
+            self._shut_down(process, *outputs, previous)
+        if refused is not None:
+            raise UsageError(refused)
+        return self._exit_code()
+
+    def _start_logging(self) -> tuple[RotatingBusLog, BusMonitor, can.Notifier]:
+        gateway = self.config.gateway
+        buslog = RotatingBusLog(
+            self.paths.log_dir,
+            gateway.log_name,
+            max_bytes=gateway.log_max_bytes,
+            count=gateway.log_count,
+            channel=self.spec.channel.rsplit("/", 1)[-1] or "can0",
+        )
+        monitor = BusMonitor()
+        return buslog, monitor, can.Notifier(self.bus, [buslog, monitor], timeout=0.1)
+
+    def _serve(self, process, link, monitor: BusMonitor, buslog: RotatingBusLog) -> str | None:
+        """The service loop; returns a refusal message, or None once the controller has ended."""
+        interval = self.config.gateway.status_interval
+        next_status = time.monotonic()
+        rt_deadline = time.monotonic() + _RT_TIMEOUT_S
+        stop_since = last_signal = None
+        supervisor = (
+            _WindowPlanner(self.config, self.cert.gains, link) if self.config.gateway.supervisor else None
+        )
+        if supervisor is not None:
+            supervisor.fill()
+        while True:
+            now = time.monotonic()
+            if link.poll(max(0.0, min(next_status - now, 0.05))):
+                try:
+                    message = link.recv()
+                except (EOFError, OSError):  # the controller is gone without a report
+                    process.join(2.0)
+                    self._controller_gone(process)
+                    return None
+                outcome = self._handle(message, supervisor)
+                if outcome is not None:
+                    return outcome if outcome != "done" else None
+            now = time.monotonic()
+            if self._rt is None and now > rt_deadline:
+                self._faults.append(
+                    {
+                        "source": "controller",
+                        "fault": "no_start",
+                        "reason": f"not started in {_RT_TIMEOUT_S:g} s",
+                    }
+                )
+                return None
+            if self._signal and stop_since is None:
+                stop_since = now
+                self._state = "stopping"
+                self.progress(
+                    f"{signal.Signals(self._signal).name}: stopping the controller into the safe state"
+                )
+            if stop_since is not None:
+                if last_signal is None or now - last_signal >= _RESIGNAL_S:
+                    with contextlib.suppress(ProcessLookupError):
+                        if process.pid:
+                            os.kill(process.pid, signal.SIGTERM)
+                    last_signal = now
+                if now - stop_since > self.config.gateway.stop_timeout:
+                    self._faults.append(
+                        {
+                            "source": "gateway",
+                            "fault": "stop_timeout",
+                            "reason": "no safe-state report in time",
+                        }
+                    )
+                    return None
+            if not process.is_alive() and not link.poll(0):
+                self._controller_gone(process)
+                return None
+            if now >= next_status:
+                self._write_status(monitor, buslog)
+                next_status = max(next_status + interval, now)
+
+    def _controller_gone(self, process) -> None:
+        if self._signal and process.exitcode == -signal.SIGTERM and self._state != "running":
+            self._state = "stopped"  # SIGTERM came while it was still starting: it never sent a command
+            return
+        self._faults.append(
+            {"source": "controller", "fault": "died", "reason": f"exit code {process.exitcode}"}
+        )
+
+    def _handle(self, message: Any, supervisor: _WindowPlanner | None) -> str | None:
+        """One message from the controller; 'done' at its end, a refusal message, or None."""
+        if isinstance(message, tuple) and message:
+            kind = message[0]
+            if kind == "rt":
+                self._rt = message[1]
+                self._passed("real time", self._rt["describe"])
+            elif kind == "refused":
+                self._state = "refused"
+                return message[1]
+            elif kind == "stopped":
+                self._state = "stopped"
+                self.progress(message[1])
+                return "done"
+            elif kind == "ready":
+                self._state = "running"
+                self.progress(
+                    f"running: controller pid {message[1]}, {self.config.loop.rate_hz:g} Hz on {self.spec}; "
+                    f"status {self.paths.status_file}"
+                )
+            elif kind == "report":
+                self._report = message[1]
+                return "done"
+        elif supervisor is not None:
+            self._windows = supervisor.scored(message)
+        return None
+
+    def _shut_down(self, process, buslog, monitor, notifier, previous) -> None:
+        if notifier is not None and self._report is not None:
+            # the controller's final heartbeat is its last frame: log up to it, not the plant's
+            # frames while the controller process exits
+            monitor.final_status.wait(_LAST_FRAMES_S)
+            self._stop_logging(notifier, buslog)
+        if process.pid is not None:
+            process.join(self.config.gateway.stop_timeout)
+            if process.is_alive():
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(process.pid, signal.SIGTERM)
+                process.join(self.config.gateway.stop_timeout)
+            if process.is_alive():
+                process.kill()
+                process.join(5.0)
+        if notifier is not None and self._report is None:
+            time.sleep(0.3)  # whatever the controller still sent
+            self._stop_logging(notifier, buslog)
+        self.bus.shutdown()
+        report = self._report
+        if report is not None:
+            self._state = "stopped" if report.fault in ("none", "user_stop") else "safe"
+        elif self._state not in ("refused", "stopped"):
+            self._state = "failed"
+        if report is not None:
+            self.progress(
+                f"{self._state}: {report.cycles} cycles, {report.fault}: {report.exit_reason}; 0 V commanded"
+            )
+        with contextlib.suppress(OSError):
+            self._write_status(monitor, buslog)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    @staticmethod
+    def _stop_logging(notifier: can.Notifier, buslog: RotatingBusLog) -> None:
+        time.sleep(0.05)
+        notifier.stop()
+        buslog.stop()
+
+    def _exit_code(self) -> int:
+        report = self._report
+        if report is None:
+            return EXIT_STOPPED if self._state == "stopped" and not self._faults else EXIT_FAULT
+        if report.fault == "user_stop" or (report.fault == "none" and self._signal):
+            return EXIT_STOPPED
+        print(
+            f"rtforce gateway: safe state after {report.cycles} cycles: {report.fault}: {report.exit_reason}",
+            file=sys.stderr,
+        )
+        return EXIT_FAULT
+
+
+class _WindowPlanner:
+    """The supervisor of a gateway: the profile in windows of the certified gains, each scored."""
+
+    AHEAD = 2
+
+    def __init__(self, config: Config, gains: tuple[float, float, float], link) -> None:
+        from rtforce.laws import impedance_coefficients
+
+        self.config = config
+        self.gains = tuple(float(g) for g in gains)
+        self.link = link
+        self.window = round(config.reference.window * config.loop.rate_hz)
+        self.impedance = tuple(impedance_coefficients(*self.gains, config.loop.ts).tolist())
+        self.tag = 0
+        self.pending = 0
+        self.summary: dict[str, Any] = {"windows": 0, "window_s": config.reference.window}
+
+    def fill(self) -> None:
+        from rtforce.protocol import Segment
+
+        while self.pending < self.AHEAD:
+            self.tag += 1
+            with contextlib.suppress(BrokenPipeError, OSError):
+                self.link.send(Segment("run", self.gains, self.window, self.tag, impedance=self.impedance))
+            self.pending += 1
+
+    def scored(self, result: Any) -> dict[str, Any]:
+        from rtforce.metrics import metrics_to_json, tracking_metrics_of
+        from rtforce.protocol import SegmentResult
+
+        if not isinstance(result, SegmentResult):
+            return self.summary
+        if result.segment.kind == "run":
+            self.pending -= 1
+            if len(result.force) < self.window:  # cut short by the stop: not comparable
+                self.summary = {**self.summary, "partial_samples": len(result.force)}
+                return self.summary
+            config = self.config
+            metrics = tracking_metrics_of(result.force, result.reference, result.mode, config.loop.ts, config)
+            last = metrics_to_json({key: value[0] for key, value in metrics.items()})
+            worst = self.summary.get("worst_fitness")
+            self.summary = {
+                **self.summary,
+                "windows": self.summary["windows"] + 1,
+                "last": last,
+                "worst_fitness": last["fitness"] if worst is None else max(worst, last["fitness"] or 0.0),
+                "missed_measurements": self.summary.get("missed_measurements", 0)
+                + int((~result.fresh.astype(bool)).sum()),
+            }
+            self.fill()
+        return self.summary

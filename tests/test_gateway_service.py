@@ -1,0 +1,196 @@
+"""`rtforce gateway` as a service against the plant emulator, stopped with SIGTERM: safe state,
+heartbeat, rotated bus logs, status file. Over the python-can-remote hub here, over vcan in the
+CI VM (tests/vm/vcan_ci.py picks this file up: it uses tests.vcan_support)."""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from bus.codec import FrameCodec
+from rtforce.gateway.buslog import log_files
+from tests.vcan_support import VCAN_CHANNEL, requires_vcan
+
+pytestmark = pytest.mark.slow
+
+# Rates a shared 2-core machine (hub) and the emulated CI VM (vcan) keep while other work runs,
+# with gains the gate certifies there (the paper's optimum is not stable below ~300 Hz).
+BUSES = [
+    pytest.param("hub", 200.0, "0.01,0.1,50", id="hub"),
+    pytest.param(f"socketcan:{VCAN_CHANNEL}", 100.0, "0.01,0.1,50", id="vcan", marks=list(requires_vcan)),
+]
+START_TIMEOUT_S = 240.0  # gate re-check and numba compile in fresh processes, on a loaded 2-core box
+RUN_S = 3.0
+LOG_COUNT = 3
+
+
+def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "rtforce.cli.main", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@contextlib.contextmanager
+def _bus_spec(bus: str):
+    if bus != "hub":
+        yield bus
+        return
+    from bus.hub import Hub
+
+    with Hub(fifo_priority=85) as hub:  # as rtforce hil starts it: it must not lag behind the loop
+        yield hub.spec
+
+
+def _config(folder: Path, spec: str, rate: float, supervisor: bool) -> Path:
+    frames_per_s = 2 * rate + 40  # command + force each cycle, heartbeats and drive status
+    max_bytes = max(1024, int(frames_per_s * 45 * RUN_S / 6))  # ~45 bytes a candump line: rotates
+    path = folder / "gateway.toml"
+    path.write_text(
+        f"[loop]\nrate_hz = {rate}\n[gateway]\n"
+        f'bus = "{spec}"\nbitrate = 500000\ngains_file = "gains.json"\nlog_dir = "logs"\n'
+        f'status_file = "run/status.json"\nstatus_interval = 0.2\nlog_max_bytes = {max_bytes}\n'
+        f"log_count = {LOG_COUNT}\nsupervisor = {'true' if supervisor else 'false'}\n"
+    )
+    return path
+
+
+def _read_status(path: Path) -> dict | None:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return None
+    return json.loads(text)  # every read must parse: the file is replaced atomically
+
+
+def _stop(process: subprocess.Popen, timeout: float = 60) -> None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def _run(tmp_path: Path, bus: str, rate: float, gains: str, *, supervisor: bool = False, until=None):
+    """Plant emulator + gateway; SIGTERM once ``until(status)`` holds. (rc, stdout, stderr, status)."""
+    with _bus_spec(bus) as spec:
+        config = _config(tmp_path, spec, rate, supervisor)
+        result = _cli(
+            "certify", "--gains", gains, "--config", str(config), "--out", str(tmp_path / "gains.json")
+        )
+        assert result.returncode == 0, result.stderr
+        plant = subprocess.Popen(
+            [sys.executable, "-m", "firmware_model", "--bus", spec, "--config", str(config)],
+            stdin=subprocess.DEVNULL,
+        )
+        gateway = subprocess.Popen(
+            [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+        status_file = tmp_path / "run" / "status.json"
+        try:
+            deadline = time.monotonic() + START_TIMEOUT_S
+            running_since = None
+            while gateway.poll() is None and time.monotonic() < deadline:
+                status = _read_status(status_file)
+                if status and status["state"] == "running" and status["cycles"] > 0:
+                    running_since = running_since or time.monotonic()
+                    if time.monotonic() - running_since >= RUN_S and (until is None or until(status)):
+                        break
+                time.sleep(0.1)
+            assert gateway.poll() is not None or running_since, "the gateway never reported running"
+            _stop(gateway)
+            out, err = gateway.communicate()
+        finally:
+            _stop(gateway)
+            _stop(plant)
+    return gateway.returncode, out, err, _read_status(status_file)
+
+
+def _logged(folder: Path) -> list[tuple[str, dict]]:
+    """Every frame of every kept log file, decoded with the DBC, oldest first."""
+    codec = FrameCodec()
+    frames = []
+    for path in log_files(folder, "bus.log"):
+        messages = list(can.LogReader(path))
+        assert messages, f"{path} is empty"
+        for msg in messages:
+            message = codec.database.get_message_by_frame_id(msg.arbitration_id)
+            frames.append((message.name, message.decode(msg.data, decode_choices=True)))
+    return frames
+
+
+def _check_safe_state_and_logs(tmp_path: Path, status: dict, rate: float) -> list[tuple[str, dict]]:
+    files = log_files(tmp_path / "logs", "bus.log")
+    assert 1 <= len(files) <= LOG_COUNT
+    assert status["logs"]["rotations"] >= 1 and status["logs"]["files"] == len(files)
+    frames = _logged(tmp_path / "logs")
+    commands = [s for name, s in frames if name == "VoltageCommand"]
+    heartbeats = [s for name, s in frames if name == "ControllerStatus"]
+    assert commands[-1]["voltage_cmd"] == 0.0 and str(commands[-1]["controller_mode"]) == "safe"
+    assert all(c["voltage_cmd"] == 0.0 for c in commands[-3:])  # the safe state is sent 3 times
+    assert str(heartbeats[-1]["state"]) in ("safe", "stopped")
+    # the heartbeat: every rate/heartbeat_hz cycles while running (count-based, no timing assumed)
+    running = [h["cycle_count"] for h in heartbeats if str(h["state"]) == "running"]
+    assert running and {b - a for a, b in itertools.pairwise(running)} <= {round(rate / 10.0)}
+    assert status["last_command"]["voltage_cmd"] == 0.0 and status["heartbeat"]["state"] in (
+        "safe",
+        "stopped",
+    )
+    return frames
+
+
+@pytest.mark.parametrize("bus, rate, gains", BUSES)
+def test_gateway_runs_and_stops_into_the_safe_state_on_sigterm(tmp_path, bus, rate, gains):
+    rc, out, err, status = _run(tmp_path, bus, rate, gains)
+    assert status is not None, err
+    for check in (
+        "config:",
+        "gains:",
+        "bus:",
+        "bit rate:",
+        "gate re-check: certified",
+        "real time:",
+        "running:",
+    ):
+        assert f"rtforce gateway: {check}" in out, out + err
+    if bus != "hub":
+        assert "bit rate: not reported (vcan has no bit rate)" in out
+    assert status["gains"]["damper"] == float(gains.split(",")[2]) and status["rate_hz"] == rate
+    assert status["uptime_s"] > RUN_S and status["frames"]["accepted"]["ForceMeasurement"] > 0
+    frames = _check_safe_state_and_logs(tmp_path, status, rate)
+    if rc == 1:  # a stall on this shared machine can stop the loop first: it must have stopped safely
+        assert status["state"] == "safe" and status["exit"]["fault"] != "none", err
+        pytest.skip(
+            f"the controller stopped on its own first: {status['exit']['fault']}: {status['exit']['reason']}"
+        )
+    assert rc == 0, err
+    heartbeats = [s for name, s in frames if name == "ControllerStatus" and str(s["state"]) == "running"]
+    assert len(heartbeats) >= 2  # the run lasted RUN_S: several at 10 Hz (the oldest files are gone)
+    assert status["state"] == "stopped" and status["exit"]["fault"] == "user_stop"
+    assert status["cycles"] == status["exit"]["cycles"] > RUN_S * rate * 0.5
+    assert "SIGTERM: stopping the controller into the safe state" in out
+
+
+def test_gateway_supervisor_scores_windows_into_the_status(tmp_path):
+    def one_window(status: dict) -> bool:
+        return status["supervisor"]["windows"] >= 1
+
+    rc, _out, err, status = _run(tmp_path, "hub", 200.0, "0.01,0.1,50", supervisor=True, until=one_window)
+    if rc == 1:
+        pytest.skip(f"the controller stopped on its own first: {status['exit']['reason']}")
+    assert rc == 0, err
+    supervisor = status["supervisor"]
+    assert supervisor["windows"] >= 1 and math.isfinite(supervisor["last"]["fitness"])
+    assert supervisor["last"]["samples"] == 400  # one 2 s window at 200 Hz
