@@ -37,7 +37,7 @@ from typing import Any
 
 from rtforce import __version__
 from rtforce.config import Config, render_config
-from rtforce.errors import UsageError
+from rtforce.errors import RtforceError, UsageError
 from rtforce.runtime import LoopStatistics, RtConfig, measure_bare_timer
 
 __all__ = [
@@ -162,13 +162,16 @@ def plant_on_thread(config: Config, spec: str) -> Iterator[dict[str, Any]]:
     thread = threading.Thread(target=body, name="rtforce-bench-plant", daemon=True)
     thread.start()
     try:
-        yield {"plant": "thread of the bench process (shares the GIL with the loop; no spin)"}
+        yield {
+            "plant": "thread of the bench process (shares the GIL with the loop; no spin)",
+            "alive": thread.is_alive,
+        }
     finally:
         node.request_stop()
         thread.join(_PLANT_STOP_TIMEOUT_S)
         bus.shutdown()
     if failure:
-        raise RuntimeError(f"the plant thread failed: {failure[0]!r}") from failure[0]
+        raise RtforceError(f"the plant thread failed: {failure[0]!r}") from failure[0]
 
 
 @contextlib.contextmanager
@@ -183,7 +186,10 @@ def _plant_process(config: Config, spec: str) -> Iterator[dict[str, Any]]:
         ]  # fmt: skip
         plant = subprocess.Popen(command, start_new_session=True, stdin=subprocess.DEVNULL)
         try:
-            yield {"plant": f"process (python -m firmware_model, pid {plant.pid})"}
+            yield {
+                "plant": f"process (python -m firmware_model, pid {plant.pid})",
+                "alive": lambda: plant.poll() is None,
+            }
         finally:
             if plant.poll() is None:
                 plant.send_signal(signal.SIGTERM)
@@ -194,7 +200,7 @@ def _plant_process(config: Config, spec: str) -> Iterator[dict[str, Any]]:
                     plant.wait()
 
 
-def _wait_for_plant(bus: Any, frame_id: int, timeout_s: float) -> None:
+def _wait_for_plant(bus: Any, frame_id: int, timeout_s: float, alive: Callable[[], bool]) -> None:
     """Block until the plant's first force frame (its start-up takes seconds as a process)."""
     from bus.errors import BusUnavailableError
 
@@ -203,6 +209,8 @@ def _wait_for_plant(bus: Any, frame_id: int, timeout_s: float) -> None:
         msg = bus.recv(timeout=min(left, 0.5))
         if msg is not None and msg.arbitration_id == frame_id:
             return
+        if not alive():
+            raise RtforceError("the plant emulator stopped before it sent a force frame")
     raise BusUnavailableError(f"no force frame from the plant emulator within {timeout_s:g} s")
 
 
@@ -271,7 +279,8 @@ def _loop(
         )
         node.stats = LoopStatistics(_capacity(rate, duration_s), rate_hz=rate)
         with plant(config, spec) as plant_info:
-            _wait_for_plant(bus, codec.message("ForceMeasurement").frame_id, _PLANT_START_TIMEOUT_S)
+            force_id = codec.message("ForceMeasurement").frame_id
+            _wait_for_plant(bus, force_id, _PLANT_START_TIMEOUT_S, plant_info["alive"])
             load = _loadavg()
             started = time.monotonic()
             report = node.run()

@@ -169,13 +169,15 @@ def test_bench_timing_is_sane_on_a_loaded_machine(bench_output):
         (["--bus", "nosuch:x"], "nosuch"),
         (["--plot", "out.jpg"], "--plot"),
         (["--config", "/nonexistent.toml"], "nonexistent"),
+        (["--bus", "remote:ws://127.0.0.1:1/", "--duration", "0.1"], "hub"),  # no hub there
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(args, fragment, capsys):
     assert main(["bench", *args]) == 2
     err = capsys.readouterr().err
     assert fragment in err and "Traceback" not in err
-    assert len(err.strip().splitlines()) == 1, err
+    errors = [line for line in err.strip().splitlines() if not line.startswith("[bench] ")]
+    assert len(errors) == 1 and errors[0].startswith("rtforce bench: error: "), err
 
 
 @pytest.mark.skipif(vcan_available(), reason="vcan0 exists here")

@@ -8,7 +8,7 @@ import math
 import sys
 
 from rtforce.cli.common import add_config_argument, config_from_args, write_json
-from rtforce.errors import UsageError
+from rtforce.errors import RtforceError, UsageError
 
 __all__ = ["register"]
 
@@ -67,6 +67,11 @@ def _run(args: argparse.Namespace) -> int:
         document, runs = run_bench(config, targets, rates, duration, progress=_progress)
     except BusError as err:
         raise UsageError(str(err)) from err
+    except UsageError:
+        raise
+    except RtforceError as err:  # the plant emulator failed: not the user's input
+        print(f"rtforce bench: error: {err}", file=sys.stderr)
+        return 1
     out = sys.stderr if args.json == "-" else sys.stdout
     print(format_bench_table(document["runs"], markdown=args.markdown), file=out)
     load = document["loadavg_before"], document["loadavg_after"]
