@@ -60,10 +60,10 @@ def test_a_5ms_stall_in_the_control_step_is_counted_and_skipped(monkeypatch):
     law = node.loop.cycle
     stall_at = 400
 
-    def cycle_with_stall(force: float, position: float, fresh: bool):
+    def cycle_with_stall(*args, **kwargs):
         if node.loop.sample == stall_at:
             time.sleep(5e-3)  # inside the control step: exec_us sees it
-        return law(force, position, fresh)
+        return law(*args, **kwargs)
 
     node.loop.cycle = cycle_with_stall
     try:
