@@ -527,7 +527,8 @@ class FaultyBus(can.BusABC):
         return min(times) if times else None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        deadline = None if timeout is None else self._clock() + round(timeout * _NS)
+        # timeouts on the monotonic clock; release times on the fault clock (injectable)
+        deadline = None if timeout is None else time.monotonic_ns() + round(timeout * _NS)
         polled = False  # with the deadline passed, the inner bus is still asked once
         while True:
             now = self._clock()
@@ -535,11 +536,12 @@ class FaultyBus(can.BusABC):
             self._push(self._rx_heap, self._rx.release_held(now))
             if self._rx_heap and self._rx_heap[0][0] <= now:
                 return heapq.heappop(self._rx_heap)[2], False
-            if deadline is not None and now >= deadline and polled:
+            left = None if deadline is None else deadline - time.monotonic_ns()
+            if left is not None and left <= 0 and polled:
                 return None, False
-            wait_until = [t for t in (deadline, self._next_event()) if t is not None]
-            wait = None if not wait_until else max(0, min(wait_until) - now) / _NS
-            msg = self.inner.recv(timeout=wait)
+            event = self._next_event()
+            waits = [w for w in (left, None if event is None else event - now) if w is not None]
+            msg = self.inner.recv(timeout=max(0, min(waits)) / _NS if waits else None)
             polled = msg is None
             if msg is not None:
                 now, t = self._now()

@@ -241,7 +241,7 @@ class SafetyConfig:
         100.0, _range(0.0, 838.0, open_lo=True), "|force reading| above this (N) -> sensor_fault"
     )
     stuck_cycles: int = _spec(
-        5, _range(1, 100000), "force reading unchanged for this many fresh cycles while the commands..."
+        3, _range(1, 100000), "force reading unchanged for this many fresh cycles while the commands..."
     )
     stuck_motion: float = _spec(
         0.5, _range(0.0, open_lo=True), "...should have moved it this much (N, nominal plant) -> sensor_fault"

@@ -88,8 +88,12 @@ class ControllerNode:
         gains: tuple[float, float, float],
         codec: FrameCodec | None = None,
         duration: float | None = None,
+        stream_every: int | None = None,
     ) -> None:
+        """``stream_every``: hand a running segment over in pieces of this many samples (the
+        supervisor joins them), so that a killed controller loses at most the last piece."""
         self.config = config
+        self._stream_every = stream_every
         self.bus = bus
         self.link = link
         self.mode = mode
@@ -134,6 +138,7 @@ class ControllerNode:
         self._stuck_run = 0
         self._stuck_push = 0.0
         self._u_prev1 = self._u_prev2 = 0.0  # commands of the last two cycles
+        self._prev_latched = False  # the previous cycle's frame showed the command before latched
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -273,6 +278,12 @@ class ControllerNode:
         elif not self._stop_requested:
             self.loop.begin_hold()
 
+    def _send_piece(self) -> None:
+        try:
+            self.link.send(self.loop.piece())
+        except (BrokenPipeError, OSError) as err:
+            raise _Stopped("supervisor_lost", f"the supervisor link closed: {err}") from None
+
     def _close_segment(self) -> None:
         result = self.loop.finish()
         if self.link is not None:
@@ -296,10 +307,11 @@ class ControllerNode:
                 "([safety] force_limit)",
             )
         if force == self._last_reading:
-            # the command sent two cycles ago acted over the interval that ends at this reading;
-            # count the readings it should have moved (as the wire carried it: 0 V stays put)
+            # the command sent two cycles ago acted over the interval that ends at this reading
+            # (if the drive latched it: the last frame said so); count the readings it should
+            # have moved, as the wire carried it (0 V stays put)
             push = abs(round(self._u_prev2 / self._volt_step)) * self._volt_step * self._force_per_volt
-            if push > 0.0:
+            if push > 0.0 and self._prev_latched:
                 self._stuck_run += 1
                 self._stuck_push += push
             if self._stuck_run >= safety.stuck_cycles and self._stuck_push >= safety.stuck_motion:
@@ -313,12 +325,12 @@ class ControllerNode:
             self._stuck_run, self._stuck_push = 0, 0.0
         self._last_reading = force
 
-    def _command_in_time(self, applied_counter: int) -> bool:
+    def _command_in_time(self, latched: bool) -> bool:
         """Did the drive latch our last command at this tick? If it was lost or late, the drive
         applies 0 V (``[firmware] missing_command = "zero"``) or the command before (``hold``)
         over this interval; when that differs from what we sent, the law's prediction is off by
         it, and this cycle holds (0 V) instead of acting on a wrong prediction."""
-        if self._last_counter < 0 or applied_counter == self._last_counter:
+        if self._last_counter < 0 or latched:
             return True
         step = self._volt_step
         instead = 0.0 if self._drive_zero_when_missing else self._u_prev2
@@ -351,7 +363,9 @@ class ControllerNode:
             self._misses = 0
             force, position = float(frame.signals["force"]), float(frame.signals["position"])
             self._check_reading(force, position)
-            in_time = self._command_in_time(int(frame.signals["applied_command_counter"]))
+            latched = int(frame.signals["applied_command_counter"]) == self._last_counter
+            in_time = self._command_in_time(latched)
+            self._prev_latched = latched
         else:
             self._misses += 0 if excused else 1
             if self._misses >= self.config.runtime.force_timeout_periods:
@@ -361,6 +375,7 @@ class ControllerNode:
                     f"({1e3 * self._misses / self.config.loop.rate_hz:g} ms)",
                 )
             force = position = 0.0
+            self._prev_latched = False
         self._track_quality(not (fresh and in_time) and not excused)
         if self._plant_watchdog:
             raise _Stopped("plant_watchdog", "the drive reported its command watchdog tripped")
@@ -380,6 +395,8 @@ class ControllerNode:
             self._close_segment()
             self._next_segment(wait=wait)
         elif self.loop.sample % self._heartbeat_every == 0:
+            if self._stream_every and self.loop.unhanded >= self._stream_every and self.link is not None:
+                self._send_piece()
             self._poll_link()
             if self._stop_requested and self.loop.segment is not None and self.loop.segment.kind == "hold":
                 self._close_segment()

@@ -40,6 +40,8 @@ class ControlLoop:
         self.last_command = 0.0
         self.last_mode = MODE_SAFE
         self._hold_tag = -1
+        self._rebase_pending = False
+        self._handed = 0  # samples of the current segment already handed over as pieces
         self._alloc(1)
 
     def _alloc(self, n: int) -> None:
@@ -62,9 +64,11 @@ class ControlLoop:
             else:
                 self.imp = self.system.impedance(*segment.gains)
             self.gains = segment.gains
-        rebase_state(self.state, self.last_position)
+        # rebased on the first fresh sample of the segment, as the offline simulator does
+        self._rebase_pending = True
         self.segment = segment
         self.index = 0
+        self._handed = 0
         self.start_sample = self.sample
         self._alloc(segment.samples + 2)
         if segment.kind in ("run", "evaluate"):
@@ -83,6 +87,9 @@ class ControlLoop:
         if fresh:
             self.last_force, self.last_position = force, position
         if fresh and act:
+            if self._rebase_pending:
+                rebase_state(self.state, position)
+                self._rebase_pending = False
             u, mode = controller_step(
                 self.state, self.imp, self.system.loop, force, position, self._ref[i], self._ref[i + 2]
             )
@@ -103,23 +110,40 @@ class ControlLoop:
         command in time, so the prediction is off): recorded, and 0 V as for a missing one."""
         return self.cycle(force, position, True, act=False)
 
+    def _result(self, segment: Segment, end: int, final: bool) -> SegmentResult:
+        start = self._handed
+        self._handed = end
+        return SegmentResult(
+            segment=segment,
+            start_sample=self.start_sample + start,
+            reference=self._ref[start:end].copy(),
+            force=self._force[start:end].copy(),
+            position=self._position[start:end].copy(),
+            command=self._command[start:end].copy(),
+            mode=self._mode[start:end].copy(),
+            fresh=self._fresh[start:end].copy(),
+            final=final,
+        )
+
+    def piece(self) -> SegmentResult:
+        """The samples of the running segment not handed over yet (``final=False``)."""
+        assert self.segment is not None
+        return self._result(self.segment, self.index, final=False)
+
+    @property
+    def unhanded(self) -> int:
+        """Samples of the running segment not handed over yet."""
+        return self.index - self._handed if self.segment is not None else 0
+
     def finish(self) -> SegmentResult:
-        """Close the current segment (possibly early) and hand over its samples."""
+        """Close the current segment (possibly early) and hand over its samples (those not
+        handed over as pieces already); ``segment.samples`` is the segment's whole length."""
         assert self.segment is not None
         n = self.index
         segment = self.segment
         if n != segment.samples:
             segment = dataclasses.replace(segment, samples=max(n, 1))
-        result = SegmentResult(
-            segment=segment,
-            start_sample=self.start_sample,
-            reference=self._ref[:n].copy(),
-            force=self._force[:n].copy(),
-            position=self._position[:n].copy(),
-            command=self._command[:n].copy(),
-            mode=self._mode[:n].copy(),
-            fresh=self._fresh[:n].copy(),
-        )
+        result = self._result(segment, n, final=True)
         self.segment = None
         return result
 

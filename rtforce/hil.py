@@ -44,6 +44,7 @@ __all__ = ["HilOptions", "run_hil"]
 Progress = Callable[[str], None]
 _PLANT_START_TIMEOUT_S = 30.0
 _STOP_TIMEOUT_S = 15.0
+_STREAM_SAMPLES = 1000  # a long segment reaches the supervisor in pieces of this many samples
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,9 @@ def controller_main(
         print(f"rtforce control: error: {err}", file=sys.stderr)
         return
     try:
-        node = ControllerNode(config, bus, link, mode=mode, gains=gains, codec=codec)
+        node = ControllerNode(
+            config, bus, link, mode=mode, gains=gains, codec=codec, stream_every=_STREAM_SAMPLES
+        )
         if pending:
             node.request_stop(pending[0])
         report = node.run()
@@ -176,24 +179,34 @@ class _PlantWatch(can.Listener):
         from bus.codec import FrameReceiver
 
         self._rx = FrameReceiver(["PlantStatus"])
-        self._safe = threading.Event()
+        self._changed = threading.Condition()
+        self._seen = 0
         self.status: dict[str, Any] = {}
 
     def on_message_received(self, msg: can.Message) -> None:
         frame = self._rx.accept(msg)
         if frame is None:
             return
-        self.status = {
-            "state": str(frame.signals["state"]),
-            "watchdog_tripped": bool(frame.signals["watchdog_tripped"]),
-            "applied_voltage": float(frame.signals["applied_voltage"]),
-        }
-        if self.status["watchdog_tripped"] or self.status["state"] in ("watchdog_fault", "stopped"):
-            self._safe.set()
+        with self._changed:
+            self.status = {
+                "state": str(frame.signals["state"]),
+                "watchdog_tripped": bool(frame.signals["watchdog_tripped"]),
+                "applied_voltage": float(frame.signals["applied_voltage"]),
+            }
+            self._seen += 1
+            self._changed.notify_all()
 
     def wait_safe(self, timeout: float) -> bool:
-        """True once the drive reported 0 V for good (watchdog tripped or stopped)."""
-        return self._safe.wait(timeout)
+        """True once a status sent from now on shows the drive at 0 V for good: watchdog
+        tripped, stopped, or never started (no command ever latched)."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            seen = self._seen
+            while (left := deadline - time.monotonic()) > 0:
+                self._changed.wait(left)
+                if self._seen > seen and self.status["state"] != "running":
+                    return True
+        return False
 
 
 @contextlib.contextmanager

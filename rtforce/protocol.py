@@ -52,6 +52,9 @@ class SegmentResult:
     command: np.ndarray
     mode: np.ndarray
     fresh: np.ndarray  # True where a new measurement arrived for the cycle
+    # False: a piece of a segment still running (ControllerNode streams long segments so that a
+    # killed controller loses at most the last piece); the supervisor joins the pieces
+    final: bool = True
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ in the offline tuner.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -49,6 +50,17 @@ class _Collector:
     report: ControllerReport | None = None
 
 
+def _joined(pieces: list[SegmentResult]) -> SegmentResult:
+    """One segment's pieces as one result (the last piece's segment, the first's start)."""
+    arrays = {
+        name: np.concatenate([getattr(p, name) for p in pieces])
+        for name in ("reference", "force", "position", "command", "mode", "fresh")
+    }
+    return SegmentResult(
+        segment=pieces[-1].segment, start_sample=pieces[0].start_sample, final=True, **arrays
+    )
+
+
 class ControllerGone(Exception):
     """The controller stopped (fault or exit) before the plan was done."""
 
@@ -60,6 +72,7 @@ class Supervisor:
         self.progress = progress or (lambda _line: None)
         self.collected = _Collector()
         self._tag = 0
+        self._pieces: list[SegmentResult] = []  # of the segment still running
 
     # --------------------------------------------------------------- link
     def _send(self, kind: str, gains: tuple[float, float, float], samples: int, **where: int) -> int:
@@ -83,8 +96,25 @@ class Supervisor:
         if isinstance(message, ControllerReport):
             self.collected.report = message
             raise ControllerGone(message.exit_reason)
+        if not message.final:
+            self._pieces.append(message)
+            return None
+        if self._pieces:
+            message = _joined([*self._pieces, message])
+            self._pieces = []
         self.collected.segments.append(message)
         return message
+
+    def _keep_pieces(self) -> None:
+        """The controller is gone in the middle of a segment: keep what it streamed of it."""
+        if self._pieces:
+            joined = _joined(self._pieces)
+            self._pieces = []
+            self.collected.segments.append(
+                dataclasses.replace(
+                    joined, segment=dataclasses.replace(joined.segment, samples=len(joined.force))
+                )
+            )
 
     def _await_tag(self, tag: int) -> SegmentResult:
         while True:
@@ -102,6 +132,7 @@ class Supervisor:
                 self._receive(timeout=max(0.0, deadline - time.monotonic()))
             except ControllerGone:
                 break
+        self._keep_pieces()
         return self.collected.report
 
     # ---------------------------------------------------------------- jobs

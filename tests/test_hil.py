@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import can
 import numpy as np
 import pytest
 
@@ -128,15 +129,12 @@ def test_bus_log_decodes_with_cantools_and_equals_the_traces(tmp_path):
     ).stdout
     lines = [line for line in decoded.splitlines() if "#" in line or "::" in line]
     assert lines and all("Unknown frame id" not in line for line in decoded.splitlines())
-    commands = [line for line in decoded.splitlines() if "VoltageCommand(" in line]
-    voltages = []
-    for line in decoded.splitlines():
-        if "voltage_cmd:" in line:
-            voltages.append(float(line.split("voltage_cmd:")[1].split()[0].rstrip(",")))
-    forces = [float(line.split("force:")[1].split()[0]) for line in decoded.splitlines() if " force:" in line]
+    # a lockstep command re-sent after a late answer is the very same frame, and the plant's
+    # repeated answer carries the same sample: each counts once
+    voltages, forces = _wire_samples(out / "bus.log")
     traces = read_traces(out)
     n = len(traces["command"])
-    assert len(commands) >= n
+    assert len(voltages) >= n
     np.testing.assert_allclose(voltages[:n], np.round(traces["command"] / 1e-3) * 1e-3, atol=5e-7)
     # the plant repeats its first sample until the first command arrives: find where the run starts
     decoded_forces = np.array(forces)
@@ -146,6 +144,28 @@ def test_bus_log_decodes_with_cantools_and_equals_the_traces(tmp_path):
         if np.allclose(decoded_forces[i : i + n], traces["force"], atol=5e-9)
     ]
     assert starts, "the force trace does not appear in the bus log"
+
+
+def _wire_samples(log) -> tuple[list[float], list[float]]:
+    """Commanded voltages and measured forces in bus.log, re-sent frames and repeated answers once."""
+    from bus.codec import FrameCodec
+
+    codec = FrameCodec()
+    command, measurement = codec.message("VoltageCommand"), codec.message("ForceMeasurement")
+    voltages, forces = [], []
+    last_command = last_sample = None
+    for msg in can.LogReader(str(log)):
+        if msg.arbitration_id == command.frame_id:
+            if bytes(msg.data) != last_command:
+                voltages.append(command.decode(bytes(msg.data))["voltage_cmd"])
+            last_command = bytes(msg.data)
+        elif msg.arbitration_id == measurement.frame_id:
+            signals = measurement.decode(bytes(msg.data))
+            sample = (signals["force"], signals["position"], signals["applied_command_counter"])
+            if sample != last_sample:
+                forces.append(signals["force"])
+            last_sample = sample
+    return voltages, forces
 
 
 @pytest.mark.parametrize(
