@@ -103,16 +103,22 @@ def test_realtime_run_uses_separate_processes_and_tracks_like_the_simulator(tmp_
 
 
 def test_lockstep_online_tuning_matches_the_offline_tuner(tmp_path):
-    """Chained evaluation: the online learning period and the offline tuner agree exactly."""
+    """Chained evaluation (the default): the online learning period and the offline tuner agree
+    exactly, gate included. 6 x 4 particles: enough windows that end away from rest, where a
+    rebase on the wrong sample at a window boundary shows."""
     config_file = tmp_path / "tune.toml"
-    config_file.write_text(WIRE_TOML + '[pso]\nparticles = 4\niterations = 3\nevaluation = "chained"\n')
+    config_file.write_text(WIRE_TOML + '[pso]\nparticles = 6\niterations = 4\nevaluation = "chained"\n')
     out = tmp_path / "tune"
-    result = rtforce("hil", "--mode", "lockstep", "--tune", "--seed", "1", "--no-gate",
+    result = rtforce("hil", "--mode", "lockstep", "--tune", "--seed", "1",
                      "--report", str(out), "--config", str(config_file))  # fmt: skip
     assert result.returncode == 0, result.stderr
     online = read_report(out)["tune"]
-    offline = tune_offline(build_system(load_config(config_file)), seed=1)
-    assert online["particles_evaluated"] == offline.evaluations == 12
+    config = load_config(config_file)
+    from rtforce.stability import make_gate_screen
+
+    offline = tune_offline(build_system(config), seed=1, screen=make_gate_screen(config))
+    assert online["particles_evaluated"] == offline.evaluations == 24
+    assert online["rejected"] == offline.rejected
     assert online["history"] == offline.history
     assert online["best_fitness"] == offline.best_fitness
 
