@@ -416,3 +416,15 @@ def test_networkd_files_define_vcan0_and_can0_at_the_configured_bit_rate():
     assert bitrate == load_config(DEPLOY / "etc" / "gateway.toml").gateway.bitrate
     assert set(can0["CAN"]) <= {"BitRate", "SamplePoint", "RestartSec", "TripleSampling", "Termination"}
     assert load_config(DEPLOY / "etc" / "gateway.toml").gateway.bus == "socketcan:can0"
+
+
+def test_the_gateway_side_never_imports_cvxpy():
+    """The service and its controller process load the gate only in the one-shot re-check process."""
+    code = """
+import sys
+import rtforce.certify, rtforce.cli.cmd_gateway, rtforce.gateway.controller, rtforce.gateway.service
+assert "cvxpy" not in sys.modules
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

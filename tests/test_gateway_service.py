@@ -8,6 +8,7 @@ import contextlib
 import itertools
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -29,15 +30,44 @@ BUSES = [
     pytest.param("hub", 200.0, "0.01,0.1,50", id="hub"),
     pytest.param(f"socketcan:{VCAN_CHANNEL}", 100.0, "0.01,0.1,50", id="vcan", marks=list(requires_vcan)),
 ]
-START_TIMEOUT_S = 240.0  # gate re-check and numba compile in fresh processes, on a loaded 2-core box
 RUN_S = 3.0
 LOG_COUNT = 3
+# certified by `rtforce certify --gains 0.01,0.1,50` at 100 Hz, defaults otherwise: the vcan variant
+# uses it while it still holds for the test's configuration (else it certifies), which spares the
+# emulated VM one cvxpy import (~2 min there)
+FIXTURE = Path(__file__).with_name("data") / "gateway_gains_100hz.json"
+# QEMU 7.2's TCG (the CI VM) crashes numpy's AVX2 (x86-64-v3) kernels inside cvxpy's canonicalization:
+# measured segfaults in np.unique and elsewhere, none with these disabled; the baseline kernels remain
+VM_SAFE_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
 
 
-def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def _start_timeout(bus: str) -> float:
+    # gate re-check and numba compile in fresh processes: a loaded 2-core box, or the emulated VM
+    return 240.0 if bus == "hub" else 900.0
+
+
+def _env(bus: str) -> dict[str, str]:
+    return dict(os.environ) if bus == "hub" else {**os.environ, **VM_SAFE_NUMPY}
+
+
+def _cli(*args: str, env: dict[str, str] | None = None, timeout: float = 900) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "rtforce.cli.main", *args], capture_output=True, text=True, timeout=timeout
-    )
+        [sys.executable, "-m", "rtforce.cli.main", *args],
+        capture_output=True, text=True, timeout=timeout, env=env,
+    )  # fmt: skip
+
+
+def _certify(config: Path, gains: str, out: Path, bus: str) -> None:
+    from rtforce.certify import conditions_hash
+    from rtforce.config import load_config
+
+    fixture = json.loads(FIXTURE.read_text())
+    same_gains = ",".join(f"{fixture['gains'][k]:g}" for k in ("mass", "spring", "damper")) == gains
+    if bus != "hub" and same_gains and fixture["certified_for_hash"] == conditions_hash(load_config(config)):
+        out.write_text(FIXTURE.read_text())
+        return
+    result = _cli("certify", "--gains", gains, "--config", str(config), "--out", str(out), env=_env(bus))
+    assert result.returncode == 0, result.stderr
 
 
 @contextlib.contextmanager
@@ -86,21 +116,19 @@ def _run(tmp_path: Path, bus: str, rate: float, gains: str, *, supervisor: bool 
     """Plant emulator + gateway; SIGTERM once ``until(status)`` holds. (rc, stdout, stderr, status)."""
     with _bus_spec(bus) as spec:
         config = _config(tmp_path, spec, rate, supervisor)
-        result = _cli(
-            "certify", "--gains", gains, "--config", str(config), "--out", str(tmp_path / "gains.json")
-        )
-        assert result.returncode == 0, result.stderr
+        _certify(config, gains, tmp_path / "gains.json", bus)
         plant = subprocess.Popen(
             [sys.executable, "-m", "firmware_model", "--bus", spec, "--config", str(config)],
             stdin=subprocess.DEVNULL,
         )
         gateway = subprocess.Popen(
             [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdin=subprocess.DEVNULL, env=_env(bus),
         )  # fmt: skip
         status_file = tmp_path / "run" / "status.json"
         try:
-            deadline = time.monotonic() + START_TIMEOUT_S
+            deadline = time.monotonic() + _start_timeout(bus)
             running_since = None
             while gateway.poll() is None and time.monotonic() < deadline:
                 status = _read_status(status_file)
@@ -194,3 +222,16 @@ def test_gateway_supervisor_scores_windows_into_the_status(tmp_path):
     supervisor = status["supervisor"]
     assert supervisor["windows"] >= 1 and math.isfinite(supervisor["last"]["fitness"])
     assert supervisor["last"]["samples"] == 400  # one 2 s window at 200 Hz
+
+
+def test_gateway_check_runs_every_check_and_leaves_no_status_file(tmp_path):
+    with _bus_spec("hub") as spec:
+        config = _config(tmp_path, spec, 200.0, supervisor=False)
+        _certify(config, "0.01,0.1,50", tmp_path / "gains.json", "hub")
+        result = _cli("gateway", "--config", str(config), "--check", timeout=300)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    names = [line.split(":")[1].strip() for line in lines[:-1]]
+    assert names == ["config", "gains", "bus", "bit rate", "gate re-check", "outputs", "real time"]
+    assert lines[-1] == "rtforce gateway: all start-up checks passed"
+    assert not (tmp_path / "run" / "status.json").exists() and not (tmp_path / "logs" / "bus.log").exists()
