@@ -1,0 +1,339 @@
+"""The controller's and the plant's receive paths and safety checks, in-process (virtual bus).
+
+- sensor checks (non-finite, out of range, stuck while pushed), the communication quality,
+  the command filter and the lockstep re-send, cycle by cycle with hand-made frames;
+- random frames pushed through each node's receive path: never an exception other than a
+  named fault, never a command outside the drive's limits;
+- a property test over random gains and faults: the whole path (law, safety filter, codec,
+  bus) never puts a non-finite or out-of-limit voltage on the wire, and every run ends at 0 V.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+import random
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bus.codec import FrameCodec, profile2_crc
+from bus.faults import FaultyBus
+from firmware_model.node import PlantNode
+from rtforce.config import Config
+from rtforce.control_node import FAULTS, ControllerNode, _Stopped
+from rtforce.protocol import Segment
+
+_channels = itertools.count()
+LIMIT = Config().drive.voltage_limit
+
+
+@dataclass
+class Frame:
+    """What FrameReceiver.accept returns, as far as the controller reads it."""
+
+    signals: dict[str, Any]
+    name: str = "ForceMeasurement"
+
+
+def force_frame(force: float, position: float = 0.0, applied: int = 0) -> Frame:
+    return Frame({"force": force, "position": position, "applied_command_counter": applied})
+
+
+_NODES: list[ControllerNode] = []
+
+
+@pytest.fixture
+def wire():
+    """A virtual channel: (spec, listener that records every frame sent on it)."""
+    channel = f"node-safety-{next(_channels)}"
+    listener = can.Bus(interface="virtual", channel=channel)
+    yield f"virtual:{channel}", listener
+    listener.shutdown()
+    while _NODES:
+        _NODES.pop().bus.shutdown()
+
+
+def node_on(spec: str, config: Config | None = None, mode: str = "realtime", **kwargs) -> ControllerNode:
+    from bus.transport import open_bus
+
+    config = config or Config()
+    node = ControllerNode(config, open_bus(spec), None, mode=mode, gains=config.gains.initial, **kwargs)
+    _NODES.append(node)
+    node.loop.begin(Segment("run", node.loop.gains, 100_000, 0))
+    return node
+
+
+def voltages_on(listener: can.BusABC) -> list[tuple[float, str]]:
+    codec = FrameCodec()
+    message = codec.message("VoltageCommand")
+    out = []
+    while (msg := listener.recv(timeout=0.0)) is not None:
+        if msg.arbitration_id == message.frame_id:
+            signals = message.decode(bytes(msg.data))
+            out.append((float(signals["voltage_cmd"]), str(signals["controller_mode"])))
+    return out
+
+
+def feed(node: ControllerNode, readings) -> int:
+    """Cycle ``node`` on (force, fresh) readings, each reporting the last command as applied;
+    return the cycle at which it stopped (or -1)."""
+    for k, (force, fresh) in enumerate(readings):
+        frame = force_frame(force, 1e-3 * force, max(node._last_counter, 0)) if fresh else None
+        try:
+            node._cycle(frame)
+        except _Stopped as stop:
+            node.stopped = stop
+            return k
+    return -1
+
+
+# ----------------------------------------------------------- sensor checks
+@pytest.mark.parametrize(
+    "force, position", [(math.nan, 0.0), (math.inf, 0.0), (1.0, -math.inf), (1.0, math.nan)]
+)
+def test_a_non_finite_reading_is_a_sensor_fault(wire, force, position):
+    spec, listener = wire
+    node = node_on(spec)
+    node._cycle(force_frame(1.0))
+    with pytest.raises(_Stopped) as stop:
+        node._cycle(force_frame(force, position, node._last_counter))
+    assert stop.value.fault == "sensor_fault" and "non-finite" in stop.value.reason
+    node._enter_safe_state(stop.value.fault)
+    assert voltages_on(listener)[-1] == (0.0, "safe")
+
+
+def test_a_reading_beyond_the_force_limit_stops_in_the_cycle_that_reads_it(wire):
+    spec, _ = wire
+    node = node_on(spec)
+    limit = node.config.safety.force_limit
+    assert feed(node, [(1.0, True)] * 10 + [(limit * 1.01, True)]) == 10
+    assert node.stopped.fault == "sensor_fault" and "force_limit" in node.stopped.reason
+    node = node_on(spec)
+    assert feed(node, [(limit, True), (limit - 0.5, True), (-limit, True), (0.5 - limit, True)]) == -1
+
+
+def test_a_stuck_reading_is_found_after_stuck_cycles_readings_that_should_have_moved(wire):
+    spec, _ = wire
+    node = node_on(spec)
+    node.loop.begin(Segment("run", node.loop.gains, 100_000, 0))
+    # at 0 N with a 0 N reference the law commands ~0 V: an unchanging reading is no fault
+    assert feed(node, [(0.0, True)] * 50) == -1
+    # then the reference is 10 N (the profile's step at 0.1 s): the law pushes, the reading stays
+    node = node_on(spec)
+    for _ in range(100):
+        node._cycle(force_frame(0.0, 0.0, max(node._last_counter, 0)))
+    stopped = feed(node, [(0.0, True)] * 20)
+    cycles = node.config.safety.stuck_cycles
+    assert node.stopped.fault == "sensor_fault" and "stuck" in node.stopped.reason
+    # the first push shows two cycles after it was sent, then stuck_cycles readings must fail it
+    assert stopped <= cycles + 2
+
+
+def test_readings_unchanged_because_the_drive_missed_the_commands_are_not_stuck(wire):
+    spec, _ = wire
+    node = node_on(spec)
+    for _ in range(100):
+        node._cycle(force_frame(0.0, 0.0, max(node._last_counter, 0)))
+    for _ in range(50):  # every frame says our last command was not latched (lost or late)
+        node._cycle(force_frame(0.0, 0.0, (node._last_counter - 1) % 16))
+    assert node.late > 0  # counted, and held at 0 V; never a sensor fault
+
+
+# ------------------------------------------------------ communication quality
+def test_communication_quality_trips_when_the_share_falls_below_the_minimum(wire):
+    spec, _ = wire
+    config = Config().with_values("runtime", force_timeout_periods=1000)
+    node = node_on(spec, config)
+    window, minimum = config.safety.comm_quality_window, config.safety.comm_quality_min
+    allowed = math.floor(window * (1 - minimum) + 1e-9)
+    # one cycle in three without a frame stays above 0.6 over 100 cycles
+    assert feed(node, [(0.0, k % 3 != 0) for k in range(1000)]) == -1
+    node = node_on(spec, config)
+    stopped = feed(node, [(0.0, False)] * 1000)
+    assert node.stopped.fault == "comm_quality" and stopped == allowed  # the (allowed + 1)th miss
+
+
+def test_cycles_the_loop_overran_itself_do_not_count(wire):
+    spec, _ = wire
+    node = node_on(spec, Config().with_values("runtime", force_timeout_periods=3))
+    for _ in range(500):
+        node._cycle(None, excused=True)  # our own stall: neither a timeout nor a quality loss
+    assert node._quality_misses == 0 and node._misses == 0
+
+
+# ----------------------------------------------------------- command filter
+@pytest.mark.parametrize(
+    "voltage, sent", [(math.nan, (0.0, "safe")), (math.inf, (0.0, "safe")), (1e9, (LIMIT, "adaptive"))]
+)
+def test_the_command_filter_sends_only_finite_voltages_within_the_limit(wire, voltage, sent):
+    spec, listener = wire
+    node = node_on(spec)
+    node._send_command(voltage, 0)
+    node._send_command(-abs(voltage), 0)
+    got = voltages_on(listener)
+    assert got[0] == sent and got[1] == ((-sent[0] if sent[0] else 0.0), sent[1])
+
+
+# ---------------------------------------------------------------- fuzzing
+def _random_frame(rng: random.Random, codec: FrameCodec) -> can.Message:
+    """A frame from the wire: random IDs, lengths, payloads, and payloads of our IDs that pass
+    the E2E check (valid CRC, random signals, counters of any value)."""
+    kind = rng.random()
+    ids = [m.frame_id for m in codec.database.messages]
+    if kind < 0.3:
+        return can.Message(
+            arbitration_id=rng.randrange(0x800), data=rng.randbytes(rng.randrange(9)), is_extended_id=False
+        )
+    if kind < 0.4:
+        return can.Message(
+            arbitration_id=rng.choice(ids), data=rng.randbytes(8), is_extended_id=rng.random() < 0.5
+        )
+    frame_id = rng.choice(ids)
+    data = bytearray(rng.randbytes(8))
+    protection = codec.protection(codec.database.get_message_by_frame_id(frame_id).name)
+    if protection is not None:
+        data[0] = profile2_crc(data, protection.data_ids[data[1] & 0x0F])
+    return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_random_frames_through_the_controllers_receive_path(wire, seed):
+    spec, listener = wire
+    rng = random.Random(seed)
+    codec = FrameCodec()
+    node = node_on(spec, codec=codec)
+    outcomes: dict[str, int] = {}
+    for i in range(5000):
+        for _ in range(rng.randrange(4)):
+            node._stash(_random_frame(rng, codec))
+        frame = node._take_newest_measurement()
+        try:
+            node._cycle(frame, excused=rng.random() < 0.1)
+            outcome = "cycle"
+        except _Stopped as stop:
+            outcome = stop.fault  # the run would end: the fuzz goes on, the trips reset
+            node._plant_watchdog, node._misses, node._stuck_run = False, 0, 0
+            node._quality_ring[:] = bytes(len(node._quality_ring))
+            node._quality_misses = 0
+        outcomes[outcome] = outcomes.get(outcome, 0) + 1
+        if i % 500 == 0:
+            voltages = voltages_on(listener)
+            assert all(math.isfinite(v) and abs(v) <= LIMIT for v, _ in voltages)
+    assert set(outcomes) <= {"cycle", *FAULTS}
+    assert outcomes["cycle"] > 1000 and outcomes["sensor_fault"] > 100 and outcomes["plant_watchdog"] > 100
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_random_frames_through_the_plants_receive_path(wire, seed):
+    spec, listener = wire
+    from bus.transport import open_bus
+
+    rng = random.Random(seed)
+    codec = FrameCodec()
+    node = PlantNode(Config(), open_bus(spec), mode="realtime")
+    try:
+        for _ in range(5000):
+            msg = _random_frame(rng, codec)
+            node._accept(msg)
+            node._is_repeat(msg)
+            if rng.random() < 0.3:
+                node._publish(node.firmware.tick(excused=rng.random() < 0.1))
+            applied = node.firmware.applied
+            assert math.isfinite(applied) and abs(applied) <= Config().drive.voltage_limit
+            assert np.isfinite(node.firmware.x).all()
+        while listener.recv(timeout=0.0) is not None:
+            pass
+    finally:
+        node.bus.shutdown()
+
+
+# ------------------------------------------------- lockstep, the whole path
+@contextlib.contextmanager
+def plant_thread(config: Config, spec: str, faults: str | None = None):
+    from bus.transport import open_bus
+
+    bus = open_bus(spec)
+    if faults:
+        bus = FaultyBus(bus, faults)
+    node = PlantNode(config, bus, mode="lockstep")
+    thread = threading.Thread(target=node.run, kwargs={"handle_signals": False}, daemon=True)
+    thread.start()
+    try:
+        yield node
+    finally:
+        node.request_stop()
+        thread.join(10)
+        bus.shutdown()
+
+
+def run_lockstep(config, spec, gains, *, faults=None, plant_faults=None, duration=0.3):
+    from bus.transport import open_bus
+
+    with plant_thread(config, spec, plant_faults) as plant:
+        bus = open_bus(spec)
+        if faults:
+            bus = FaultyBus(bus, faults)
+        try:
+            node = ControllerNode(config, bus, None, mode="lockstep", gains=gains, duration=duration)
+            report = node.run()
+        finally:
+            bus.shutdown()
+    return report, node, plant
+
+
+def test_lockstep_recovers_every_lost_frame_by_re_sending_the_same_command(wire):
+    """Loss both ways: every command is applied exactly once, as without loss."""
+    spec, _ = wire
+    config = Config().with_values("runtime", lockstep_retry=0.005)
+    clean, clean_node, _ = run_lockstep(config, spec, config.gains.initial)
+    lossy, lossy_node, plant = run_lockstep(
+        config, spec, config.gains.initial, faults="drop=0.1,seed=3", plant_faults="drop=0.1,seed=4"
+    )
+    assert clean.fault == lossy.fault == "none"
+    assert lossy.frames["resent"] > 20 and plant.republished > 0
+    assert clean.cycles == lossy.cycles == 300
+    np.testing.assert_array_equal(lossy_node.loop._force[:300], clean_node.loop._force[:300])
+    np.testing.assert_array_equal(lossy_node.loop._command[:300], clean_node.loop._command[:300])
+
+
+_GAIN = st.floats(min_value=-6.0, max_value=6.0).map(lambda e: 10.0**e)
+_FAULT = st.sampled_from(
+    ["drop={p}", "corrupt={p}", "dup={p}", "length={p}", "foreign={p}", "reorder={p}", "burst=3~{p}"]
+)
+_SENSOR = st.sampled_from(["", "rx.stuck=0.05", "rx.force={f}@0.1", "rx.force={f}@0.05+0.02"])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    gains=st.tuples(_GAIN, _GAIN, _GAIN),
+    hybrid=st.booleans(),
+    faults=st.lists(st.tuples(_FAULT, st.floats(0.0, 0.3)), max_size=3),
+    sensor=_SENSOR,
+    level=st.floats(-838.0, 838.0),
+    seed=st.integers(0, 2**16),
+)
+def test_no_run_ever_puts_a_non_finite_or_out_of_limit_voltage_on_the_wire(
+    wire, gains, hybrid, faults, sensor, level, seed
+):
+    spec, listener = wire
+    config = Config().with_values("hybrid", enabled=hybrid).with_values("runtime", lockstep_retry=0.005)
+    parts = [f"rx.{text.format(p=round(p, 3))}" for text, p in faults]  # what the controller receives
+    if sensor:
+        parts.append(sensor.format(f=round(level, 3)))
+    report, node, _ = run_lockstep(
+        config, spec, gains, faults=",".join([*parts, f"seed={seed}"]), duration=0.2
+    )
+    assert report.fault in FAULTS
+    assert report.cycles == node.loop.sample
+    sent = voltages_on(listener)
+    assert sent, "the controller sent nothing"
+    assert all(math.isfinite(v) and abs(v) <= config.drive.voltage_limit for v, _ in sent)
+    assert sent[-1] == (0.0, "safe")  # every run ends in the safe state
