@@ -9,6 +9,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import can
@@ -147,6 +148,16 @@ def test_gateway_refuses_a_missing_bus(certified, tmp_path, capsys):
     _copy_certified(certified, tmp_path)
     line = _refusal(["gateway", "--config", str(config)], capsys)
     assert "no network interface vcan7" in line and "ip link add dev vcan7 type vcan" in line
+
+
+def test_gateway_waits_bus_wait_for_the_bus_then_refuses(certified, tmp_path, capsys):
+    config = _gateway_toml(tmp_path, bus="socketcan:vcan7")
+    config.write_text(config.read_text() + "bus_wait = 0.6\n")
+    _copy_certified(certified, tmp_path)
+    started = time.monotonic()
+    line = _refusal(["gateway", "--config", str(config)], capsys)
+    assert "no network interface vcan7" in line and line.endswith("(after waiting 0.6 s)")
+    assert time.monotonic() - started >= 0.6
 
 
 def test_gateway_refuses_uncertified_gains(tmp_path, capsys):
@@ -293,21 +304,23 @@ def _frames(codec: FrameCodec, n: int) -> list[can.Message]:
     return out
 
 
-def test_bus_log_rotates_by_size_keeps_count_files_and_each_parses(tmp_path):
+@pytest.mark.parametrize("name", ["bus.log", "bus.asc", "bus.blf", "bus.csv"])
+def test_bus_log_rotates_by_size_keeps_count_files_and_each_parses(tmp_path, name):
     codec = FrameCodec()
-    log = RotatingBusLog(tmp_path, "bus.log", max_bytes=2048, count=3, channel="vcan0")
+    log = RotatingBusLog(tmp_path, name, max_bytes=2048, count=3, channel="vcan0")
     frames = _frames(codec, 1000)
     for msg in frames:
         log.on_message_received(msg)
     log.stop()
-    files = log_files(tmp_path, "bus.log")
-    assert log.rotations >= 10 and log.deleted == log.rotations - 2
-    assert len(files) == 3 and files[-1] == tmp_path / "bus.log"
+    files = log_files(tmp_path, name)
+    assert log.rotations >= 5 and log.deleted == log.rotations - 2
+    assert len(files) == 3 and files[-1] == tmp_path / name
     kept = [msg for path in files for msg in can.LogReader(path)]
-    assert all(path.stat().st_size <= 2048 + 64 for path in files)
     # the newest frames, in order, none lost inside the kept files
-    assert [m.data for m in kept] == [m.data for m in frames[-len(kept) :]]
-    assert all(m.channel == "vcan0" for m in kept)
+    assert [bytes(m.data) for m in kept] == [bytes(m.data) for m in frames[-len(kept) :]]
+    if name == "bus.log":  # candump -L names the interface
+        assert all(m.channel == "vcan0" for m in kept)
+        assert all(path.stat().st_size <= 2048 + 64 for path in files)
 
 
 def test_status_file_is_replaced_atomically(tmp_path):

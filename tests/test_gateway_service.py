@@ -235,3 +235,65 @@ def test_gateway_check_runs_every_check_and_leaves_no_status_file(tmp_path):
     assert names == ["config", "gains", "bus", "bit rate", "gate re-check", "outputs", "real time"]
     assert lines[-1] == "rtforce gateway: all start-up checks passed"
     assert not (tmp_path / "run" / "status.json").exists() and not (tmp_path / "logs" / "bus.log").exists()
+
+
+def test_gateway_stopped_during_its_checks_exits_0_without_sending_a_frame(tmp_path):
+    with _bus_spec("hub") as spec:
+        config = _config(tmp_path, spec, 200.0, supervisor=False)
+        _certify(config, "0.01,0.1,50", tmp_path / "gains.json", "hub")
+        gateway = subprocess.Popen(
+            [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            for line in gateway.stdout:
+                if line.startswith("rtforce gateway: bit rate:"):  # the gate re-check runs next
+                    gateway.send_signal(signal.SIGTERM)
+                    break
+            out, err = gateway.communicate(timeout=300)
+        finally:
+            _stop(gateway)
+    assert gateway.returncode == 0, err
+    assert "stopped before the controller started" in out
+    status = _read_status(tmp_path / "run" / "status.json")
+    assert status is None or status["state"] == "stopped"
+    assert not (tmp_path / "logs" / "bus.log").exists()  # nothing was logged: nothing was sent
+
+
+def test_a_controller_fault_ends_in_the_safe_state_with_exit_1(tmp_path):
+    """The drive goes silent (the emulator stops): force_timeout -> 0 V, status 'safe', exit 1
+    (systemd's Restart=on-failure)."""
+    with _bus_spec("hub") as spec:
+        config = _config(tmp_path, spec, 200.0, supervisor=False)
+        _certify(config, "0.01,0.1,50", tmp_path / "gains.json", "hub")
+        plant = subprocess.Popen(
+            [sys.executable, "-m", "firmware_model", "--bus", spec, "--config", str(config)],
+            stdin=subprocess.DEVNULL,
+        )
+        gateway = subprocess.Popen(
+            [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+        status_file = tmp_path / "run" / "status.json"
+        try:
+            deadline = time.monotonic() + _start_timeout("hub")
+            while time.monotonic() < deadline and gateway.poll() is None:
+                status = _read_status(status_file)
+                if status and status["state"] == "running" and status["cycles"] > 0:
+                    break
+                time.sleep(0.1)
+            plant.kill()  # no safe-state frames from the drive side: it is just gone
+            plant.wait(30)
+            out, err = gateway.communicate(timeout=120)
+        finally:
+            _stop(gateway)
+            _stop(plant)
+    assert gateway.returncode == 1, out + err
+    status = _read_status(status_file)
+    assert status["state"] == "safe" and status["exit"]["fault"] not in ("none", "user_stop")
+    assert status["exit"]["last_cycles"], "a fault report carries the last cycles"
+    assert "rtforce gateway: safe state after" in err
+    frames = _logged(tmp_path / "logs")
+    commands = [s for name, s in frames if name == "VoltageCommand"]
+    assert commands[-1]["voltage_cmd"] == 0.0 and str(commands[-1]["controller_mode"]) == "safe"
+    assert str([s for name, s in frames if name == "ControllerStatus"][-1]["state"]) == "safe"

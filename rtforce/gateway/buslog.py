@@ -35,9 +35,8 @@ class RotatingBusLog(can.Listener):
         self.folder = Path(folder)
         self.name = name
         self.count = count
-        kwargs: dict[str, Any] = (
-            {"channel": channel} if name.lower().endswith((".log", ".asc", ".blf")) else {}
-        )
+        # candump -L names the interface; .asc and .blf number channels (their default: 1)
+        kwargs: dict[str, Any] = {"channel": channel} if name.lower().endswith(".log") else {}
         self.logger = can.SizedRotatingLogger(str(self.folder / name), max_bytes=max_bytes, **kwargs)
         self.logger.rotator = self._rotate
         self.deleted = 0

@@ -109,6 +109,10 @@ def probe_realtime(config: Config) -> dict[str, Any]:
     return setup.to_dict()
 
 
+class _StoppedEarly(Exception):
+    """SIGTERM/SIGINT before the controller started: stop, nothing was sent."""
+
+
 class Gateway:
     """One service run: ``check()`` then ``run()``; both raise UsageError to refuse (exit 2)."""
 
@@ -137,6 +141,7 @@ class Gateway:
         self._windows: dict[str, Any] = {"windows": 0}
         self._controller_pid: int | None = None
         self._gate_passed = False
+        self._ready = False  # the controller said its loop starts
 
     # ------------------------------------------------------------------ checks
     def _passed(self, name: str, detail: str) -> None:
@@ -198,23 +203,36 @@ class Gateway:
     def _check_bus(self, spec: BusSpec) -> can.BusABC:
         gateway = self.config.gateway
         if spec.interface == "socketcan":
-            self._passed("bus", check_socketcan_up(spec.channel, gateway.bitrate, gateway.bus_wait))
+            name, bitrate = spec.channel, gateway.bitrate
+            self._passed("bus", self._retry(gateway.bus_wait, lambda: check_socketcan_up(name, bitrate)))
             self._passed("bit rate", check_bitrate(spec.channel, gateway.bitrate))
             return self._open(spec)
-        bus = self._open(spec, retry_for=gateway.bus_wait)
+        bus = self._retry(gateway.bus_wait, lambda: self._open(spec))
         self._passed("bus", f"{spec} opened")
         self._passed("bit rate", f"not reported by the {spec.interface} interface (not checked)")
         return bus
 
-    def _open(self, spec: BusSpec, retry_for: float = 0.0) -> can.BusABC:
-        deadline = time.monotonic() + retry_for
+    def _retry(self, wait_s: float, attempt: Callable[[], Any]) -> Any:
+        """``attempt()`` until it passes, for up to ``wait_s`` ([gateway] bus_wait); a signal ends
+        the wait (a stop, not a refusal)."""
+        deadline = time.monotonic() + wait_s
         while True:
             try:
-                return open_bus(spec)
-            except BusError as err:
+                return attempt()
+            except UsageError as err:
+                if self._signal:
+                    raise _StoppedEarly from None
                 if time.monotonic() >= deadline:
-                    raise UsageError(f"bus {spec}: {err}") from err
+                    raise UsageError(
+                        f"{err} (after waiting {wait_s:g} s)" if wait_s > 0 else str(err)
+                    ) from None
             time.sleep(_CONNECT_RETRY_S)
+
+    def _open(self, spec: BusSpec) -> can.BusABC:
+        try:
+            return open_bus(spec)
+        except BusError as err:
+            raise UsageError(f"bus {spec}: {err}") from err
 
     def _check_outputs(self) -> None:
         """Both folders writable (a probe file each; a running service's status file is left alone)."""
@@ -298,7 +316,8 @@ class Gateway:
             faults.append({"source": "controller", "fault": heartbeat["fault_code"], "reason": "heartbeat"})
         if drive and drive["watchdog_tripped"]:
             faults.append({"source": "drive", "fault": "watchdog_tripped", "reason": "PlantStatus"})
-        if heartbeat and self._state == "running" and heartbeat["age_s"] > 1.0:
+        stale_s = max(1.0, 3.0 / self.config.runtime.heartbeat_hz)  # three heartbeats missed
+        if heartbeat and self._state == "running" and heartbeat["age_s"] > stale_s:
             faults.append(
                 {"source": "controller", "fault": "heartbeat_stale", "reason": f"{heartbeat['age_s']:.1f} s"}
             )
@@ -317,10 +336,26 @@ class Gateway:
         The controller is spawned once the quick checks passed and compiles its law while the gate
         re-check runs; it starts its loop only when told to ("go"), after every check passed.
         """
-        if self.bus is None:
-            self._static_checks()
-        gateway = self.config.gateway
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            try:
+                if self.bus is None:
+                    self._static_checks()
+                if self._signal:
+                    raise _StoppedEarly
+            except _StoppedEarly:
+                self._state = "stopped"
+                self.progress("stopped before the controller started")
+                if self.bus is not None:
+                    self.bus.shutdown()
+                return EXIT_STOPPED
+            return self._run()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    def _run(self) -> int:
+        gateway = self.config.gateway
         context = multiprocessing.get_context("spawn")
         link, child = context.Pipe()
         from rtforce.gateway.controller import controller_main
@@ -366,7 +401,7 @@ class Gateway:
                 link.send(("go",))
                 refused = self._serve(process, link, outputs[1], outputs[0])
         finally:
-            self._shut_down(process, *outputs, previous)
+            self._shut_down(process, *outputs)
         if refused is not None:
             raise UsageError(refused)
         return self._exit_code()
@@ -445,7 +480,7 @@ class Gateway:
                 next_status = max(next_status + interval, now)
 
     def _controller_gone(self, process) -> None:
-        if self._signal and process.exitcode == -signal.SIGTERM and self._state != "running":
+        if self._signal and process.exitcode == -signal.SIGTERM and not self._ready:
             self._state = "stopped"  # SIGTERM came while it was still starting: it never sent a command
             return
         self._faults.append(
@@ -467,7 +502,7 @@ class Gateway:
                 self.progress(message[1])
                 return "done"
             elif kind == "ready":
-                self._state = "running"
+                self._state, self._ready = "running", True
                 self.progress(
                     f"running: controller pid {message[1]}, {self.config.loop.rate_hz:g} Hz on {self.spec}; "
                     f"status {self.paths.status_file}"
@@ -479,15 +514,16 @@ class Gateway:
             self._windows = supervisor.scored(message)
         return None
 
-    def _shut_down(self, process, buslog, monitor, notifier, previous) -> None:
+    def _shut_down(self, process, buslog, monitor, notifier) -> None:
         if notifier is not None and self._report is not None:
             # the controller's final heartbeat is its last frame: log up to it, not the plant's
             # frames while the controller process exits
             monitor.final_status.wait(_LAST_FRAMES_S)
             self._stop_logging(notifier, buslog)
         if process.pid is not None:
-            process.join(self.config.gateway.stop_timeout)
-            if process.is_alive():
+            timed_out = any(fault["fault"] == "stop_timeout" for fault in self._faults)
+            process.join(0.0 if timed_out else self.config.gateway.stop_timeout)
+            if process.is_alive() and not timed_out:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(process.pid, signal.SIGTERM)
                 process.join(self.config.gateway.stop_timeout)
@@ -509,8 +545,6 @@ class Gateway:
             )
         with contextlib.suppress(OSError):
             self._write_status(monitor, buslog)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
     @staticmethod
     def _stop_logging(notifier: can.Notifier, buslog: RotatingBusLog) -> None:
@@ -521,7 +555,14 @@ class Gateway:
     def _exit_code(self) -> int:
         report = self._report
         if report is None:
-            return EXIT_STOPPED if self._state == "stopped" and not self._faults else EXIT_FAULT
+            if self._state == "stopped" and not self._faults:
+                return EXIT_STOPPED
+            for fault in self._faults:
+                print(
+                    f"rtforce gateway: {fault['source']}: {fault['fault']}: {fault['reason']}",
+                    file=sys.stderr,
+                )
+            return EXIT_FAULT
         if report.fault == "user_stop" or (report.fault == "none" and self._signal):
             return EXIT_STOPPED
         print(
