@@ -25,7 +25,8 @@ SPEC grammar (``rtforce hil --faults SPEC``, ``rtforce plant --faults SPEC``, ..
     reorder=P       a frame is held back and delivered after the next one, probability P
     corrupt=P       one payload byte is XORed with a random non-zero value (the CRC-8 of
                     E2E profile 2 detects every such error), probability P
-    length=P        the payload is cut to 0..len-1 bytes, probability P
+    length=P        the payload is cut to 0..len-1 bytes, probability P (a frame is
+                    corrupted, or cut, or duplicated: one damage per frame)
     foreign=P       after a frame, with probability P, a frame whose ID the DBC does not define
     flood=N@T+D     from T for D seconds, N frames with ID 0x000 (the highest CAN priority)
                     before each frame
@@ -354,18 +355,21 @@ class _Direction:
         if self._lost(t):
             self._count("dropped", t)
             return [(now_ns, m) for m in out] + self.release_held(now_ns, force=True)
+        # one kind of damage per frame (corrupt, else resize, else duplicate), so that each
+        # is counted once by the receiver: crc, length, stale
+        frames = [msg]
         if faults.corrupt and rng.random() < faults.corrupt and len(msg.data):
             data = bytearray(msg.data)
             data[rng.randrange(len(data))] ^= rng.randrange(1, 256)
-            msg = _clone(msg, data)
+            frames = [_clone(msg, data)]
             self._count("corrupted", t)
-        if faults.length and rng.random() < faults.length and len(msg.data):
-            msg = _clone(msg, bytes(msg.data[: rng.randrange(len(msg.data))]))
+        elif faults.length and rng.random() < faults.length and len(msg.data):
+            frames = [_clone(msg, bytes(msg.data[: rng.randrange(len(msg.data))]))]
             self._count("resized", t)
-        frames = [msg]
-        if faults.dup and rng.random() < faults.dup:
+        elif faults.dup and rng.random() < faults.dup:
             frames.append(_clone(msg))
             self._count("duplicated", t)
+        msg = frames[0]
         if faults.foreign and rng.random() < faults.foreign:
             frames.append(self._foreign_frame())
             self._count("foreign", t)

@@ -85,6 +85,16 @@ def _announce_port(port: int) -> None:
     print(port, flush=True)
 
 
+def _client_thread_hook(args: threading.ExceptHookArgs) -> None:
+    """A client that vanished (killed, connection reset) ends its server thread with a socket
+    error: one warning line, not a traceback; anything else goes to the default hook."""
+    if isinstance(args.exc_value, OSError):
+        name = args.thread.name if args.thread is not None else "?"
+        _log.warning("client connection lost (%s): %s", name, args.exc_value)
+        return
+    threading.__excepthook__(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line entry point of ``python -m bus.hub``."""
     parser = argparse.ArgumentParser(prog="python -m bus.hub", description=__doc__.split("\n")[0])
@@ -100,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         stream=sys.stderr,
     )
     stop = threading.Event()
+    threading.excepthook = _client_thread_hook
 
     def request_stop(signum: int, _frame: FrameType | None) -> None:
         _log.info("signal %d: stopping", signum)

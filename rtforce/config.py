@@ -248,7 +248,7 @@ class SafetyConfig:
     )
     comm_quality_window: int = _spec(100, _range(1, 100000), "cycles over which comm_quality_min counts")
     comm_quality_min: float = _spec(
-        0.6, _range(0.0, 1.0), "share of cycles with a fresh force frame and our command applied in time"
+        0.6, _range(0.0, 1.0), "share of cycles with a fresh valid force frame below which -> comm_quality"
     )
 
 

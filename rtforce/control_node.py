@@ -10,15 +10,20 @@ Two modes over the very same bus and code:
 
 Reactions (libfranka-style: each fault named, the report carries the last cycles):
 no new force frame for ``force_timeout_periods`` cycles -> ``force_timeout``; fewer than
-``[safety] comm_quality_min`` of the last ``comm_quality_window`` cycles with a fresh frame ->
-``comm_quality``; a force reading that is not finite, beyond ``force_limit``, or stuck while
-the commands should move it -> ``sensor_fault``; the drive's watchdog tripped ->
-``plant_watchdog``; supervisor gone -> ``supervisor_lost``; SIGTERM/SIGINT -> ``user_stop``.
-Each ends in the safe state: 0 V commanded, status safe (docs/safety.md). Every command is
-filtered before it is sent: a non-finite voltage becomes 0 V, any other is clipped to the
-drive's limit. In lockstep a lost frame is recovered by sending the very same command frame
-again (same E2E counter): the plant, which rejects it as a duplicate if the first one had
-arrived, then repeats its last answer instead of ticking twice.
+``[safety] comm_quality_min`` of the last ``comm_quality_window`` cycles with a fresh valid
+force frame -> ``comm_quality`` (our own overruns excused); a force reading that is not
+finite, beyond ``force_limit``, or stuck while the commands should move it ->
+``sensor_fault``; the drive's watchdog tripped -> ``plant_watchdog``; supervisor gone ->
+``supervisor_lost``; SIGTERM/SIGINT -> ``user_stop``. Each ends in the safe state: 0 V
+commanded, status safe (docs/safety.md).
+
+Every command is filtered before it is sent: a non-finite voltage becomes 0 V, any other is
+clipped to the drive's limit. A fresh frame that shows our last command was not applied in
+time (lost or late: the applied-command counter lags) makes the cycle hold 0 V instead of
+acting on a prediction that no longer holds; these are counted (``late_commands``). In
+lockstep a lost frame is recovered by sending the very same command frame again (same E2E
+counter): the plant, which rejects it as a duplicate if the first one had arrived, then
+repeats its last answer instead of ticking twice.
 
 Timing (the report's ``loop``): ``exec_us`` is the control step alone (``ControlLoop.cycle``),
 ``cycle_us`` the whole cycle from the wake to after the command was sent; per cycle the loop
@@ -376,7 +381,7 @@ class ControllerNode:
                 )
             force = position = 0.0
             self._prev_latched = False
-        self._track_quality(not (fresh and in_time) and not excused)
+        self._track_quality(not fresh and not excused)
         if self._plant_watchdog:
             raise _Stopped("plant_watchdog", "the drive reported its command watchdog tripped")
         step_start = time.monotonic_ns()
@@ -406,8 +411,8 @@ class ControllerNode:
     def _wait_first_measurement(self) -> Any:
         """The first force frame that arrives after any backlog queued while we started up."""
         deadline = time.monotonic() + max(5.0, self.config.runtime.lockstep_timeout)
-        while self.bus.recv(timeout=0.0) is not None and time.monotonic() < deadline:
-            pass  # frames the plant sent before we were ready
+        while (msg := self.bus.recv(timeout=0.0)) is not None and time.monotonic() < deadline:
+            self.rx.accept(msg)  # frames the plant sent before we were ready: checked, counted, unused
         while time.monotonic() < deadline:
             self._check_signal()
             msg = self.bus.recv(timeout=0.05)
