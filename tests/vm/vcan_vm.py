@@ -92,7 +92,6 @@ mount -t proc proc $R/proc && mount -t sysfs sysfs $R/sys && mount -t devtmpfs d
 mkdir -p $R/dev/pts $R/dev/shm $R/tmp $R/run
 mount -t devpts devpts $R/dev/pts
 mount -t tmpfs tmpfs $R/dev/shm
-mount -t tmpfs -o mode=1777 tmpfs $R/tmp
 mount -t tmpfs -o mode=0755 tmpfs $R/run
 while read -r tag dir; do
     mkdir -p "$R$dir" && mount -t 9p -o @NINEP@ "$tag" "$R$dir" || die "cannot mount share $dir"
@@ -101,9 +100,9 @@ ip link set lo up
 { ip link add dev "$VCAN" type vcan && ip link set up "$VCAN"; } 2>/dev/null \
     || { chroot $R ip link add dev "$VCAN" type vcan && chroot $R ip link set up "$VCAN"; } \
     || die "cannot create $VCAN"
-cp /out/job.sh $R/tmp/.vcan-vm-job.sh
+cp /out/job.sh $R/run/.vcan-vm-job.sh
 : > /out/started
-chroot $R /bin/sh /tmp/.vcan-vm-job.sh < /dev/null > /out/output 2>&1
+chroot $R /bin/sh /run/.vcan-vm-job.sh < /dev/null > /out/output 2>&1
 finish $?
 """.replace("@NINEP@", NINEP)
 
