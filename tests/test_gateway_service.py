@@ -160,9 +160,22 @@ def _logged(folder: Path) -> list[tuple[str, dict]]:
 
 
 def _check_safe_state_and_logs(tmp_path: Path, status: dict, rate: float) -> list[tuple[str, dict]]:
+    try:
+        return _check_logs(tmp_path, status, rate)
+    except (AssertionError, IndexError) as err:
+        seen = {
+            key: status.get(key) for key in ("state", "heartbeat", "last_command", "frames", "logs", "faults")
+        }
+        raise AssertionError(
+            f"{err!r}; status: {json.dumps(seen)}; exit: {status.get('exit', {}).get('reason')}"
+        ) from err
+
+
+def _check_logs(tmp_path: Path, status: dict, rate: float) -> list[tuple[str, dict]]:
     files = log_files(tmp_path / "logs", "bus.log")
     assert 1 <= len(files) <= LOG_COUNT
     assert status["logs"]["rotations"] >= 1 and status["logs"]["files"] == len(files)
+    assert status["logs"]["has_every_controller_frame"] is True
     frames = _logged(tmp_path / "logs")
     commands = [s for name, s in frames if name == "VoltageCommand"]
     heartbeats = [s for name, s in frames if name == "ControllerStatus"]

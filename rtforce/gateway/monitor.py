@@ -16,9 +16,10 @@ import can
 
 from bus.codec import FrameCodec, FrameReceiver
 
-__all__ = ["MESSAGES", "BusMonitor"]
+__all__ = ["CONTROLLER_MESSAGES", "MESSAGES", "BusMonitor"]
 
 MESSAGES = ("VoltageCommand", "ForceMeasurement", "ControllerStatus", "ControllerTelemetry", "PlantStatus")
+CONTROLLER_MESSAGES = ("VoltageCommand", "ControllerStatus", "ControllerTelemetry")
 
 
 def _plain(value: Any) -> Any:
@@ -30,19 +31,22 @@ def _plain(value: Any) -> Any:
 class BusMonitor(can.Listener):
     def __init__(self, codec: FrameCodec | None = None) -> None:
         self._rx = FrameReceiver(MESSAGES, codec=codec)
+        self._controller_ids = frozenset(self._rx.codec.message(n).frame_id for n in CONTROLLER_MESSAGES)
+        #: frames with the controller's IDs seen, valid or not (to know when the log has them all)
+        self.controller_frames = 0
         self._lock = threading.Lock()
         self._counts = dict.fromkeys(MESSAGES, 0)
         self._last: dict[str, tuple[dict[str, Any], float]] = {}
         self.frames = 0
         self.error_frames = 0
         self.heartbeats = 0
-        #: set once a ControllerStatus 'safe' or 'stopped' went by: the controller's last frame
-        self.final_status = threading.Event()
 
     def on_message_received(self, msg: can.Message) -> None:
         now = time.monotonic()
         with self._lock:
             self.frames += 1
+            if msg.arbitration_id in self._controller_ids:
+                self.controller_frames += 1
             if msg.is_error_frame:
                 self.error_frames += 1
             frame = self._rx.accept(msg)
@@ -53,8 +57,6 @@ class BusMonitor(can.Listener):
                 self._last[frame.name] = (frame.signals, now)
             if frame.name == "ControllerStatus":
                 self.heartbeats += 1
-                if _plain(frame.signals["state"]) in ("safe", "stopped"):
-                    self.final_status.set()
 
     def _signals(self, name: str, now: float, keys: tuple[str, ...]) -> dict[str, Any] | None:
         last = self._last.get(name)

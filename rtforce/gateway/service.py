@@ -53,7 +53,7 @@ __all__ = ["Gateway", "GatewayPaths", "resolve_paths"]
 Progress = Callable[[str], None]
 _RT_TIMEOUT_S = 120.0  # spawn + imports + numba compile of the controller, on a slow gateway
 _RESIGNAL_S = 0.5
-_LAST_FRAMES_S = 5.0  # the most to wait for them (a loaded hub can lag by seconds)
+_LAST_FRAMES_S = 10.0  # the most to wait for them (a loaded hub or a slow machine lags)
 _CONNECT_RETRY_S = 0.5
 EXIT_STOPPED, EXIT_FAULT = 0, 1
 
@@ -142,6 +142,7 @@ class Gateway:
         self._controller_pid: int | None = None
         self._gate_passed = False
         self._ready = False  # the controller said its loop starts
+        self._log_complete: bool | None = None  # at the end: the log holds every frame it sent
 
     # ------------------------------------------------------------------ checks
     def _passed(self, name: str, detail: str) -> None:
@@ -292,6 +293,7 @@ class Gateway:
                 "rotations": buslog.rotations,
                 "deleted": buslog.deleted,
                 "files": len(log_files(buslog.folder, buslog.name)),
+                "has_every_controller_frame": self._log_complete,
             }
         if self.config.gateway.supervisor:
             payload["supervisor"] = self._windows
@@ -516,9 +518,13 @@ class Gateway:
 
     def _shut_down(self, process, buslog, monitor, notifier) -> None:
         if notifier is not None and self._report is not None:
-            # the controller's final heartbeat is its last frame: log up to it, not the plant's
-            # frames while the controller process exits
-            monitor.final_status.wait(_LAST_FRAMES_S)
+            # log up to the controller's last frame (its final heartbeat), not the plant's frames
+            # while the controller process exits; the bus connection may lag behind the bus
+            sent = int(self._report.frames.get("sent", 0))
+            deadline = time.monotonic() + _LAST_FRAMES_S
+            while monitor.controller_frames < sent and time.monotonic() < deadline:
+                time.sleep(0.02)
+            self._log_complete = monitor.controller_frames >= sent
             self._stop_logging(notifier, buslog)
         if process.pid is not None:
             timed_out = any(fault["fault"] == "stop_timeout" for fault in self._faults)
