@@ -246,6 +246,11 @@ class SafetyConfig:
     stuck_motion: float = _spec(
         0.5, _range(0.0, open_lo=True), "...should have moved it this much (N, nominal plant) -> sensor_fault"
     )
+    band_excursion: float = _spec(
+        0.25,
+        _range(0.0),
+        "once in the band for a reference value, |error| beyond band + this (N) -> stop; 0 off",
+    )
     comm_quality_window: int = _spec(100, _range(1, 100000), "cycles over which comm_quality_min counts")
     comm_quality_min: float = _spec(
         0.6, _range(0.0, 1.0), "share of cycles with a fresh valid force frame below which -> comm_quality"

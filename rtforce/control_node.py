@@ -13,9 +13,11 @@ no new force frame for ``force_timeout_periods`` cycles -> ``force_timeout``; fe
 ``[safety] comm_quality_min`` of the last ``comm_quality_window`` cycles with a fresh valid
 force frame -> ``comm_quality`` (our own overruns excused); a force reading that is not
 finite, beyond ``force_limit``, or stuck while the commands should move it ->
-``sensor_fault``; the drive's watchdog tripped -> ``plant_watchdog``; supervisor gone ->
-``supervisor_lost``; SIGTERM/SIGINT -> ``user_stop``. Each ends in the safe state: 0 V
-commanded, status safe (docs/safety.md).
+``sensor_fault``; once the force is in the band for a reference value, an error beyond
+``band + [safety] band_excursion`` -> ``band_excursion`` (a following-error limit: the hybrid
+layer's prediction no longer holds, e.g. commands applied late); the drive's watchdog
+tripped -> ``plant_watchdog``; supervisor gone -> ``supervisor_lost``; SIGTERM/SIGINT ->
+``user_stop``. Each ends in the safe state: 0 V commanded, status safe (docs/safety.md).
 
 Every command is filtered before it is sent: a non-finite voltage becomes 0 V, any other is
 clipped to the drive's limit. A fresh frame that shows our last command was not applied in
@@ -55,14 +57,15 @@ from rtforce.system import build_system
 __all__ = ["FAULTS", "ControllerNode"]
 
 FAULTS = (
-    "none", "force_timeout", "comm_quality", "sensor_fault", "plant_watchdog", "supervisor_lost",
-    "user_stop", "bus_error",
+    "none", "force_timeout", "comm_quality", "sensor_fault", "band_excursion", "plant_watchdog",
+    "supervisor_lost", "user_stop", "bus_error",
 )  # fmt: skip
 _STATUS_FAULT = {  # our fault -> ControllerStatus.fault_code (DBC FaultCodeTable)
     "none": "none",
     "force_timeout": "force_timeout",
     "comm_quality": "comm_quality",
     "sensor_fault": "sensor_fault",
+    "band_excursion": "internal",
     "plant_watchdog": "command_timeout",
     "supervisor_lost": "internal",
     "user_stop": "user_stop",
@@ -143,6 +146,8 @@ class ControllerNode:
         self._stuck_run = 0
         self._stuck_push = 0.0
         self._u_prev1 = self._u_prev2 = 0.0  # commands of the last two cycles
+        self._band_reference = math.nan  # the reference value the band check follows
+        self._in_band = False  # the force has been in the band since that reference began
         self._prev_latched = False  # the previous cycle's frame showed the command before latched
         self._warm_up()
 
@@ -330,6 +335,24 @@ class ControllerNode:
             self._stuck_run, self._stuck_push = 0, 0.0
         self._last_reading = force
 
+    def _check_band(self, force: float) -> None:
+        """Following error: once the force has entered the band for the present reference
+        value, it must stay within band + ``[safety] band_excursion``."""
+        limit = self.config.safety.band_excursion
+        reference = self.loop.reference_now
+        if reference != self._band_reference:
+            self._band_reference, self._in_band = reference, False
+        error = abs(reference - force)
+        band = self.config.hybrid.band
+        if error <= band:
+            self._in_band = True
+        elif self._in_band and limit > 0.0 and error > band + limit:
+            raise _Stopped(
+                "band_excursion",
+                f"force error {reference - force:+.4g} N beyond the +-{band:g} N band by more than "
+                f"{limit:g} N ([safety] band_excursion) after it had entered it",
+            )
+
     def _command_in_time(self, latched: bool) -> bool:
         """Did the drive latch our last command at this tick? If it was lost or late, the drive
         applies 0 V (``[firmware] missing_command = "zero"``) or the command before (``hold``)
@@ -368,6 +391,7 @@ class ControllerNode:
             self._misses = 0
             force, position = float(frame.signals["force"]), float(frame.signals["position"])
             self._check_reading(force, position)
+            self._check_band(force)
             latched = int(frame.signals["applied_command_counter"]) == self._last_counter
             in_time = self._command_in_time(latched)
             self._prev_latched = latched

@@ -53,6 +53,11 @@ class ControlLoop:
         self._fresh = np.zeros(n, dtype=bool)
 
     @property
+    def reference_now(self) -> float:
+        """The force reference of the coming cycle (N)."""
+        return float(self._ref[self.index]) if self.segment is not None else 0.0
+
+    @property
     def segment_done(self) -> bool:
         return self.segment is not None and self.index >= self.segment.samples
 

@@ -147,6 +147,23 @@ def test_readings_unchanged_because_the_drive_missed_the_commands_are_not_stuck(
     assert node.late > 0  # counted, and held at 0 V; never a sensor fault
 
 
+def test_a_force_that_leaves_the_band_after_entering_it_stops_the_run(wire):
+    spec, _ = wire
+    config = Config()
+    band, limit = config.hybrid.band, config.safety.band_excursion
+    node = node_on(spec, config)
+    # reference 0 N for the first 100 cycles: far outside at first is no fault (not entered yet)
+    moving = [(-(band + 5.0) + 0.01 * k, True) for k in range(10)] + [(0.001 * k, True) for k in range(10)]
+    assert feed(node, [*moving, (band + limit * 0.9, True)]) == -1
+    stopped = feed(node, [(-(band + limit * 1.1), True)])
+    assert stopped == 0 and node.stopped.fault == "band_excursion"
+    # a new reference value starts over: the 10 N step at 0.1 s is far from the force at first
+    node = node_on(spec, config)
+    assert feed(node, [(0.001 * k, True) for k in range(105)]) == -1
+    off = node_on(spec, config.with_values("safety", band_excursion=0.0))
+    assert feed(off, [(0.001 * k, True) for k in range(10)] + [(band + 10.0, True)]) == -1
+
+
 # ------------------------------------------------------ communication quality
 def test_communication_quality_trips_when_the_share_falls_below_the_minimum(wire):
     spec, _ = wire
