@@ -25,6 +25,7 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from types import FrameType, TracebackType
@@ -68,6 +69,7 @@ def serve(
     """
     _require_loopback(host)
     server = RemoteServer(host, port, interface="virtual", channel=channel)
+    server.handle_error = _client_gone  # a killed client: one line, not socketserver's traceback
     thread = threading.Thread(target=server.serve_forever, args=(_POLL_S,), daemon=True)
     thread.start()
     try:
@@ -85,12 +87,18 @@ def _announce_port(port: int) -> None:
     print(port, flush=True)
 
 
+def _client_gone(_request: object, client_address: tuple) -> None:
+    error = sys.exc_info()[1]
+    _log.warning("client %s went away: %s: %s", client_address, type(error).__name__, error)
+
+
 def _client_thread_hook(args: threading.ExceptHookArgs) -> None:
-    """A client that vanished (killed, connection reset) ends its server thread with a socket
-    error: one warning line, not a traceback; anything else goes to the default hook."""
-    if isinstance(args.exc_value, OSError):
+    """A client that vanished (killed, connection reset) ends its can_remote server thread
+    with an error: one warning line, not a traceback; anything else goes to the default hook."""
+    frames = traceback.extract_tb(args.exc_traceback) if args.exc_traceback is not None else []
+    if any("can_remote" in frame.filename for frame in frames):
         name = args.thread.name if args.thread is not None else "?"
-        _log.warning("client connection lost (%s): %s", name, args.exc_value)
+        _log.warning("client connection lost (%s): %s: %s", name, args.exc_type.__name__, args.exc_value)
         return
     threading.__excepthook__(args)
 

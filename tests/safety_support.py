@@ -1,0 +1,188 @@
+"""Helpers of the fault-injection HIL tests: run ``rtforce hil`` with faults, find its processes,
+read its outputs back, and record each measured reaction for docs/safety.md.
+
+``record(...)`` prints one JSON line per measurement and, when ``RTFORCE_SAFETY_OUT`` names a
+file, appends it there; ``benchmarks/safety_table.py`` runs the tests that way and renders
+the table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from bus.codec import FrameCodec
+from tests.hil_support import read_report
+
+FAST_TOML = """
+# the reaction times under test: 3 periods (the defaults are 10, see docs/safety.md)
+[runtime]
+force_timeout_periods = 3
+[firmware]
+watchdog_periods = 3
+"""
+_CODEC = FrameCodec()
+
+
+def record(row: str, **values: Any) -> dict:
+    """One measured reaction: ``row`` names the line of the safety table."""
+    entry = {"row": row, **values}
+    line = json.dumps(entry, sort_keys=True, default=str)
+    print(f"SAFETY {line}")
+    target = os.environ.get("RTFORCE_SAFETY_OUT")
+    if target:
+        with open(target, "a", encoding="utf-8") as handle:
+            handle.write(line + "\n")
+    return entry
+
+
+def hil_command(*args: str) -> list[str]:
+    return [sys.executable, "-m", "rtforce.cli.main", "hil", *args]
+
+
+def start_hil(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(hil_command(*args), stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def wait_for_loop(process: subprocess.Popen, timeout: float = 120.0) -> None:
+    """Block until the controller of ``rtforce hil --bus hub`` runs its loop (its heartbeat on
+    the hub says ``running``)."""
+    from bus.codec import FrameReceiver
+    from bus.transport import open_bus
+
+    deadline = time.monotonic() + timeout
+    port = None
+    for line in process.stderr:
+        if "python-can-remote hub on" in line:
+            port = int(line.split("127.0.0.1:")[1].split()[0])
+            break
+    assert port is not None, "rtforce hil started no hub"
+    bus = open_bus(f"remote:ws://127.0.0.1:{port}/")
+    try:
+        status = FrameReceiver(["ControllerStatus"])
+        while time.monotonic() < deadline:
+            msg = bus.recv(timeout=0.5)
+            frame = status.accept(msg) if msg is not None else None
+            if frame is not None and str(frame.signals["state"]) == "running":
+                return
+    finally:
+        bus.shutdown()
+    raise AssertionError("the controller never ran its loop")
+
+
+def children(pid: int) -> dict[int, str]:
+    """Child processes of ``pid``: {pid: command line}."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            command = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            found[int(entry)] = command
+    return found
+
+
+def child_pid(parent: int, fragment: str, timeout: float = 60.0) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for pid, command in children(parent).items():
+            if fragment in command:
+                return pid
+        time.sleep(0.05)
+    raise AssertionError(f"no child process of {parent} runs {fragment!r}")
+
+
+def finish(process: subprocess.Popen, timeout: float = 120.0) -> tuple[int, str]:
+    _, err = process.communicate(timeout=timeout)
+    return process.returncode, err
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    status = Path(f"/proc/{pid}/stat")
+    return status.exists() and status.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def bus_frames(log: Path) -> list[tuple[float, str, dict[str, Any]]]:
+    """Every frame of bus.log that the DBC defines: (time, name, signals); others as ('?', {})."""
+    out = []
+    for msg in can.LogReader(str(log)):
+        try:
+            message = _CODEC.database.get_message_by_frame_id(msg.arbitration_id)
+            signals = message.decode(bytes(msg.data), decode_choices=True)
+            out.append((msg.timestamp, message.name, signals))
+        except (KeyError, ValueError, Exception):  # foreign IDs, damaged payloads
+            out.append((msg.timestamp, "?", {}))
+    return out
+
+
+def check_record(folder: Path, *, foreign_on_the_wire: bool = False) -> dict:
+    """The record of a run is complete and valid: report.json parses, its cycle count equals
+    the samples it records and the rows of traces.csv; bus.log parses with python-can's
+    LogReader and with ``cantools decode``."""
+    report = read_report(folder)
+    with (folder / "traces.csv").open() as handle:
+        rows = sum(1 for _ in handle) - 1
+    assert report["cycles"] == report["samples"] == rows, (report["cycles"], report["samples"], rows)
+    frames = list(can.LogReader(str(folder / "bus.log")))
+    assert frames, "empty bus.log"
+    decoded = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "bus/rtforce.dbc"],
+        stdin=(folder / "bus.log").open(),
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert len(decoded.splitlines()) >= len(frames)
+    if not foreign_on_the_wire:
+        assert "Unknown frame id" not in decoded
+    return report
+
+
+def traces(folder: Path) -> dict[str, np.ndarray]:
+    import csv
+
+    with (folder / "traces.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    return {
+        "force": np.array([float(r["force"]) for r in rows]),
+        "reference": np.array([float(r["reference"]) for r in rows]),
+        "command": np.array([float(r["command"]) for r in rows]),
+        "mode": np.array([r["mode"] for r in rows]),
+        "fresh": np.array([r["fresh"] == "1" for r in rows]),
+    }
+
+
+def blind_tail(folder: Path) -> int:
+    """Cycles at the end of the run without a fresh frame (each commanded 0 V)."""
+    fresh = traces(folder)["fresh"]
+    last = int(np.flatnonzero(fresh)[-1]) if fresh.any() else -1
+    return len(fresh) - 1 - last
+
+
+def interrupt(process: subprocess.Popen, sig: int) -> float:
+    """Send ``sig`` to ``rtforce hil``; the wall-clock time it was sent (bus.log's clock)."""
+    sent = time.time()
+    process.send_signal(sig)
+    return sent
+
+
+SIGNALS = {"SIGINT": signal.SIGINT, "SIGTERM": signal.SIGTERM}
