@@ -314,13 +314,28 @@ def test_bus_log_rotates_by_size_keeps_count_files_and_each_parses(tmp_path, nam
     log.stop()
     files = log_files(tmp_path, name)
     assert log.rotations >= 5 and log.deleted == log.rotations - 2
-    assert len(files) == 3 and files[-1] == tmp_path / name
+    assert len(files) == 3 == log.kept and files[-1] == tmp_path / name
     kept = [msg for path in files for msg in can.LogReader(path)]
     # the newest frames, in order, none lost inside the kept files
     assert [bytes(m.data) for m in kept] == [bytes(m.data) for m in frames[-len(kept) :]]
     if name == "bus.log":  # candump -L names the interface
         assert all(m.channel == "vcan0" for m in kept)
         assert all(path.stat().st_size <= 2048 + 64 for path in files)
+
+
+def test_listing_the_logs_survives_a_file_deleted_meanwhile(tmp_path, monkeypatch):
+    """The status loop lists the logs while the notifier thread rotates and deletes them."""
+    for name in ("bus_2026-01-01T000000_#000.log", "bus_2026-01-01T000001_#001.log", "bus.log"):
+        (tmp_path / name).write_text("")
+    real_stat = Path.stat
+
+    def vanishing(self, *args, **kwargs):
+        if self.name.endswith("#000.log"):
+            raise FileNotFoundError(self)
+        return real_stat(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "stat", vanishing)
+    assert [p.name for p in log_files(tmp_path, "bus.log")] == ["bus_2026-01-01T000001_#001.log", "bus.log"]
 
 
 def test_status_file_is_replaced_atomically(tmp_path):

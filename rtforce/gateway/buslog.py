@@ -19,13 +19,20 @@ __all__ = ["RotatingBusLog", "log_files"]
 
 
 def log_files(folder: str | Path, name: str) -> list[Path]:
-    """The rotated files of log ``name`` in ``folder``, oldest first, then the current one."""
+    """The rotated files of log ``name`` in ``folder``, oldest first, then the current one.
+
+    Safe while the log rotates: a file deleted between the listing and its stat is left out.
+    """
     folder, base = Path(folder), Path(name)
     stem, suffix = base.name.split(".")[0], "".join(base.suffixes)
-    rotated = [p for p in folder.glob(f"{stem}_*_#*{suffix}") if p.is_file()]
-    rotated.sort(key=lambda p: (p.stat().st_mtime_ns, p.name))
+    rotated = []
+    for path in folder.glob(f"{stem}_*_#*{suffix}"):
+        try:
+            rotated.append((path.stat().st_mtime_ns, path.name, path))
+        except FileNotFoundError:
+            continue
     current = folder / base.name
-    return rotated + ([current] if current.exists() else [])
+    return [path for _, _, path in sorted(rotated)] + ([current] if current.exists() else [])
 
 
 class RotatingBusLog(can.Listener):
@@ -40,6 +47,7 @@ class RotatingBusLog(can.Listener):
         self.logger = can.SizedRotatingLogger(str(self.folder / name), max_bytes=max_bytes, **kwargs)
         self.logger.rotator = self._rotate
         self.deleted = 0
+        self.kept = 1  # files on disk, the current one included (kept up to date by the rotator)
 
     @property
     def rotations(self) -> int:
@@ -53,12 +61,14 @@ class RotatingBusLog(can.Listener):
         if os.path.exists(source):
             os.replace(source, dest)
         rotated = [p for p in log_files(self.folder, self.name) if p != self.current]
-        for old in rotated[: max(0, len(rotated) - (self.count - 1))]:
+        excess = rotated[: max(0, len(rotated) - (self.count - 1))]
+        for old in excess:
             try:
                 old.unlink()
                 self.deleted += 1
             except FileNotFoundError:
                 pass
+        self.kept = len(rotated) - len(excess) + 1
 
     def on_message_received(self, msg: can.Message) -> None:
         self.logger.on_message_received(msg)

@@ -40,6 +40,8 @@ class BusMonitor(can.Listener):
         self.frames = 0
         self.error_frames = 0
         self.heartbeats = 0
+        #: set once a ControllerStatus 'safe' or 'stopped' went by: the controller's last frame
+        self.final_status = threading.Event()
 
     def on_message_received(self, msg: can.Message) -> None:
         now = time.monotonic()
@@ -57,6 +59,8 @@ class BusMonitor(can.Listener):
                 self._last[frame.name] = (frame.signals, now)
             if frame.name == "ControllerStatus":
                 self.heartbeats += 1
+                if _plain(frame.signals["state"]) in ("safe", "stopped"):
+                    self.final_status.set()
 
     def _signals(self, name: str, now: float, keys: tuple[str, ...]) -> dict[str, Any] | None:
         last = self._last.get(name)

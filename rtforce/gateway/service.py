@@ -43,7 +43,7 @@ from rtforce import __version__
 from rtforce.certify import CertifiedGains, load_certified, recheck
 from rtforce.config import Config
 from rtforce.errors import UsageError
-from rtforce.gateway.buslog import RotatingBusLog, log_files
+from rtforce.gateway.buslog import RotatingBusLog
 from rtforce.gateway.checks import check_bitrate, check_socketcan_up
 from rtforce.gateway.monitor import BusMonitor
 from rtforce.gateway.status import write_status
@@ -292,7 +292,7 @@ class Gateway:
                 "current": str(buslog.current),
                 "rotations": buslog.rotations,
                 "deleted": buslog.deleted,
-                "files": len(log_files(buslog.folder, buslog.name)),
+                "files": buslog.kept,
                 "has_every_controller_frame": self._log_complete,
             }
         if self.config.gateway.supervisor:
@@ -478,8 +478,17 @@ class Gateway:
                 self._controller_gone(process)
                 return None
             if now >= next_status:
-                self._write_status(monitor, buslog)
+                self._write_status_while_running(monitor, buslog)
                 next_status = max(next_status + interval, now)
+
+    def _write_status_while_running(self, monitor: BusMonitor, buslog: RotatingBusLog) -> None:
+        """A status file that cannot be written is a fault to report, not a reason to stop."""
+        try:
+            self._write_status(monitor, buslog)
+        except OSError as err:
+            if not any(fault["fault"] == "status_file" for fault in self._faults):
+                self._faults.append({"source": "gateway", "fault": "status_file", "reason": str(err)})
+                print(f"rtforce gateway: cannot write the status file: {err}", file=sys.stderr, flush=True)
 
     def _controller_gone(self, process) -> None:
         if self._signal and process.exitcode == -signal.SIGTERM and not self._ready:
@@ -519,14 +528,20 @@ class Gateway:
     def _shut_down(self, process, buslog, monitor, notifier) -> None:
         if notifier is not None and self._report is not None:
             # log up to the controller's last frame (its final heartbeat), not the plant's frames
-            # while the controller process exits; the bus connection may lag behind the bus
+            # while the controller process exits; the bus connection may lag behind the bus, and
+            # on a slow machine its socket may even drop frames (then the final heartbeat ends it)
             sent = int(self._report.frames.get("sent", 0))
             deadline = time.monotonic() + _LAST_FRAMES_S
             while monitor.controller_frames < sent and time.monotonic() < deadline:
-                time.sleep(0.02)
+                if monitor.final_status.wait(0.02):
+                    break
             self._log_complete = monitor.controller_frames >= sent
             self._stop_logging(notifier, buslog)
         if process.pid is not None:
+            if self._report is None and process.is_alive() and not self._signal:
+                # we are leaving without its report (an error here): it stops into the safe state
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(process.pid, signal.SIGTERM)
             timed_out = any(fault["fault"] == "stop_timeout" for fault in self._faults)
             process.join(0.0 if timed_out else self.config.gateway.stop_timeout)
             if process.is_alive() and not timed_out:
@@ -608,8 +623,8 @@ class _WindowPlanner:
         from rtforce.metrics import metrics_to_json, tracking_metrics_of
         from rtforce.protocol import SegmentResult
 
-        if not isinstance(result, SegmentResult):
-            return self.summary
+        if not isinstance(result, SegmentResult) or not getattr(result, "final", True):
+            return self.summary  # (the gateway's node does not stream pieces)
         if result.segment.kind == "run":
             self.pending -= 1
             if len(result.force) < self.window:  # cut short by the stop: not comparable
