@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,12 +34,13 @@ def run(args: argparse.Namespace) -> int:
     from bus.faults import FaultyBus, parse_fault_spec
     from bus.transport import open_bus
     from firmware_model.node import PlantNode
+    from rtforce.cli.common import check_output_file
     from rtforce.config import load_config
     from rtforce.errors import UsageError
 
     config = load_config(args.config)
     if args.report_json:
-        check_writable(args.report_json, "--report-json")
+        check_output_file(args.report_json, "--report-json")
     try:
         codec = FrameCodec(args.dbc) if args.dbc else FrameCodec()
         faults = parse_fault_spec(args.faults) if args.faults else None
@@ -62,20 +62,6 @@ def run(args: argparse.Namespace) -> int:
         except OSError as err:
             raise UsageError(f"cannot write {args.report_json}: {err.strerror}") from None
     return 0
-
-
-def check_writable(path: str, option: str) -> None:
-    """A file can be created at ``path`` (its folder exists and is writable), or UsageError."""
-    from rtforce.errors import UsageError
-
-    target = Path(path)
-    folder = target.parent
-    if target.is_dir():
-        raise UsageError(f"{option}: {path} is a folder")
-    if not folder.is_dir():
-        raise UsageError(f"{option}: no folder {folder} for {path}")
-    if not os.access(folder, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
-        raise UsageError(f"{option}: cannot write {path} (permission denied)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -104,7 +104,7 @@ class LoopConfig:
 @dataclass(frozen=True)
 class PlantConfig:
     model: str = _spec("eq8", _choice("eq8", "table1"), "eq8 = paper's eq. (8); table1 = Table 1")
-    k_env: float = _spec(1000.0, _range(0.0, open_lo=True), "environment spring stiffness (N/rad)")
+    k_env: float = _spec(1000.0, _range(1e-3, 1e9), "environment spring stiffness (N/rad)")
     k_env_schedule: tuple[tuple[float, float], ...] = _spec(
         (), _schedule, "[[t_s, k_env], ...] stiffness changes during a run"
     )
@@ -398,6 +398,9 @@ def parse_config(data: Mapping[str, Any], source: str = "config") -> Config:
     return config
 
 
+_MAX_WINDOW_SAMPLES = 10_000_000  # one window's profile and recording are held in memory
+
+
 def _check_cross_fields(config: Config, source: str) -> None:
     steps = config.reference.steps
     if steps[-1][0] >= config.reference.window:
@@ -411,6 +414,11 @@ def _check_cross_fields(config: Config, source: str) -> None:
         raise ConfigError(
             f"{source}: [safety] force_limit: must exceed the largest reference force "
             f"plus the band ({peak:g} N)"
+        )
+    if config.reference.window * config.loop.rate_hz > _MAX_WINDOW_SAMPLES:
+        raise ConfigError(
+            f"{source}: [reference] window: at most {_MAX_WINDOW_SAMPLES:,} samples at [loop] rate_hz "
+            f"({_MAX_WINDOW_SAMPLES / config.loop.rate_hz:g} s)"
         )
     if config.runtime.lockstep_retry >= config.runtime.lockstep_timeout:
         raise ConfigError(f"{source}: [runtime] lockstep_retry: must be < lockstep_timeout")

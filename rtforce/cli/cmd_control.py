@@ -6,7 +6,15 @@ import argparse
 import dataclasses
 import sys
 
-from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, positive_float, write_json
+from rtforce.cli.common import (
+    add_config_argument,
+    check_gains,
+    check_output_file,
+    config_from_args,
+    duration,
+    parse_gains,
+    write_json,
+)
 from rtforce.errors import UsageError
 
 __all__ = ["register"]
@@ -21,12 +29,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--gains", metavar="M,K,B", help="impedance gains (default: [gains] initial)")
     parser.add_argument(
         "--duration",
-        type=positive_float,
+        type=duration,
         metavar="S",
         help="stop after S seconds (default: run until stopped)",
     )
     parser.add_argument("--dbc", metavar="PATH", help="frame definitions (default: bus/rtforce.dbc)")
     parser.add_argument("--json", metavar="OUT", help="write the controller's report as JSON")
+    parser.add_argument(
+        "--faults", metavar="SPEC", help="inject bus faults, e.g. rx.drop=0.05,seed=1 (docs/safety.md)"
+    )
     add_config_argument(parser)
     parser.set_defaults(handler=_run)
 
@@ -34,16 +45,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from bus.codec import FrameCodec
     from bus.errors import BusError
+    from bus.faults import FaultyBus, parse_fault_spec
     from bus.transport import open_bus
     from rtforce.control_node import ControllerNode
 
     config = config_from_args(args)
     gains = parse_gains(args.gains) if args.gains else config.gains.initial
+    check_gains(gains, config)
+    check_output_file(args.json, "--json")
     try:
         codec = FrameCodec(args.dbc) if args.dbc else FrameCodec()
+        faults = parse_fault_spec(args.faults) if args.faults else None
         bus = open_bus(args.bus)
     except BusError as err:
         raise UsageError(str(err)) from err
+    if faults is not None:
+        bus = FaultyBus(bus, faults, codec=codec)
     try:
         report = ControllerNode(
             config, bus, None, mode=args.mode, gains=gains, codec=codec, duration=args.duration
@@ -51,7 +68,10 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     if args.json:
-        write_json(args.json, dataclasses.asdict(report))
+        payload = dataclasses.asdict(report)
+        if isinstance(bus, FaultyBus):
+            payload["injected"] = bus.stats
+        write_json(args.json, payload)
     if report.fault != "none":
         print(
             f"rtforce control: safe state after {report.cycles} cycles: {report.fault}: {report.exit_reason}",

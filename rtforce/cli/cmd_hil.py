@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, positive_float
+from rtforce.cli.common import add_config_argument, check_gains, config_from_args, duration, parse_gains
 from rtforce.config import Config
 from rtforce.errors import UsageError
 from rtforce.tune import Screen
@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument(
-        "--duration", type=positive_float, default=10.0, metavar="S", help="seconds (without --tune)"
+        "--duration", type=duration, default=10.0, metavar="S", help="seconds (without --tune)"
     )
     parser.add_argument(
         "--tune", action="store_true", help="run the paper's PSO online, one window per particle"
@@ -59,6 +59,7 @@ def _run(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     gains = parse_gains(args.gains) if args.gains else None
+    check_gains(gains or config.gains.initial, config)
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from rtforce.cli.common import add_config_argument, config_from_args
+from rtforce.cli.common import add_config_argument, check_output_folder, config_from_args
 
 __all__ = ["register"]
 
@@ -19,6 +19,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from rtforce.report import write_reproduction
 
-    path = write_reproduction(args.out, config_from_args(args))
+    config = config_from_args(args)
+    check_output_folder(args.out, "--out")
+    check_output_folder(f"{args.out}/figures", "--out")
+    path = write_reproduction(args.out, config)
     print(f"wrote {path}")
     return 0

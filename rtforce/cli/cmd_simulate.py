@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, positive_float, write_json
+from rtforce.cli.common import (
+    add_config_argument,
+    check_gains,
+    check_output_file,
+    check_plot_file,
+    config_from_args,
+    duration,
+    parse_gains,
+    write_json,
+)
+from rtforce.errors import UsageError
 from rtforce.metrics import metrics_to_json
 
 __all__ = ["register"]
@@ -15,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--gains", required=True, metavar="M,K,B", help="impedance mass, spring, damper")
     parser.add_argument("--no-hybrid", action="store_true", help="switch the bang-bang safety layer off")
     add_config_argument(parser)
-    parser.add_argument("--duration", type=positive_float, metavar="S", help="seconds (default: one window)")
+    parser.add_argument("--duration", type=duration, metavar="S", help="seconds (default: one window)")
     parser.add_argument("--json", metavar="OUT", help="write the metrics as JSON ('-' = stdout)")
     parser.add_argument("--plot", metavar="OUT.png", help="write a plot of force, command and mode")
     parser.set_defaults(handler=_run)
@@ -27,6 +37,9 @@ def _run(args: argparse.Namespace) -> int:
 
     gains = parse_gains(args.gains)
     config = config_from_args(args)
+    check_gains(gains, config)
+    check_output_file(args.json, "--json")
+    check_plot_file(args.plot)
     system = build_system(config, hybrid=False if args.no_hybrid else None)
     result = simulate(system, gains, args.duration)
     metrics = metrics_to_json(result["metrics"])
@@ -37,7 +50,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.plot:
         from rtforce.plots import plot_response
 
-        plot_response(result["traces"], args.plot, title=f"M, K, B = {args.gains}", band=config.hybrid.band)
+        try:
+            plot_response(
+                result["traces"], args.plot, title=f"M, K, B = {args.gains}", band=config.hybrid.band
+            )
+        except OSError as err:
+            raise UsageError(f"--plot: cannot write {args.plot}: {err.strerror}") from None
     return 0
 
 

@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rtforce.cli.common import add_config_argument, config_from_args, write_json
+from rtforce.cli.common import (
+    add_config_argument,
+    check_output_file,
+    check_plot_file,
+    config_from_args,
+    write_json,
+)
 from rtforce.config import Config
 from rtforce.errors import UsageError
 from rtforce.tune import Screen
@@ -37,6 +43,8 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("only --offline tuning runs here; online tuning is `rtforce hil --tune`")
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    check_output_file(args.json, "--json")
+    check_plot_file(args.plot)
     from rtforce.system import build_system
     from rtforce.tune import tune_offline
 
@@ -57,7 +65,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.plot:
         from rtforce.plots import plot_convergence
 
-        plot_convergence(result.history, args.plot)
+        try:
+            plot_convergence(result.history, args.plot)
+        except OSError as err:
+            raise UsageError(f"--plot: cannot write {args.plot}: {err.strerror}") from None
     return 0
 
 

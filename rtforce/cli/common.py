@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,23 @@ from typing import Any
 from rtforce.config import Config, load_config
 from rtforce.errors import UsageError
 
-__all__ = ["add_config_argument", "config_from_args", "parse_gains", "write_json"]
+__all__ = [
+    "MAX_DURATION_S",
+    "add_config_argument",
+    "check_gains",
+    "check_output_file",
+    "check_output_folder",
+    "check_plot_file",
+    "config_from_args",
+    "duration",
+    "parse_gains",
+    "positive_float",
+    "write_json",
+]
+
+#: Longest run a command accepts (s): a run's samples are held in memory (about 40 bytes each).
+MAX_DURATION_S = 3600.0
+_PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff", ".webp")
 
 
 def parse_gains(text: str) -> tuple[float, float, float]:
@@ -25,6 +42,55 @@ def parse_gains(text: str) -> tuple[float, float, float]:
     if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values):
         raise UsageError(f"--gains: expected M,K,B as three finite numbers > 0, got {text!r}")
     return values  # type: ignore[return-value]
+
+
+def check_gains(gains: tuple[float, float, float], config: Config, option: str = "--gains") -> None:
+    """Gains whose impedance filter is finite at the loop rate, or UsageError (1e-300 is a
+    number > 0, but no filter: the law would only ever command 0 V)."""
+    from rtforce.laws import impedance_coefficients
+
+    coefficients = impedance_coefficients(*gains, config.loop.ts)
+    if not all(math.isfinite(c) for c in coefficients):
+        raise UsageError(
+            f"{option}: M, K, B = {gains} give no finite impedance filter at {config.loop.rate_hz:g} Hz"
+        )
+
+
+def check_output_file(path: str | None, option: str, suffixes: tuple[str, ...] | None = None) -> None:
+    """Before any work: ``path`` ('-' = stdout) can be written, or UsageError naming ``option``."""
+    if path is None or path == "-":
+        return
+    target = Path(path)
+    if suffixes is not None and target.suffix.lower() not in suffixes:
+        raise UsageError(f"{option}: {path}: the suffix picks the format, one of {', '.join(suffixes)}")
+    if target.is_dir():
+        raise UsageError(f"{option}: {path} is a folder")
+    folder = target.parent
+    for parent in (folder, *folder.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise UsageError(f"{option}: cannot write {path}: {parent} is not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise UsageError(f"{option}: cannot write {path}: {parent} is not writable")
+            return
+
+
+def check_plot_file(path: str | None, option: str = "--plot") -> None:
+    check_output_file(path, option, _PLOT_SUFFIXES)
+
+
+def check_output_folder(path: str, option: str) -> Path:
+    """Create the folder ``path`` now, or UsageError naming ``option``."""
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UsageError(f"{option}: {path}: a file of that name exists") from None
+    except OSError as err:
+        raise UsageError(f"{option}: cannot create {path}: {err.strerror}") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UsageError(f"{option}: {path} is not writable")
+    return folder
 
 
 def add_config_argument(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +109,14 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def duration(text: str) -> float:
+    """argparse type: seconds, finite, > 0 and at most MAX_DURATION_S."""
+    value = positive_float(text)
+    if value > MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_DURATION_S:g} s, got {text!r}")
     return value
 
 
