@@ -64,12 +64,17 @@ class HilOptions:
 class _SignalForwarder:
     """SIGTERM/SIGINT to ``rtforce hil``: remember the first, pass a SIGTERM to the controller
     (its user_stop: safe state, last segment and report sent), then shut down in order. The
-    handler never raises, so no shutdown step is cut short; later signals only count."""
+    handler never raises, so no shutdown step is cut short; later signals only count.
+
+    The SIGTERM waits until the controller has its handler (``ready``): while its interpreter
+    starts, the default action would kill it without a report."""
 
     def __init__(self) -> None:
         self.name: str | None = None
         self.number = 0
         self._pid: int | None = None
+        self._ready: Any = None
+        self._waiting = False
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> _SignalForwarder:
@@ -80,15 +85,27 @@ class _SignalForwarder:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
 
-    def forward_to(self, pid: int | None) -> None:
-        self._pid = pid
+    def forward_to(self, pid: int | None, ready: Any = None) -> None:
+        self._pid, self._ready = pid, ready
         if self.name is not None:
             self._forward()
 
     def _forward(self) -> None:
-        if self._pid is not None:
+        pid, ready = self._pid, self._ready
+        if pid is None:
+            return
+        if ready is None or ready.is_set():
             with contextlib.suppress(OSError):
-                os.kill(self._pid, signal.SIGTERM)
+                os.kill(pid, signal.SIGTERM)
+        elif not self._waiting:
+            self._waiting = True
+            threading.Thread(target=self._forward_when_ready, args=(pid, ready), daemon=True).start()
+
+    @staticmethod
+    def _forward_when_ready(pid: int, ready: Any) -> None:
+        if ready.wait(_PLANT_START_TIMEOUT_S):
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGTERM)
 
     def _handle(self, signum: int, _frame: object) -> None:
         if self.name is None:
@@ -104,8 +121,10 @@ def controller_main(
     link: Any,
     dbc: str | None,
     faults: str | None = None,
+    ready: Any = None,
 ) -> None:
-    """Entry point of the controller process (spawned: a fresh interpreter, its own GIL)."""
+    """Entry point of the controller process (spawned: a fresh interpreter, its own GIL);
+    ``ready`` (an Event) is set once a stop signal is handled, no longer fatal."""
     os.setpgrp()  # out of the terminal's process group: the supervisor decides when to stop
     node = None
     pending: list[int] = []
@@ -118,6 +137,8 @@ def controller_main(
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, early_stop)
+    if ready is not None:
+        ready.set()
     from bus.codec import FrameCodec
     from bus.faults import FaultyBus
     from bus.transport import open_bus
@@ -328,15 +349,16 @@ def _run_controller(
     ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe()
     dbc = str(options.dbc) if options.dbc else None
+    ready = ctx.Event()
     controller = ctx.Process(
         target=controller_main,
-        args=(config, spec, options.mode, gains, child, dbc, options.faults),
+        args=(config, spec, options.mode, gains, child, dbc, options.faults, ready),
         name="rtforce-controller",
     )
     controller.start()
     child.close()
     processes["controller"] = controller.pid
-    signals.forward_to(controller.pid)
+    signals.forward_to(controller.pid, ready)
     supervisor = Supervisor(config, parent, progress=progress)
     tune = None
     try:
@@ -422,7 +444,9 @@ def _faults(
     controller: ControllerReport | None, interrupted: str | None, plant_rc: int, controller_rc: int | None
 ) -> list[dict]:
     faults = []
-    if controller is None:
+    if controller is None and controller_rc is None and interrupted:
+        pass  # stopped before the controller was started: nothing ran
+    elif controller is None:
         status = "" if controller_rc is None else f" (it exited with status {controller_rc})"
         faults.append(
             {"source": "controller", "fault": "no_report", "reason": f"the controller sent no report{status}"}
