@@ -30,6 +30,7 @@ from firmware_model.node import PlantNode
 from rtforce.config import Config
 from rtforce.control_node import FAULTS, ControllerNode, _Stopped
 from rtforce.protocol import Segment
+from tests.safety_support import record
 
 _channels = itertools.count()
 LIMIT = Config().drive.voltage_limit
@@ -107,7 +108,16 @@ def test_a_non_finite_reading_is_a_sensor_fault(wire, force, position):
         node._cycle(force_frame(force, position, node._last_counter))
     assert stop.value.fault == "sensor_fault" and "non-finite" in stop.value.reason
     node._enter_safe_state(stop.value.fault)
-    assert voltages_on(listener)[-1] == (0.0, "safe")
+    sent = voltages_on(listener)
+    assert sent[-1] == (0.0, "safe") and all(math.isfinite(v) for v, _ in sent)
+    if math.isnan(force):
+        record(
+            "non-finite force or position reading",
+            reaction="the cycle that reads it sends the safe state (a frame cannot carry one: the DBC's "
+            "signals are integers; a future float signal or a decoder fault could)",
+            bus="virtual", mode="in-process", inject="frame with force = nan", detection="sensor_fault",
+            safe_state_cycles=0,
+        )  # fmt: skip
 
 
 def test_a_reading_beyond_the_force_limit_stops_in_the_cycle_that_reads_it(wire):
@@ -135,6 +145,12 @@ def test_a_stuck_reading_is_found_after_stuck_cycles_readings_that_should_have_m
     assert node.stopped.fault == "sensor_fault" and "stuck" in node.stopped.reason
     # the first push shows two cycles after it was sent, then stuck_cycles readings must fail it
     assert stopped <= cycles + 2
+    record(
+        "force reading stuck while the commands push (exact)",
+        reaction="safe state at the stuck_cycles-th reading that a latched command should have moved",
+        bus="virtual", mode="in-process", inject="reading frozen at 0 N under a 10 N reference",
+        detection="sensor_fault", safe_state_cycles=stopped, limit_cycles=cycles,
+    )  # fmt: skip
 
 
 def test_readings_unchanged_because_the_drive_missed_the_commands_are_not_stuck(wire):
@@ -157,6 +173,12 @@ def test_a_force_that_leaves_the_band_after_entering_it_stops_the_run(wire):
     assert feed(node, [*moving, (band + limit * 0.9, True)]) == -1
     stopped = feed(node, [(-(band + limit * 1.1), True)])
     assert stopped == 0 and node.stopped.fault == "band_excursion"
+    record(
+        "force error beyond band + band_excursion after entry",
+        reaction="the cycle that reads it sends the safe state (a following-error limit)",
+        bus="virtual", mode="in-process", inject=f"reading {band + limit * 1.1:g} N from the reference",
+        detection="band_excursion", safe_state_cycles=0, limit_n=limit,
+    )  # fmt: skip
     # a new reference value starts over: the 10 N step at 0.1 s is far from the force at first
     node = node_on(spec, config)
     assert feed(node, [(0.001 * k, True) for k in range(105)]) == -1
@@ -176,6 +198,12 @@ def test_communication_quality_trips_when_the_share_falls_below_the_minimum(wire
     node = node_on(spec, config)
     stopped = feed(node, [(0.0, False)] * 1000)
     assert node.stopped.fault == "comm_quality" and stopped == allowed  # the (allowed + 1)th miss
+    record(
+        "communication quality (exact)",
+        reaction="safe state at the first cycle that leaves fewer than comm_quality_min fresh in the window",
+        bus="virtual", mode="in-process", inject="every frame missing, force timeout off",
+        detection="comm_quality", safe_state_cycles=stopped + 1, limit=f"> {allowed} of {window}",
+    )  # fmt: skip
 
 
 def test_cycles_the_loop_overran_itself_do_not_count(wire):

@@ -100,6 +100,10 @@ def test_force_frames_lost_controller_goes_safe_within_force_timeout_periods(tmp
     assert plant["tripped"] and plant["periods_to_zero"] >= 3
     record(
         "force frames lost (controller receives nothing)",
+        reaction=(
+            "0 V from the first cycle without a frame; safe state (3 x 0 V, status safe) at "
+            "force_timeout_periods; the drive then latches 0 V"
+        ),
         bus=BUS, mode="realtime", inject="--faults rx.cut=1.0", detection="force_timeout",
         first_zero_volt_cycles=1, safe_state_cycles=blind + 1, limit_periods=3,
         drive_latched_periods=plant["periods_to_zero"],
@@ -129,6 +133,7 @@ def test_killed_plant_controller_goes_safe_and_the_report_says_why(tmp_path, fas
     assert blind + 1 == 3
     record(
         "plant process killed (kill -9)",
+        reaction="as force frames lost; report.json names force_timeout and the plant exit status -9",
         bus=BUS, mode="realtime", inject="kill -9 plant", detection="force_timeout",
         first_zero_volt_cycles=1, safe_state_cycles=blind + 1, limit_periods=3,
         report=[f"{f['source']}: {f['fault']}" for f in report["faults"]],
@@ -151,6 +156,10 @@ def test_commands_lost_drive_applies_0_volt_and_latches_its_watchdog(tmp_path, f
     assert report["frames"]["late_commands"] > 0
     record(
         "commands lost (the drive receives nothing)",
+        reaction=(
+            "drive: 0 V from the first tick without a command (missing_command = zero), WATCHDOG_FAULT "
+            "latched at watchdog_periods; controller: holds, stops on the drive status"
+        ),
         bus=BUS, mode="realtime", inject="--faults tx.cut=1.0", detection="drive watchdog",
         first_zero_volt_periods=1, drive_latched_periods=watchdog["periods_to_zero"], limit_periods=3,
         controller_fault=_faults(report)[0],
@@ -183,6 +192,10 @@ def test_killed_controller_drive_watchdog_drops_to_0_volt(tmp_path, fast):
     tripped = min(t for t, n, s in wire if n == "PlantStatus" and s["watchdog_tripped"] and t > last_command)
     record(
         "controller process killed (kill -9)",
+        reaction=(
+            "drive: 0 V from the first tick without a command, WATCHDOG_FAULT latched; the record up to"
+            " the last streamed piece is kept"
+        ),
         bus=BUS, mode="realtime", inject="kill -9 controller", detection="drive watchdog",
         first_zero_volt_periods=1, drive_latched_periods=watchdog["periods_to_zero"], limit_periods=3,
         status_frame_after_ms=round(1e3 * (tripped - last_command), 1), samples_kept=report["samples"],
@@ -216,6 +229,10 @@ def test_signal_to_hil_stops_every_process_safely_with_a_complete_record(tmp_pat
     assert all(s["voltage_cmd"] == 0.0 for s in after)
     record(
         f"{name} to rtforce hil",
+        reaction=(
+            "forwarded to the controller as SIGTERM: user_stop, safe state; plant, logger, hub stopped "
+            "in order; report written; exit 128 + signal"
+        ),
         bus=BUS, mode=mode, inject=f"kill -{name[3:]} <hil>", detection="user_stop",
         safe_state_ms=round(1e3 * (safe_at - sent), 1), exit_code=rc,
     )  # fmt: skip
@@ -238,6 +255,7 @@ def test_force_reading_beyond_the_limit_safe_state_in_the_same_cycle(tmp_path):
     assert acting <= 1
     record(
         "force reading beyond [safety] force_limit",
+        reaction="the cycle that reads it sends the safe state instead of a command",
         bus=BUS, mode="realtime", inject="--plant-faults tx.force=500@6", detection="sensor_fault",
         safe_state_cycles=0, commands_after_bad_frame=acting,
     )  # fmt: skip
@@ -259,6 +277,10 @@ def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
     assert len(force) - 1000 <= stuck_cycles + 3
     record(
         "force reading stuck while the commands push",
+        reaction=(
+            "safe state once stuck_cycles readings should have moved (commands latched, >= "
+            "stuck_motion)"
+        ),
         bus=BUS, mode="realtime", inject="--faults rx.stuck=0.95", detection="sensor_fault",
         frozen_cycles=len(force) - onset, cycles_after_the_push_began=len(force) - 1000,
         limit_cycles=stuck_cycles,
@@ -291,6 +313,10 @@ def test_unstable_gains_without_the_gate_the_safety_layer_holds_the_band(tmp_pat
     assert stops["band"][0] == "band_excursion" and stops["limit"][0] == "sensor_fault"
     record(
         "unstable particle, gate off (M, K, B = 0.01, 0.01, 1)",
+        reaction=(
+            "the hybrid layer holds the band; without it the following-error limit, without that the "
+            "force limit, stops the run"
+        ),
         bus=BUS, mode="lockstep", inject=f"--gains {gains}", detection="hybrid layer",
         excursion_beyond_band_n=held["max_excursion_beyond_band_after_entry"],
         without_hybrid=f"band_excursion after {stops['band'][1]} cycles",
@@ -309,6 +335,10 @@ def test_heavy_loss_stops_on_communication_quality(tmp_path):
     assert report["cycles"] <= 3 * window
     record(
         "45 % of the force frames lost",
+        reaction=(
+            "blind cycles hold 0 V; safe state when fewer than comm_quality_min of the last window "
+            "cycles had a fresh frame"
+        ),
         bus=BUS, mode="realtime", inject="--faults rx.drop=0.45", detection="comm_quality",
         safe_state_cycles=report["cycles"],
         limit=f"> {round(window * (1 - Config().safety.comm_quality_min))} of {window} cycles",
@@ -327,6 +357,7 @@ def test_frames_delayed_by_two_periods_make_the_controller_hold(tmp_path):
     assert report["frames"]["late_commands"] > 0
     record(
         "force frames 2 periods late",
+        reaction="every frame shows the command before applied late: those cycles hold 0 V",
         bus=BUS, mode="realtime", inject="--faults rx.delay=0.002", detection="late commands (counter lags)",
         outcome=_faults(report)[0] if report["faults"] else "completed", cycles=report["cycles"],
         late_commands=report["frames"]["late_commands"],
@@ -350,6 +381,10 @@ def test_random_loss_of_5_percent_both_ways_for_30_seconds(tmp_path):
     injected_tx = report["injected"]["controller"]["tx"]
     record(
         "5 % random loss, both directions, 30 s",
+        reaction=(
+            "blind cycles (0 V), drive 0 V on a missing tick, late commands held; the band is kept or a"
+            " named trip stops the run"
+        ),
         bus=BUS, mode="realtime", inject="--faults drop=0.05", detection="blind cycles (0 V), comm_quality",
         cycles=report["cycles"], outcome=faults[0] if faults else "completed",
         excursion_beyond_band_n=excursion, lost_rx=injected_rx["dropped"], lost_tx=injected_tx["dropped"],
@@ -425,6 +460,10 @@ def test_flood_of_highest_priority_frames(tmp_path):
     )
     record(
         "flood of ID 0x000 frames (2 per frame, 2 s)",
+        reaction=(
+            "rejected as unknown IDs; the loop goes on (the hub has no arbitration: on a real CAN bus "
+            "see the text)"
+        ),
         bus=BUS, mode="realtime", inject="--faults tx.flood=2@0.5+2", detection="unknown_id",
         outcome=_faults(report)[0] if report["faults"] else "completed",
         flood_frames=injected(report, "controller", "tx", "flood"),
