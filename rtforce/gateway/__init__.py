@@ -3,6 +3,7 @@
 Modules: :mod:`~rtforce.gateway.service` (the service: checks, bus log, status file),
 :mod:`~rtforce.gateway.controller` (the controller process), :mod:`~rtforce.gateway.checks`
 (bus present, up, bit rate), :mod:`~rtforce.gateway.buslog` (rotating bus log),
-:mod:`~rtforce.gateway.monitor` (what the bus says), :mod:`~rtforce.gateway.status` (atomic JSON).
+:mod:`~rtforce.gateway.monitor` (what the bus says), :mod:`~rtforce.gateway.status` (atomic JSON),
+:mod:`~rtforce.gateway.windows` (the supervisor's scored windows).
 Importing this package loads none of them.
 """

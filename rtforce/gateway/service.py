@@ -47,6 +47,7 @@ from rtforce.gateway.buslog import RotatingBusLog
 from rtforce.gateway.checks import check_bitrate, check_socketcan_up
 from rtforce.gateway.monitor import BusMonitor
 from rtforce.gateway.status import write_status
+from rtforce.gateway.windows import WindowPlanner
 
 __all__ = ["Gateway", "GatewayPaths", "resolve_paths"]
 
@@ -95,8 +96,14 @@ def _normal_priority() -> None:
 
 def _in_fresh_process(function: Callable[..., Any], *args: Any) -> Any:
     context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context, initializer=_normal_priority) as pool:
-        return pool.submit(function, *args).result()
+    try:
+        with concurrent.futures.ProcessPoolExecutor(
+            1, mp_context=context, initializer=_normal_priority
+        ) as pool:
+            return pool.submit(function, *args).result()
+    except concurrent.futures.process.BrokenProcessPool as err:
+        # refusing beats a restart loop: without its answer nothing is certified
+        raise UsageError(f"the one-shot {function.__name__} process died ({err}); not starting") from err
 
 
 def probe_realtime(config: Config) -> dict[str, Any]:
@@ -427,7 +434,7 @@ class Gateway:
         rt_deadline = time.monotonic() + _RT_TIMEOUT_S
         stop_since = last_signal = None
         supervisor = (
-            _WindowPlanner(self.config, self.cert.gains, link) if self.config.gateway.supervisor else None
+            WindowPlanner(self.config, self.cert.gains, link) if self.config.gateway.supervisor else None
         )
         if supervisor is not None:
             supervisor.fill()
@@ -498,7 +505,7 @@ class Gateway:
             {"source": "controller", "fault": "died", "reason": f"exit code {process.exitcode}"}
         )
 
-    def _handle(self, message: Any, supervisor: _WindowPlanner | None) -> str | None:
+    def _handle(self, message: Any, supervisor: WindowPlanner | None) -> str | None:
         """One message from the controller; 'done' at its end, a refusal message, or None."""
         if isinstance(message, tuple) and message:
             kind = message[0]
@@ -591,56 +598,3 @@ class Gateway:
             file=sys.stderr,
         )
         return EXIT_FAULT
-
-
-class _WindowPlanner:
-    """The supervisor of a gateway: the profile in windows of the certified gains, each scored."""
-
-    AHEAD = 2
-
-    def __init__(self, config: Config, gains: tuple[float, float, float], link) -> None:
-        from rtforce.laws import impedance_coefficients
-
-        self.config = config
-        self.gains = tuple(float(g) for g in gains)
-        self.link = link
-        self.window = round(config.reference.window * config.loop.rate_hz)
-        self.impedance = tuple(impedance_coefficients(*self.gains, config.loop.ts).tolist())
-        self.tag = 0
-        self.pending = 0
-        self.summary: dict[str, Any] = {"windows": 0, "window_s": config.reference.window}
-
-    def fill(self) -> None:
-        from rtforce.protocol import Segment
-
-        while self.pending < self.AHEAD:
-            self.tag += 1
-            with contextlib.suppress(BrokenPipeError, OSError):
-                self.link.send(Segment("run", self.gains, self.window, self.tag, impedance=self.impedance))
-            self.pending += 1
-
-    def scored(self, result: Any) -> dict[str, Any]:
-        from rtforce.metrics import metrics_to_json, tracking_metrics_of
-        from rtforce.protocol import SegmentResult
-
-        if not isinstance(result, SegmentResult) or not getattr(result, "final", True):
-            return self.summary  # (the gateway's node does not stream pieces)
-        if result.segment.kind == "run":
-            self.pending -= 1
-            if len(result.force) < self.window:  # cut short by the stop: not comparable
-                self.summary = {**self.summary, "partial_samples": len(result.force)}
-                return self.summary
-            config = self.config
-            metrics = tracking_metrics_of(result.force, result.reference, result.mode, config.loop.ts, config)
-            last = metrics_to_json({key: value[0] for key, value in metrics.items()})
-            worst = self.summary.get("worst_fitness")
-            self.summary = {
-                **self.summary,
-                "windows": self.summary["windows"] + 1,
-                "last": last,
-                "worst_fitness": last["fitness"] if worst is None else max(worst, last["fitness"] or 0.0),
-                "missed_measurements": self.summary.get("missed_measurements", 0)
-                + int((~result.fresh.astype(bool)).sum()),
-            }
-            self.fill()
-        return self.summary
