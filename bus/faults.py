@@ -36,8 +36,9 @@ SPEC grammar (``rtforce hil --faults SPEC``, ``rtforce plant --faults SPEC``, ..
     only=ID|NAME..  the faults of this direction touch only these frames (IDs or DBC names)
     seed=N          random seed (one value for the spec; no direction)
 
-Times (T) count from the first frame that passes the bus, in either direction: about when
-the node starts its loop. Probabilities apply per frame, independently per direction.
+Times (T) count from the first frame the node sends: the controller's first command (its
+first cycle), the plant emulator's first measurement (its start); frames received before
+that are at T = 0. Probabilities apply per frame, independently per direction.
 Sensor faults need the DBC (``codec``); the default DBC is used when none is given.
 """
 
@@ -493,14 +494,17 @@ class FaultyBus(can.BusABC):
         }
 
     def fault_time(self, now_ns: int | None = None) -> float:
-        """Seconds on the fault clock (0 until the first frame passes)."""
+        """Seconds on the fault clock (0 until the node sends its first frame)."""
         if self._t0_ns is None:
             return 0.0
         return ((self._clock() if now_ns is None else now_ns) - self._t0_ns) / _NS
 
-    def _now(self) -> tuple[int, float]:
+    def _now(self, *, start: bool) -> tuple[int, float]:
+        """The clock, and the fault clock; ``start``: a frame sent starts the fault clock."""
         now = self._clock()
         if self._t0_ns is None:
+            if not start:
+                return now, 0.0
             self._t0_ns = now
         return now, (now - self._t0_ns) / _NS
 
@@ -516,7 +520,7 @@ class FaultyBus(can.BusABC):
             self.inner.send(msg)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        now, t = self._now()
+        now, t = self._now(start=True)
         self._flush_tx(now)
         for release, out in self._tx.process(msg, t, now):
             if release <= now and not self._tx_heap:
@@ -548,7 +552,7 @@ class FaultyBus(can.BusABC):
             msg = self.inner.recv(timeout=max(0, min(waits)) / _NS if waits else None)
             polled = msg is None
             if msg is not None:
-                now, t = self._now()
+                now, t = self._now(start=False)
                 self._push(self._rx_heap, self._rx.process(msg, t, now))
 
     def recv(self, timeout: float | None = None) -> can.Message | None:

@@ -303,6 +303,11 @@ class ControllerNode:
                 raise _Stopped("supervisor_lost", f"the supervisor link closed: {err}") from None
 
     # ----------------------------------------------------------------- checks
+    def _stop_on_reading(self, force: float, position: float, fault: str, reason: str) -> None:
+        """Stop on a finite reading: that cycle is recorded (its reading, 0 V, mode safe)."""
+        self.loop.hold_fresh(force, position)
+        raise _Stopped(fault, reason)
+
     def _check_reading(self, force: float, position: float) -> None:
         """Sensor plausibility: finite, within the force limit, not stuck while pushed."""
         safety = self.config.safety
@@ -311,7 +316,9 @@ class ControllerNode:
                 "sensor_fault", f"non-finite reading: force {force!r} N, position {position!r} rad"
             )
         if abs(force) > safety.force_limit:
-            raise _Stopped(
+            self._stop_on_reading(
+                force,
+                position,
                 "sensor_fault",
                 f"force reading {force:g} N beyond the +-{safety.force_limit:g} N limit "
                 "([safety] force_limit)",
@@ -325,7 +332,9 @@ class ControllerNode:
                 self._stuck_run += 1
                 self._stuck_push += push
             if self._stuck_run >= safety.stuck_cycles and self._stuck_push >= safety.stuck_motion:
-                raise _Stopped(
+                self._stop_on_reading(
+                    force,
+                    position,
                     "sensor_fault",
                     f"force reading stuck at {force:g} N for {self._stuck_run} cycles while the commands "
                     f"should have moved it {self._stuck_push:.3g} N "
@@ -335,7 +344,7 @@ class ControllerNode:
             self._stuck_run, self._stuck_push = 0, 0.0
         self._last_reading = force
 
-    def _check_band(self, force: float) -> None:
+    def _check_band(self, force: float, position: float) -> None:
         """Following error: once the force has entered the band for the present reference
         value, it must stay within band + ``[safety] band_excursion``."""
         limit = self.config.safety.band_excursion
@@ -347,7 +356,9 @@ class ControllerNode:
         if error <= band:
             self._in_band = True
         elif self._in_band and limit > 0.0 and error > band + limit:
-            raise _Stopped(
+            self._stop_on_reading(
+                force,
+                position,
                 "band_excursion",
                 f"force error {reference - force:+.4g} N beyond the +-{band:g} N band by more than "
                 f"{limit:g} N ([safety] band_excursion) after it had entered it",
@@ -391,7 +402,7 @@ class ControllerNode:
             self._misses = 0
             force, position = float(frame.signals["force"]), float(frame.signals["position"])
             self._check_reading(force, position)
-            self._check_band(force)
+            self._check_band(force, position)
             latched = int(frame.signals["applied_command_counter"]) == self._last_counter
             in_time = self._command_in_time(latched)
             self._prev_latched = latched

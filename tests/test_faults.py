@@ -54,6 +54,11 @@ def forces(n: int, codec: FrameCodec | None = None) -> list[can.Message]:
     ]
 
 
+def start_clock(bus: FaultyBus) -> None:
+    """The fault clock starts with the first frame the node sends."""
+    bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
+
+
 def drain(bus: can.BusABC, idle: float = 0.05) -> list[can.Message]:
     out = []
     while (msg := bus.recv(timeout=idle)) is not None:
@@ -148,6 +153,7 @@ def test_burst_at_a_time_loses_exactly_n_consecutive_frames(pair):
     sender, wrap = pair
     now = [0]
     bus = wrap("rx.burst=7@1.0", clock=lambda: now[0])
+    start_clock(bus)
     rx = FrameReceiver(["VoltageCommand"])
     kept = []
     for i, msg in enumerate(commands(100)):
@@ -169,6 +175,7 @@ def test_random_bursts_and_cut(pair):
     assert got and bus.stats["rx"]["dropped"] % 4 == 0 and bus.stats["rx"]["dropped"] > 0
     now = [0]
     cut = wrap("rx.cut=0.5", clock=lambda: now[0])
+    start_clock(cut)
     kept = 0
     for i, msg in enumerate(commands(100)):
         now[0] = i * 10_000_000
@@ -272,6 +279,7 @@ def test_flood_of_highest_priority_frames_in_its_window(pair):
     sender, wrap = pair
     now = [0]
     bus = wrap("rx.flood=3@0.2+0.3", clock=lambda: now[0])
+    start_clock(bus)
     ids = []
     for i, msg in enumerate(commands(100)):
         now[0] = i * 10_000_000
@@ -287,6 +295,7 @@ def test_stuck_and_forced_force_readings_are_e2e_valid(pair):
     sender, wrap = pair
     now = [0]
     bus = wrap("rx.stuck=0.1,rx.force=500@0.3+0.05", clock=lambda: now[0])
+    start_clock(bus)
     rx = FrameReceiver(["ForceMeasurement"])
     readings = []
     for i, msg in enumerate(forces(40)):

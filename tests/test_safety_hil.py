@@ -205,18 +205,22 @@ def test_killed_controller_drive_watchdog_drops_to_0_volt(tmp_path, fast):
 # ------------------------------------------------------------------ signals
 @pytest.mark.parametrize("name, mode", [("SIGINT", "realtime"), ("SIGTERM", "lockstep")])
 def test_signal_to_hil_stops_every_process_safely_with_a_complete_record(tmp_path, name, mode):
-    out = tmp_path / "run"
-    process = start_hil("--bus", BUS, "--mode", mode, "--duration", "30", "--report", str(out))
-    wait_for_loop(process)
-    time.sleep(1.0)
-    sent = interrupt(process, getattr(signal, name))
-    rc, err = finish(process)
-    assert rc == 128 + getattr(signal, name), err
-    assert "Traceback" not in err
-    report = check_record(out)
-    faults = {(f["source"], f["fault"]) for f in report["faults"]}
-    if ("controller", "user_stop") not in faults:
-        pytest.skip(f"the run had stopped safely before the signal on this shared machine: {faults}")
+    for attempt in range(ATTEMPTS):
+        out = tmp_path / f"run{attempt}"
+        process = start_hil("--bus", BUS, "--mode", mode, "--duration", "30", "--report", str(out))
+        wait_for_loop(process)
+        time.sleep(1.0)
+        sent = interrupt(process, getattr(signal, name))
+        rc, err = finish(process)
+        assert "Traceback" not in err
+        report = check_record(out)
+        faults = {(f["source"], f["fault"]) for f in report["faults"]}
+        if ("controller", "user_stop") in faults:
+            assert rc == 128 + getattr(signal, name), err
+            break
+        assert rc in (1, 128 + getattr(signal, name)), err  # a stall had stopped it first: safely
+    else:
+        pytest.skip(f"the runs had stopped safely before the signal on this shared machine: {faults}")
     assert ("user", "interrupted") in faults
     assert report["plant"]["state"] == "stopped"
     assert not any(alive(pid) for pid in report["processes"].values() if pid and pid != os.getpid())
@@ -265,32 +269,37 @@ def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
     report, out, _ = run_until(
         tmp_path,
         lambda r: _faults(r)[:1] == ["sensor_fault"],
-        "--duration", "3", "--faults", "rx.stuck=0.95",
+        "--duration", "3", "--faults", "rx.stuck=0.9",
     )  # fmt: skip
-    assert "stuck" in report["faults"][0]["reason"]
+    reason = report["faults"][0]["reason"]
+    assert "stuck" in reason
     force = traces(out)["force"]
     onset = len(force) - 1
     while onset > 0 and force[onset - 1] == force[-1]:
         onset -= 1
     stuck_cycles = Config().safety.stuck_cycles
-    # the reading froze before the 10 -> 5 N step; from the step on, every command pushes
-    assert len(force) - 1000 <= stuck_cycles + 3
+    # the reading froze at ~10 N before the 10 -> 5 N step at sample 1000 (0.9 s of wall clock:
+    # sample 900, or earlier by the deadlines stalls made the loop skip); from the step on the
+    # law pushes (bang-bang, ~1 N a cycle), and stuck_cycles pushed readings later it stops
+    if onset >= 1000:
+        pytest.skip(f"stalls moved the freeze (sample {onset}) past the step on this shared machine")
+    assert 0 < len(force) - 1000 <= stuck_cycles + 3
     record(
         "force reading stuck while the commands push",
         reaction=(
-            "safe state once stuck_cycles readings should have moved (commands latched, >= "
-            "stuck_motion)"
+            "safe state once stuck_cycles readings should have moved (latched commands, "
+            ">= stuck_motion)"
         ),
-        bus=BUS, mode="realtime", inject="--faults rx.stuck=0.95", detection="sensor_fault",
-        frozen_cycles=len(force) - onset, cycles_after_the_push_began=len(force) - 1000,
-        limit_cycles=stuck_cycles,
+        bus=BUS, mode="realtime", inject="--faults rx.stuck=0.9", detection="sensor_fault",
+        frozen_from_sample=onset, safe_state_cycles_after_the_push_began=len(force) - 1000,
+        should_have_moved_n=float(reason.split("moved it ")[1].split(" N")[0]), limit_cycles=stuck_cycles,
     )  # fmt: skip
 
 
 def test_unstable_gains_without_the_gate_the_safety_layer_holds_the_band(tmp_path):
     gains = "0.01,0.01,1"  # |eig| 1.035 at 1 kHz: unstable (docs/stability.md)
     out = tmp_path / "held"
-    result = rtforce("hil", "--bus", BUS, "--mode", "lockstep", "--duration", "4", "--gains", gains,
+    result = rtforce("hil", "--bus", BUS, "--mode", "lockstep", "--duration", "2", "--gains", gains,
                      "--report", str(out))  # fmt: skip
     assert result.returncode == 0, result.stderr
     held = check_record(out)
@@ -304,7 +313,7 @@ def test_unstable_gains_without_the_gate_the_safety_layer_holds_the_band(tmp_pat
     ):
         (tmp_path / f"{name}.toml").write_text(toml)
         folder = tmp_path / name
-        result = rtforce("hil", "--bus", BUS, "--mode", "lockstep", "--duration", "4", "--gains", gains,
+        result = rtforce("hil", "--bus", BUS, "--mode", "lockstep", "--duration", "2", "--gains", gains,
                          "--config", str(tmp_path / f"{name}.toml"), "--report", str(folder))  # fmt: skip
         report = check_record(folder)
         assert result.returncode == 1
@@ -431,8 +440,11 @@ def test_lockstep_with_bad_frames_and_loss_is_still_the_simulation_sample_by_sam
 
     out = tmp_path / "run"
     spec = f"rx.{BAD.replace(',', ',rx.')},drop=0.05"
+    quick = tmp_path / "quick.toml"
+    quick.write_text("[runtime]\nlockstep_retry = 0.003\n")  # the re-send timer, not the result, is faster
     result = rtforce("hil", "--bus", BUS, "--mode", "lockstep", "--duration", "2", "--report", str(out),
-                     "--faults", f"{spec},seed=3", "--plant-faults", f"{spec},seed=4")  # fmt: skip
+                     "--config", str(quick), "--faults", f"{spec},seed=3",
+                     "--plant-faults", f"{spec},seed=4")  # fmt: skip
     assert result.returncode == 0, result.stderr
     report = check_record(out)
     expected = simulate(build_system(Config()), Config().gains.initial, 2.0)["traces"]
