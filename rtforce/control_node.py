@@ -74,6 +74,7 @@ _STATUS_FAULT = {  # our fault -> ControllerStatus.fault_code (DBC FaultCodeTabl
 _NS = 1_000_000_000
 _SAFE_REPEATS = 3
 _STASH_SIZE = 64  # frames held between two cycles before the stash grows (only after a stall)
+_PHASE_WINDOW = 500  # cycles over which the real-time loop checks its phase to the frames
 
 
 class _Stopped(Exception):
@@ -129,6 +130,8 @@ class ControllerNode:
         self._signalled = 0
         self.resent = 0
         self.late = 0  # fresh frames that showed our previous command had not been applied in time
+        self.rephased = 0  # times the real-time loop moved its phase to the frames' arrival
+        self._newest_arrival_ns = 0
         self._last_command_msg: can.Message | None = None
         safety = config.safety
         # communication quality: 1 = a cycle without a fresh frame, over the last window cycles
@@ -195,6 +198,7 @@ class ControllerNode:
                 pass
             elif frame.name == "ForceMeasurement":
                 newest = frame
+                self._newest_arrival_ns = arrivals[i]
                 self._record_rtt(int(frame.signals["applied_command_counter"]), arrivals[i])
             elif frame.name == "PlantStatus" and int(frame.signals["watchdog_tripped"]):
                 self._plant_watchdog = True
@@ -471,10 +475,12 @@ class ControllerNode:
         scheduler = FixedRateScheduler(
             self.config.loop.rate_hz, spin_s=self.config.runtime.spin_us * 1e-6, sleep=self._receive_for
         )
-        # phase-lock once: wake phase_offset of a period after the plant's frames arrive
+        # phase-lock: wake phase_offset of a period after the plant's frames arrive
         offset = round(self.config.runtime.phase_offset * self.period_ns)
         scheduler.start(self._first_arrival_ns + offset - self.period_ns)
         grace_ns = round(self.config.runtime.frame_grace * self.period_ns)
+        leads = array("q", bytes(8 * _PHASE_WINDOW))  # wake minus the used frame's arrival (ns)
+        count = 0
         while True:
             timing = scheduler.wait_next()
             start = time.monotonic_ns()
@@ -482,10 +488,27 @@ class ControllerNode:
             self._check_signal()
             if frame is None:
                 frame = self._take_newest_measurement() or self._wait_for_frame(start + grace_ns)
+            if frame is not None and not timing.missed:
+                leads[count] = start - self._newest_arrival_ns
+                count += 1
             self._cycle(frame, excused=timing.missed > 0)
             frame = None
             self.stats.record_cycle_ns(time.monotonic_ns() - start)
             self._after_cycle(wait=False)
+            if count == _PHASE_WINDOW:
+                self._rephase(scheduler, leads, offset, timing.deadline_ns)
+                count = 0
+
+    def _rephase(self, scheduler: FixedRateScheduler, leads: array, offset: int, deadline_ns: int) -> None:
+        """Keep the lock: if over the last window the frames arrived, in the median, more than
+        a fifth of a period earlier or later than ``phase_offset`` before the wake (the first
+        frame was itself late, or the bus's delay changed), move the grid by the difference.
+        A loop that wakes too late sends its commands after the drive's tick (late commands)."""
+        median = sorted(leads)[len(leads) // 2]
+        shift = median - offset
+        if abs(shift) > self.period_ns // 5:
+            scheduler.start(deadline_ns - shift)  # the next wake: one period after, moved by shift
+            self.rephased += 1
 
     def _run_lockstep(self) -> None:
         frame = self._wait_first_measurement()
@@ -571,7 +594,13 @@ class ControllerNode:
             exit_reason=reason,
             fault=fault,
             cycles=self.loop.sample,
-            frames={"sent": self.sent, "resent": self.resent, "late_commands": self.late, **self.rx.stats},
+            frames={
+                "sent": self.sent,
+                "resent": self.resent,
+                "late_commands": self.late,
+                "rephased": self.rephased,
+                **self.rx.stats,
+            },
             loop=self.stats.to_dict(),
             rt_setup=setup.to_dict(),
             last_cycles=last_cycles if fault != "none" else [],

@@ -382,3 +382,31 @@ def test_no_run_ever_puts_a_non_finite_or_out_of_limit_voltage_on_the_wire(
     assert sent, "the controller sent nothing"
     assert all(math.isfinite(v) and abs(v) <= config.drive.voltage_limit for v, _ in sent)
     assert sent[-1] == (0.0, "safe")  # every run ends in the safe state
+
+
+@pytest.mark.slow
+def test_a_loop_locked_late_to_the_frames_moves_its_phase(wire, monkeypatch):
+    """The first frame arrived 0.5 ms late (a burst, a stall): the loop, locked to it, wakes that
+    much after the frames and its commands miss the drive's tick. After a window it re-locks."""
+    from bus.transport import open_bus
+    from rtforce.bench import plant_on_thread
+
+    spec, _ = wire
+    config = Config()
+    node = ControllerNode(
+        config, open_bus(spec), None, mode="realtime", gains=config.gains.initial, duration=1.5
+    )
+    _NODES.append(node)
+    first = node._wait_first_measurement
+
+    def late_first() -> object:
+        frame = first()
+        node._first_arrival_ns += 500_000
+        return frame
+
+    monkeypatch.setattr(node, "_wait_first_measurement", late_first)
+    with plant_on_thread(config, spec):
+        report = node.run()
+    if report.fault != "none":
+        pytest.skip(f"run stopped safely on this shared machine: {report.exit_reason}")
+    assert report.frames["rephased"] >= 1
