@@ -387,7 +387,9 @@ def test_no_run_ever_puts_a_non_finite_or_out_of_limit_voltage_on_the_wire(
 @pytest.mark.slow
 def test_a_loop_locked_late_to_the_frames_moves_its_phase(wire, monkeypatch):
     """The first frame arrived 0.5 ms late (a burst, a stall): the loop, locked to it, wakes that
-    much after the frames and its commands miss the drive's tick. After a window it re-locks."""
+    much late after the frames. At the end of a window it moves its grid; the next window is in
+    phase. (If the first frame was itself late by the right amount the loop is in phase from the
+    start: then it must not move.)"""
     from bus.transport import open_bus
     from rtforce.bench import plant_on_thread
 
@@ -397,16 +399,27 @@ def test_a_loop_locked_late_to_the_frames_moves_its_phase(wire, monkeypatch):
         config, open_bus(spec), None, mode="realtime", gains=config.gains.initial, duration=1.5
     )
     _NODES.append(node)
-    first = node._wait_first_measurement
+    first, rephase = node._wait_first_measurement, node._rephase
+    medians: list[tuple[int, int]] = []  # (median lead of the window, rephased so far)
 
     def late_first() -> object:
         frame = first()
         node._first_arrival_ns += 500_000
         return frame
 
+    def recorded(scheduler, leads, offset, deadline_ns) -> None:
+        rephase(scheduler, leads, offset, deadline_ns)
+        medians.append((sorted(leads)[len(leads) // 2], node.rephased))
+
     monkeypatch.setattr(node, "_wait_first_measurement", late_first)
+    monkeypatch.setattr(node, "_rephase", recorded)
     with plant_on_thread(config, spec):
         report = node.run()
     if report.fault != "none":
         pytest.skip(f"run stopped safely on this shared machine: {report.exit_reason}")
-    assert report.frames["rephased"] >= 1
+    offset, tolerance = config.runtime.phase_offset * node.period_ns, node.period_ns // 5
+    assert len(medians) >= 2
+    (lead, moved), (last_lead, _) = medians[0], medians[-1]
+    assert moved == (abs(lead - offset) > tolerance)
+    assert abs(last_lead - offset) <= tolerance, medians
+    assert report.frames["rephased"] == node.rephased

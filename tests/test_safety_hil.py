@@ -318,7 +318,10 @@ def test_unstable_gains_without_the_gate_the_safety_layer_holds_the_band(tmp_pat
         report = check_record(folder)
         assert result.returncode == 1
         stops[name] = (report["faults"][0]["fault"], report["cycles"])
-        assert np.max(np.abs(read_traces(folder)["force"])) <= Config().safety.force_limit
+        traces = read_traces(folder)
+        # only the reading that trips the stop may lie beyond the force limit, and it is answered with 0 V
+        assert np.max(np.abs(traces["force"][:-1])) <= Config().safety.force_limit
+        assert traces["command"][-1] == 0.0
     assert stops["band"][0] == "band_excursion" and stops["limit"][0] == "sensor_fault"
     record(
         "unstable particle, gate off (M, K, B = 0.01, 0.01, 1)",
