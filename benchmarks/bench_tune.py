@@ -39,7 +39,8 @@ def main() -> None:
     median = statistics.median(walls)
     print(f"load average {os.getloadavg()[0]:.2f}; numba compile (once per process) {compile_s:.2f} s")
     print(f"tune --offline (no gate): {result.evaluations} evaluations x {system.window_samples} steps")
-    print(f"  wall median {median:.3f} s (min {min(walls):.3f}, max {max(walls):.3f}) over {args.repeat} runs")
+    spread = f"min {min(walls):.3f}, max {max(walls):.3f}"
+    print(f"  wall median {median:.3f} s ({spread}) over {args.repeat} runs")
     print(f"  plant steps per second {steps / median:,.0f}  (target: wall <= 0.5 s)")
     from rtforce.stability import make_gate_screen
 
