@@ -183,9 +183,13 @@ class _FastLayout:
 
     @staticmethod
     def supports(message: DbcMessage) -> bool:
-        return not message.is_multiplexed() and not message.is_container and all(
-            signal.byte_order == "little_endian" and not signal.conversion.is_float
-            for signal in message.signals
+        return (
+            not message.is_multiplexed()
+            and not message.is_container
+            and all(
+                signal.byte_order == "little_endian" and not signal.conversion.is_float
+                for signal in message.signals
+            )
         )
 
     def pack(self, values: Mapping[str, Any]) -> bytearray | None:
@@ -390,8 +394,7 @@ class FrameCodec:
             return self._layouts[message_name]
         except KeyError:
             raise UnknownMessageError(
-                f"no message {message_name!r} in {self._path.name}; "
-                f"known: {', '.join(sorted(self._layouts))}"
+                f"no message {message_name!r} in {self._path.name}; known: {', '.join(sorted(self._layouts))}"
             ) from None
 
     def encode(
@@ -644,8 +647,7 @@ class FrameReceiver:
         """``{accepted, rejected: {crc, stale, length, unknown_id, decode}, lost, resyncs}``."""
         total: dict[str, Any] = {
             "accepted": 0,
-            "rejected": {"crc": 0, "stale": 0, "length": 0, "unknown_id": self._unknown_id,
-                         "decode": 0},
+            "rejected": {"crc": 0, "stale": 0, "length": 0, "unknown_id": self._unknown_id, "decode": 0},
             "lost": 0,
             "resyncs": 0,
         }
