@@ -8,7 +8,6 @@ import contextlib
 import itertools
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -33,8 +32,7 @@ BUSES = [
         100.0,
         "0.01,0.1,50",
         id="vcan",
-        # failed twice in the CI VM (software emulation) at the end of session 1; open in the issue note
-        marks=[*requires_vcan, pytest.mark.skip(reason="gateway over vcan fails in the emulated CI VM")],
+        marks=requires_vcan,
     ),
 ]
 RUN_S = 3.0
@@ -43,18 +41,11 @@ LOG_COUNT = 3
 # uses it while it still holds for the test's configuration (else it certifies), which spares the
 # emulated VM one cvxpy import (~2 min there)
 FIXTURE = Path(__file__).with_name("data") / "gateway_gains_100hz.json"
-# QEMU 7.2's TCG (the CI VM) crashes numpy's AVX2 (x86-64-v3) kernels inside cvxpy's canonicalization:
-# measured segfaults in np.unique and elsewhere, none with these disabled; the baseline kernels remain
-VM_SAFE_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
 
 
 def _start_timeout(bus: str) -> float:
     # gate re-check and numba compile in fresh processes: a loaded 2-core box, or the emulated VM
     return 240.0 if bus == "hub" else 900.0
-
-
-def _env(bus: str) -> dict[str, str]:
-    return dict(os.environ) if bus == "hub" else {**os.environ, **VM_SAFE_NUMPY}
 
 
 def _cli(*args: str, env: dict[str, str] | None = None, timeout: float = 900) -> subprocess.CompletedProcess:
@@ -73,7 +64,7 @@ def _certify(config: Path, gains: str, out: Path, bus: str) -> None:
     if bus != "hub" and same_gains and fixture["certified_for_hash"] == conditions_hash(load_config(config)):
         out.write_text(FIXTURE.read_text())
         return
-    result = _cli("certify", "--gains", gains, "--config", str(config), "--out", str(out), env=_env(bus))
+    result = _cli("certify", "--gains", gains, "--config", str(config), "--out", str(out))
     assert result.returncode == 0, result.stderr
 
 
@@ -140,7 +131,7 @@ def _run(tmp_path: Path, bus: str, rate: float, gains: str, *, supervisor: bool 
         gateway = subprocess.Popen(
             [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config)],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            stdin=subprocess.DEVNULL, env=_env(bus),
+            stdin=subprocess.DEVNULL,
         )  # fmt: skip
         status_file = tmp_path / "run" / "status.json"
         try:

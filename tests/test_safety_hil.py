@@ -404,6 +404,30 @@ def test_random_loss_of_5_percent_both_ways_for_30_seconds(tmp_path):
     )  # fmt: skip
 
 
+def test_random_loss_of_5_percent_both_ways_for_30_seconds_in_lockstep_keeps_the_band(tmp_path):
+    """The same loss, where this machine's stalls cannot trip the run: every lost frame is re-sent
+    (lockstep), so the 30 s run completes and must keep the band after entry."""
+    out = tmp_path / "run"
+    quick = tmp_path / "quick.toml"
+    quick.write_text("[runtime]\nlockstep_retry = 0.003\n")
+    result = rtforce("hil", "--bus", BUS, "--mode", "lockstep", "--duration", "30", "--report", str(out),
+                     "--config", str(quick), "--faults", "drop=0.05,seed=1", timeout=600)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = check_record(out)
+    assert not report["faults"]
+    assert report["cycles"] >= 30 * Config().loop.rate_hz
+    assert report["max_excursion_beyond_band_after_entry"] <= 0.25
+    lost = report["injected"]["controller"]
+    assert lost["rx"]["dropped"] > 0 and lost["tx"]["dropped"] > 0
+    record(
+        "5 % random loss, both directions, 30 s (lockstep)",
+        reaction="every lost frame re-sent: the run completes, the band is kept",
+        bus=BUS, mode="lockstep", inject="--faults drop=0.05", detection="answer missing",
+        cycles=report["cycles"], excursion_beyond_band_n=report["max_excursion_beyond_band_after_entry"],
+        lost_rx=lost["rx"]["dropped"], lost_tx=lost["tx"]["dropped"], resent=report["frames"]["resent"],
+    )  # fmt: skip
+
+
 # -------------------------------------------------------------- bad frames
 BAD = "corrupt=0.05,length=0.03,foreign=0.05,dup=0.03,reorder=0.03"
 

@@ -56,6 +56,9 @@ GUEST_MODULES = (
 KERNEL_ARGS = "console=ttyS0 quiet panic=-1 tsc=reliable"
 FORWARDED_ENV = ("PATH", "HOME", "LANG", "LC_ALL", "TZ", "CI")
 FORWARDED_PREFIXES = ("RTFORCE_", "PYTHON")
+# QEMU 7.2's TCG crashes numpy's AVX2 (x86-64-v3) kernels: measured segfaults in np.unique (inside
+# cvxpy's canonicalization) and elsewhere, none with these disabled; numpy's baseline kernels remain
+GUEST_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
 NINEP = "trans=virtio,version=9p2000.L,msize=512000"
 XZ_MAGIC = b"\xfd7zXZ\x00"
 GZIP_MAGIC = b"\x1f\x8b\x08"
@@ -400,6 +403,7 @@ def guest_env(extra: Sequence[str]) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items()
            if k in FORWARDED_ENV or k.startswith(FORWARDED_PREFIXES)}  # fmt: skip
     env["RTFORCE_REQUIRE_VCAN"] = "1"
+    env.update(GUEST_NUMPY)
     for item in extra:
         key, sep, value = item.partition("=")
         if not sep:
