@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 __all__ = ["add_arguments", "main", "run"]
 
@@ -29,38 +26,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the node until SIGTERM/SIGINT; user errors raise UsageError (exit 2 in the CLI)."""
-    from bus.codec import FrameCodec
-    from bus.errors import BusError
-    from bus.faults import FaultyBus, parse_fault_spec
-    from bus.transport import open_bus
     from firmware_model.node import PlantNode
-    from rtforce.cli.common import check_output_file
+    from rtforce.cli.common import check_output_file, node_payload, open_node_bus, write_json
     from rtforce.config import load_config
-    from rtforce.errors import UsageError
 
     config = load_config(args.config)
     if args.report_json:
         check_output_file(args.report_json, "--report-json")
-    try:
-        codec = FrameCodec(args.dbc) if args.dbc else FrameCodec()
-        faults = parse_fault_spec(args.faults) if args.faults else None
-        bus = open_bus(args.bus)
-    except BusError as err:
-        raise UsageError(str(err)) from err
-    if faults is not None:
-        bus = FaultyBus(bus, faults, codec=codec)
+    bus, codec = open_node_bus(args.bus, args.dbc, args.faults)
     try:
         report = PlantNode(config, bus, mode=args.mode, codec=codec).run()
     finally:
         bus.shutdown()
     if args.report_json:
-        payload = dataclasses.asdict(report)
-        if isinstance(bus, FaultyBus):
-            payload["injected"] = bus.stats
-        try:
-            Path(args.report_json).write_text(json.dumps(payload, indent=2) + "\n")
-        except OSError as err:
-            raise UsageError(f"cannot write {args.report_json}: {err.strerror}") from None
+        write_json(args.report_json, node_payload(report, bus))
     return 0
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 
 from rtforce.cli.common import (
@@ -12,10 +11,11 @@ from rtforce.cli.common import (
     check_output_file,
     config_from_args,
     duration,
+    node_payload,
+    open_node_bus,
     parse_gains,
     write_json,
 )
-from rtforce.errors import UsageError
 
 __all__ = ["register"]
 
@@ -43,24 +43,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from bus.codec import FrameCodec
-    from bus.errors import BusError
-    from bus.faults import FaultyBus, parse_fault_spec
-    from bus.transport import open_bus
     from rtforce.control_node import ControllerNode
 
     config = config_from_args(args)
     gains = parse_gains(args.gains) if args.gains else config.gains.initial
     check_gains(gains, config)
     check_output_file(args.json, "--json")
-    try:
-        codec = FrameCodec(args.dbc) if args.dbc else FrameCodec()
-        faults = parse_fault_spec(args.faults) if args.faults else None
-        bus = open_bus(args.bus)
-    except BusError as err:
-        raise UsageError(str(err)) from err
-    if faults is not None:
-        bus = FaultyBus(bus, faults, codec=codec)
+    bus, codec = open_node_bus(args.bus, args.dbc, args.faults)
     try:
         report = ControllerNode(
             config, bus, None, mode=args.mode, gains=gains, codec=codec, duration=args.duration
@@ -68,10 +57,7 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     if args.json:
-        payload = dataclasses.asdict(report)
-        if isinstance(bus, FaultyBus):
-            payload["injected"] = bus.stats
-        write_json(args.json, payload)
+        write_json(args.json, node_payload(report, bus))
     if report.fault != "none":
         print(
             f"rtforce control: safe state after {report.cycles} cycles: {report.fault}: {report.exit_reason}",

@@ -131,3 +131,33 @@ def write_json(path: str, payload: dict[str, Any]) -> None:
         Path(path).write_text(text + "\n", encoding="utf-8")
     except OSError as err:
         raise UsageError(f"cannot write {path}: {err.strerror}") from None
+
+
+def open_node_bus(spec: str, dbc: str | None, faults: str | None) -> tuple[Any, Any]:
+    """A node's bus and codec, as ``rtforce control`` and ``python -m firmware_model`` open them:
+    the DBC (default: the project's), the transport, and around it the fault injector when a SPEC
+    is given. A bad spec, DBC or bus is a UsageError (one line, exit 2)."""
+    from bus.codec import FrameCodec
+    from bus.errors import BusError
+    from bus.faults import FaultyBus, parse_fault_spec
+    from bus.transport import open_bus
+
+    try:
+        codec = FrameCodec(dbc) if dbc else FrameCodec()
+        injected = parse_fault_spec(faults) if faults else None
+        bus = open_bus(spec)
+    except BusError as err:
+        raise UsageError(str(err)) from err
+    return (FaultyBus(bus, injected, codec=codec) if injected is not None else bus), codec
+
+
+def node_payload(report: Any, bus: Any) -> dict[str, Any]:
+    """A node's report as JSON, with what the fault injector did when there was one."""
+    import dataclasses
+
+    from bus.faults import FaultyBus
+
+    payload = dataclasses.asdict(report)
+    if isinstance(bus, FaultyBus):
+        payload["injected"] = bus.stats
+    return payload
