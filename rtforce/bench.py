@@ -24,7 +24,6 @@ import contextlib
 import datetime as dt
 import os
 import platform
-import signal
 import subprocess
 import sys
 import tempfile
@@ -177,6 +176,8 @@ def plant_on_thread(config: Config, spec: str) -> Iterator[dict[str, Any]]:
 @contextlib.contextmanager
 def _plant_process(config: Config, spec: str) -> Iterator[dict[str, Any]]:
     """The plant emulator as its own process (``python -m firmware_model``) on ``spec``."""
+    from rtforce.hil import stop_process
+
     with tempfile.TemporaryDirectory(prefix="rtforce-bench-") as folder:
         config_file = Path(folder) / "config.toml"
         config_file.write_text(render_config(config, "rtforce bench: plant configuration"), encoding="utf-8")
@@ -191,13 +192,7 @@ def _plant_process(config: Config, spec: str) -> Iterator[dict[str, Any]]:
                 "alive": lambda: plant.poll() is None,
             }
         finally:
-            if plant.poll() is None:
-                plant.send_signal(signal.SIGTERM)
-                try:
-                    plant.wait(_PLANT_STOP_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    plant.kill()
-                    plant.wait()
+            stop_process(plant, _PLANT_STOP_TIMEOUT_S)
 
 
 def _wait_for_plant(bus: Any, frame_id: int, timeout_s: float, alive: Callable[[], bool]) -> None:

@@ -260,27 +260,23 @@ def _start_plant(spec: str, options: HilOptions, config_file: Path, report_dir: 
     return subprocess.Popen(command, start_new_session=True, stdin=subprocess.DEVNULL)
 
 
-def _stop_plant(plant: subprocess.Popen) -> int:
-    if plant.poll() is None:
-        plant.send_signal(signal.SIGTERM)
+def stop_process(process: subprocess.Popen, timeout_s: float = _STOP_TIMEOUT_S) -> int:
+    """SIGTERM, then after ``timeout_s`` SIGKILL; the exit status."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
         try:
-            plant.wait(_STOP_TIMEOUT_S)
+            process.wait(timeout_s)
         except subprocess.TimeoutExpired:
-            plant.kill()
-            plant.wait()
-    return plant.returncode
+            process.kill()
+            process.wait()
+    return process.returncode
 
 
 def prepare_report_dir(path: Path) -> None:
     """Create the report folder, or raise UsageError saying why it cannot be used."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise UsageError(f"report folder {path}: a file of that name exists") from None
-    except OSError as err:
-        raise UsageError(f"report folder {path}: cannot create it: {err.strerror}") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise UsageError(f"report folder {path}: not writable")
+    from rtforce.cli.common import check_output_folder
+
+    check_output_folder(str(path), "report folder")
 
 
 def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress: Progress = print) -> dict:
@@ -325,7 +321,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
                     if not watch.wait_safe(max(1.0, wait)):
                         progress("the drive did not report 0 V (watchdog) before the plant was stopped")
             finally:
-                plant_rc = _stop_plant(plant)
+                plant_rc = stop_process(plant)
         report = _build_report(
             config, options, spec, segments, controller_report, tune, signals.name, plant_rc, controller_rc
         )

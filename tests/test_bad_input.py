@@ -113,7 +113,7 @@ CASES = [
     (["hil", "--gains", "0,0,0"], "three finite numbers"),
     (["hil", "--gains", "1e-300,1,1"], "no finite impedance filter"),
     (["hil", "--report", "{file}"], "a file of that name exists"),
-    (["hil", "--report", "{under_file}"], "cannot create it"),
+    (["hil", "--report", "{under_file}"], "cannot create"),
     (["hil", "--faults", "drop=x"], "--faults: fault spec item 'drop=x'"),
     (["hil", "--plant-faults", "nosuch=1"], "--plant-faults: fault spec item"),
     (["hil", "--faults", "only=NoSuchFrame"], "no such message"),
