@@ -27,6 +27,8 @@ _SHOWN_APART = ("row", "reaction", "bus", "mode", "inject", "detection")
 
 
 def _cell(value: object) -> str:
+    if isinstance(value, float):
+        value = float(f"{value:.4g}")  # measured, not exact: 0.3649, not 0.36490000000000045
     text = json.dumps(value) if isinstance(value, list | dict) else str(value)
     return text.replace("|", "\\|")
 

@@ -15,6 +15,7 @@ import itertools
 import math
 import random
 import threading
+from array import array
 from dataclasses import dataclass
 from typing import Any
 
@@ -384,14 +385,50 @@ def test_no_run_ever_puts_a_non_finite_or_out_of_limit_voltage_on_the_wire(
     assert sent[-1] == (0.0, "safe")  # every run ends in the safe state
 
 
+class _Grid:
+    """Stands in for the FixedRateScheduler: records where the loop re-anchors its grid."""
+
+    def __init__(self) -> None:
+        self.starts: list[int] = []
+
+    def start(self, now_ns: int) -> None:
+        self.starts.append(now_ns)
+
+
+@pytest.mark.parametrize(
+    "late_us, moves",
+    [(500, True), (850, True), (-90, False), (150, False), (-250, False)],
+)
+def test_the_loop_moves_its_grid_by_the_median_phase_error(wire, late_us, moves):
+    """Frames that arrive, in the median, more than a fifth of a period off ``phase_offset``
+    before the wake move the grid by that much; within a fifth, or for a few stalled outliers,
+    it stays. (-250 us: a lead below zero cannot happen, the wake is after the frame.)"""
+    from rtforce.control_node import _PHASE_WINDOW
+
+    spec, _ = wire
+    node = node_on(spec)
+    offset = round(node.config.runtime.phase_offset * node.period_ns)
+    rng = np.random.default_rng(late_us & 0xFFFF)
+    leads = offset + late_us * 1000 + rng.integers(-30_000, 30_000, _PHASE_WINDOW)
+    leads[: _PHASE_WINDOW // 10] += 5_000_000  # a tenth of the window stalled: the median ignores it
+    leads = np.maximum(leads, 0)
+    grid, deadline = _Grid(), 10_000_000_000
+    node._rephase(grid, array("q", leads.tolist()), offset, deadline)
+    shift = int(sorted(leads)[len(leads) // 2]) - offset  # the median the loop takes
+    assert grid.starts == ([deadline - shift] if moves else [])
+    assert node.rephased == int(moves)
+    if moves:
+        assert abs(shift - late_us * 1000) < 30_000
+
+
 @pytest.mark.slow
-def test_a_loop_locked_late_to_the_frames_moves_its_phase(wire, monkeypatch):
-    """The first frame arrived 0.5 ms late (a burst, a stall): the loop, locked to it, wakes that
-    much late after the frames. At the end of a window it moves its grid; the next window is in
-    phase. (If the first frame was itself late by the right amount the loop is in phase from the
-    start: then it must not move.)"""
+def test_the_real_time_loop_checks_its_phase_every_window(wire, monkeypatch):
+    """With the plant on a thread: the loop consults its phase once per window of counted
+    cycles, and the report counts the moves it made. (Whether a move is right is the test above:
+    here the plant shares the GIL, so where its frames arrive is not a fixed thing.)"""
     from bus.transport import open_bus
     from rtforce.bench import plant_on_thread
+    from rtforce.control_node import _PHASE_WINDOW
 
     spec, _ = wire
     config = Config()
@@ -399,27 +436,17 @@ def test_a_loop_locked_late_to_the_frames_moves_its_phase(wire, monkeypatch):
         config, open_bus(spec), None, mode="realtime", gains=config.gains.initial, duration=1.5
     )
     _NODES.append(node)
-    first, rephase = node._wait_first_measurement, node._rephase
-    medians: list[tuple[int, int]] = []  # (median lead of the window, rephased so far)
+    rephase, windows = node._rephase, []
 
-    def late_first() -> object:
-        frame = first()
-        node._first_arrival_ns += 500_000
-        return frame
-
-    def recorded(scheduler, leads, offset, deadline_ns) -> None:
+    def counted(scheduler, leads, offset, deadline_ns) -> None:
+        windows.append(len(leads))
         rephase(scheduler, leads, offset, deadline_ns)
-        medians.append((sorted(leads)[len(leads) // 2], node.rephased))
 
-    monkeypatch.setattr(node, "_wait_first_measurement", late_first)
-    monkeypatch.setattr(node, "_rephase", recorded)
+    monkeypatch.setattr(node, "_rephase", counted)
     with plant_on_thread(config, spec):
         report = node.run()
     if report.fault != "none":
         pytest.skip(f"run stopped safely on this shared machine: {report.exit_reason}")
-    offset, tolerance = config.runtime.phase_offset * node.period_ns, node.period_ns // 5
-    assert len(medians) >= 2
-    (lead, moved), (last_lead, _) = medians[0], medians[-1]
-    assert moved == (abs(lead - offset) > tolerance)
-    assert abs(last_lead - offset) <= tolerance, medians
-    assert report.frames["rephased"] == node.rephased
+    assert windows and all(n == _PHASE_WINDOW for n in windows)
+    assert len(windows) <= report.cycles // _PHASE_WINDOW
+    assert report.frames["rephased"] == node.rephased <= len(windows)
