@@ -26,7 +26,7 @@ from firmware_model.drive import compile_now
 from firmware_model.firmware import DriveFirmware, DriveState, Measurement
 from firmware_model.plant import discretize, motor_parameters
 from rtforce.config import Config
-from rtforce.runtime import FixedRateScheduler, RtConfig, realtime_section
+from rtforce.runtime import FixedRateScheduler, RtConfig, StallLog, realtime_section
 
 __all__ = ["PlantNode", "PlantReport", "build_firmware"]
 
@@ -48,6 +48,10 @@ class PlantReport:
     sent: int
     watchdog: dict = field(default_factory=dict)  # DriveFirmware.watchdog_report()
     republished: int = 0  # lockstep: answers repeated for a re-sent command
+    # real time: deadlines the emulator itself missed, and its longest gaps between two ticks
+    # (StallLog: [end_ns, gap_ms]): a stall of the emulator's host, not of the bus
+    overruns: int = 0
+    stalls: list = field(default_factory=list)
 
 
 def build_firmware(config: Config) -> DriveFirmware:
@@ -89,6 +93,8 @@ class PlantNode:
         self._last_command_data = b""
         self._signalled = 0
         self._heartbeat_every = max(1, round(config.loop.rate_hz / config.firmware.heartbeat_hz))
+        self.overruns = 0
+        self.stalls = StallLog(threshold_ns=3 * round(config.loop.ts * _NS))
 
     def _publish(self, measurement: Measurement) -> None:
         signals = {
@@ -144,6 +150,8 @@ class PlantNode:
         self._publish(self.firmware.measure())
         while not self._signalled:
             timing = scheduler.wait_next()
+            self.stalls.wake(timing.wake_ns)
+            self.overruns += timing.missed
             self._publish(self.firmware.tick(excused=timing.missed > 0))
 
     def _run_lockstep(self) -> None:
@@ -191,6 +199,8 @@ class PlantNode:
             self.sent,
             self.firmware.watchdog_report(),
             self.republished,
+            self.overruns,
+            self.stalls.to_list(),
         )
 
     def _handle_signal(self, signum: int, _frame: object) -> None:

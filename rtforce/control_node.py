@@ -51,7 +51,7 @@ from rtforce.config import Config
 from rtforce.controller import ControlLoop
 from rtforce.laws import MODE_NAMES, MODE_SAFE
 from rtforce.protocol import ControllerReport, Segment, Stop
-from rtforce.runtime import FixedRateScheduler, LoopStatistics, RtConfig, realtime_section
+from rtforce.runtime import FixedRateScheduler, LoopStatistics, RtConfig, StallLog, realtime_section
 from rtforce.system import build_system
 
 __all__ = ["FAULTS", "ControllerNode"]
@@ -131,6 +131,7 @@ class ControllerNode:
         self.resent = 0
         self.late = 0  # fresh frames that showed our previous command had not been applied in time
         self.rephased = 0  # times the real-time loop moved its phase to the frames' arrival
+        self.stalls = StallLog(threshold_ns=3 * self.period_ns)
         self._newest_arrival_ns = 0
         self._last_command_msg: can.Message | None = None
         safety = config.safety
@@ -484,6 +485,7 @@ class ControllerNode:
         while True:
             timing = scheduler.wait_next()
             start = time.monotonic_ns()
+            self.stalls.wake(timing.wake_ns)
             self.stats.record_wake(timing.period_error_ns, timing.lateness_ns, timing.missed)
             self._check_signal()
             if frame is None:
@@ -583,6 +585,7 @@ class ControllerNode:
                 fault, reason = stop.fault, stop.reason
             except can.CanError as err:
                 fault, reason = "bus_error", f"bus error: {err}"
+        stopped_ns = time.monotonic_ns()
         last_cycles = self.loop.last_cycles()
         if self.loop.segment is not None and self.loop.index > 0:
             with contextlib.suppress(_Stopped):
@@ -604,6 +607,8 @@ class ControllerNode:
             loop=self.stats.to_dict(),
             rt_setup=setup.to_dict(),
             last_cycles=last_cycles if fault != "none" else [],
+            stopped_ns=stopped_ns,
+            stalls=self.stalls.to_list(),
         )
 
     def request_stop(self, signum: int = signal.SIGTERM) -> None:

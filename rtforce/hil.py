@@ -421,6 +421,8 @@ def _build_report(
     report["frames"] = controller.frames if controller else {}
     report["faults"] = _faults(controller, interrupted, plant_rc, controller_rc)
     report["loop"] = controller.loop if controller else {}
+    report["controller_stopped_ns"] = controller.stopped_ns if controller else 0
+    report["controller_stalls"] = controller.stalls if controller else []
     report["rt_setup"] = controller.rt_setup if controller else {}
     report["injected"] = {"controller": controller.injected if controller else {}}
     report["missed_measurements"] = int(np.count_nonzero(~traces["fresh"].astype(bool))) if samples else 0
@@ -469,10 +471,44 @@ def _write_outputs(report_dir: Path, report: dict, segments: list[SegmentResult]
         with contextlib.suppress(ValueError, OSError):
             report["plant"] = json.loads(plant_json.read_text())
             report["injected"]["plant"] = report["plant"].get("injected", {})
+    if note := host_stall(report, config):
+        report["host_stall"] = note
     _write_traces(report_dir / "traces.csv", segments, config.loop.ts)
     _write_atomic(report_dir / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     if segments:
         _plot(report_dir / "force.png", segments, config)
+
+
+def host_stall(report: dict, config: Config) -> str | None:
+    """Why a real-time run stopped, when the cause was a node's own host and not the bus: just
+    before the trip, the emulator's ticks (or the controller's wakes) stopped for at least half
+    the limit that tripped. A shared VM stalls every process now and then (docs/timing.md).
+    Both nodes stamp their stalls on CLOCK_MONOTONIC, which one host's processes share."""
+    from rtforce.runtime import stall_near
+
+    tripped = report["faults"][0]["fault"] if report["faults"] else None
+    stop = report.get("controller_stopped_ns", 0)
+    if report["mode"] != "realtime" or not stop:
+        return None
+    period_ns = round(1e9 * config.loop.ts)
+    if tripped in ("force_timeout", "comm_quality"):
+        who, stalls = "the plant emulator's own ticks", report.get("plant", {}).get("stalls", [])
+        limit = config.runtime.force_timeout_periods * period_ns
+        window = limit if tripped == "force_timeout" else config.safety.comm_quality_window * period_ns
+    elif tripped == "plant_watchdog":
+        # the drive trips on the controller's silence; its status reaches the controller later
+        who, stalls = "the controller's own loop", report.get("controller_stalls", [])
+        limit = config.firmware.watchdog_periods * period_ns
+        window = limit + round(2e9 / config.firmware.heartbeat_hz)
+    else:
+        return None
+    gap_ms = stall_near(stalls, stop, window, min_ms=limit / 2e6)
+    if gap_ms is None:
+        return None
+    return (
+        f"{who} stopped for {gap_ms:.1f} ms just before the trip (limit {limit / 1e6:g} ms): "
+        "that host stalled, the bus did not fail"
+    )
 
 
 _TRACE_VALUES = ("reference", "force", "position", "command")

@@ -74,3 +74,5 @@ class ControllerReport:
     rt_setup: dict[str, Any] = field(default_factory=dict)
     last_cycles: list[dict[str, Any]] = field(default_factory=list)
     injected: dict[str, Any] = field(default_factory=dict)  # bus.faults.FaultyBus.stats, if any
+    stopped_ns: int = 0  # CLOCK_MONOTONIC when the loop stopped (to place the nodes' stalls)
+    stalls: list[list[float]] = field(default_factory=list)  # runtime.StallLog of the loop's wakes

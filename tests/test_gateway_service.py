@@ -80,7 +80,7 @@ def _bus_spec(bus: str):
 
 
 # vcan in the emulated VM: stalls of a node there last longer than the default trip thresholds
-# (10 periods); as benchmarks/bench_loop.toml does, the VM variant lets the run go on through
+# (10 periods); as configs/shared-host.toml does, the VM variant lets the run go on through
 # them. What the test checks (service, heartbeat, logs, status, SIGTERM -> safe state) is unchanged.
 VM_TOLERANT = (
     "[runtime]\nforce_timeout_periods = 100\n[firmware]\nwatchdog_periods = 100\n"

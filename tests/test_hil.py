@@ -210,3 +210,27 @@ def test_controller_alone_goes_safe_when_no_plant_answers(tmp_path):
         result = rtforce("control", "--bus", hub.spec, "--duration", "1", timeout=60)
     assert result.returncode == 1
     assert "force_timeout" in result.stderr and "Traceback" not in result.stderr
+
+
+def _stopped_report(fault: str, plant_stalls: list, controller_stalls: list) -> dict:
+    return {
+        "mode": "realtime",
+        "faults": [{"source": "controller", "fault": fault, "reason": "r"}],
+        "controller_stopped_ns": 1_000_000_000,
+        "controller_stalls": controller_stalls,
+        "plant": {"stalls": plant_stalls},
+    }
+
+
+def test_a_stop_caused_by_a_host_stall_is_named_and_a_bus_fault_is_not():
+    from rtforce.hil import host_stall
+
+    config = Config()  # 1 kHz, force timeout and drive watchdog 10 periods (10 ms)
+    plant_froze = _stopped_report("force_timeout", [[1_002_000_000, 40.0]], [])
+    assert "plant emulator's own ticks stopped for 40.0 ms" in host_stall(plant_froze, config)
+    # the same trip with the plant ticking (frames lost on the bus): no host stall to name
+    assert host_stall(_stopped_report("force_timeout", [[700_000_000, 40.0]], []), config) is None
+    controller_froze = _stopped_report("plant_watchdog", [], [[950_000_000, 30.0]])
+    assert "controller's own loop stopped for 30.0 ms" in host_stall(controller_froze, config)
+    assert host_stall(_stopped_report("sensor_fault", [[1_002_000_000, 40.0]], []), config) is None
+    assert host_stall({**plant_froze, "mode": "lockstep"}, config) is None

@@ -28,7 +28,7 @@ from rtforce.runtime.scheduler import FixedRateScheduler
 
 MS = 1_000_000
 STALL_FAULTS = ("force_timeout", "plant_watchdog", "comm_quality", "sensor_fault")
-BENCH_TOML = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_loop.toml"
+BENCH_TOML = Path(__file__).resolve().parent.parent / "configs" / "shared-host.toml"
 """Trip thresholds raised so that machine stalls do not end the run (the timing is under test)."""
 
 

@@ -167,3 +167,25 @@ def test_loop_statistics_records_wakes_exec_and_rtt() -> None:
 def test_rejects_non_positive_capacity() -> None:
     with pytest.raises(ValueError):
         LatencyRecorder(0)
+
+
+def test_stall_log_keeps_only_gaps_beyond_its_threshold_with_their_end():
+    from rtforce.runtime import StallLog
+
+    log = StallLog(threshold_ns=3_000_000, keep=2)
+    for wake in (1_000_000, 2_000_000, 3_000_000, 9_000_000, 10_000_000, 30_000_000, 31_000_000, 45_000_000):
+        log.wake(wake)
+    # gaps of 6, 20 and 14 ms; the oldest falls out (keep = 2)
+    assert log.to_list() == [[30_000_000, 20.0], [45_000_000, 14.0]]
+
+
+def test_stall_near_finds_a_gap_that_overlaps_the_window_before_a_stop():
+    from rtforce.runtime import stall_near
+
+    stalls = [[100_000_000, 40.0], [500_000_000, 8.0], [900_000_000, 60.0]]
+    # a stop at 120 ms with a 10 ms window: the 40 ms gap (60..100 ms) ended 20 ms before: outside
+    assert stall_near(stalls, 120_000_000, 10_000_000, min_ms=5.0) is None
+    assert stall_near(stalls, 105_000_000, 10_000_000, min_ms=5.0) == 40.0
+    # a gap still running at the stop (it ended after it) counts; a short one does not
+    assert stall_near(stalls, 880_000_000, 10_000_000, min_ms=5.0) == 60.0
+    assert stall_near(stalls, 505_000_000, 10_000_000, min_ms=10.0) is None

@@ -117,6 +117,8 @@ def _summary(report: dict, folder: Path) -> None:
         )
     for fault in report["faults"]:
         print(f"  fault: {fault['source']}: {fault['fault']}: {fault['reason']}", file=sys.stderr)
+    if "host_stall" in report:
+        print(f"  why: {report['host_stall']} (a shared VM does this: docs/timing.md)", file=sys.stderr)
 
 
 def _gate_screen(config: Config) -> Screen:

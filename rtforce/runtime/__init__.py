@@ -7,7 +7,7 @@ from rtforce.runtime.baseline import format_table, measure_bare_timer, measure_s
 from rtforce.runtime.plot import plot_bench_runs, plot_loop_histograms
 from rtforce.runtime.realtime import RtConfig, RtSetup, frozen_gc, realtime_section
 from rtforce.runtime.scheduler import DEFAULT_SPIN_S, CycleTiming, FixedRateScheduler
-from rtforce.runtime.stats import LatencyRecorder, LoopStatistics, RunningStats
+from rtforce.runtime.stats import LatencyRecorder, LoopStatistics, RunningStats, StallLog, stall_near
 
 __all__ = [
     "DEFAULT_SPIN_S",
@@ -18,6 +18,7 @@ __all__ = [
     "RtConfig",
     "RtSetup",
     "RunningStats",
+    "StallLog",
     "format_table",
     "frozen_gc",
     "measure_bare_timer",
@@ -25,4 +26,5 @@ __all__ = [
     "plot_bench_runs",
     "plot_loop_histograms",
     "realtime_section",
+    "stall_near",
 ]

@@ -256,3 +256,40 @@ class LoopStatistics:
         for name, recorder in self.recorders().items():
             out[name] = recorder.summary()
         return out
+
+
+class StallLog:
+    """The gaps between consecutive wakes of a loop longer than ``threshold_ns``, with when each
+    ended (CLOCK_MONOTONIC ns, comparable across the processes of one host): the last ``keep``.
+    It tells a host stall (every process frozen) from a fault of the bus or of the peer."""
+
+    __slots__ = ("_entries", "_last_wake_ns", "keep", "threshold_ns")
+
+    def __init__(self, threshold_ns: int, keep: int = 500) -> None:
+        self.threshold_ns = threshold_ns
+        self.keep = keep
+        self._entries: list[tuple[int, int]] = []
+        self._last_wake_ns = 0
+
+    def wake(self, now_ns: int) -> None:
+        """Call at every wake of the loop."""
+        gap = now_ns - self._last_wake_ns
+        if self._last_wake_ns and gap > self.threshold_ns:
+            self._entries.append((now_ns, gap))
+            del self._entries[: -self.keep]
+        self._last_wake_ns = now_ns
+
+    def to_list(self) -> list[list[float]]:
+        """``[[end_ns, gap_ms], ...]``, oldest first (JSON-ready)."""
+        return [[end, round(gap / 1e6, 3)] for end, gap in self._entries]
+
+
+def stall_near(stalls: list[list[float]], at_ns: int, window_ns: int, min_ms: float) -> float | None:
+    """The longest gap of ``stalls`` (``StallLog.to_list()``) at least ``min_ms`` long that
+    overlaps ``[at_ns - window_ns, at_ns]``, in ms; None without one."""
+    found = [
+        gap_ms
+        for end, gap_ms in stalls
+        if gap_ms >= min_ms and end >= at_ns - window_ns and end - gap_ms * 1e6 <= at_ns
+    ]
+    return max(found) if found else None
