@@ -30,6 +30,10 @@ force_timeout_periods = 3
 [firmware]
 watchdog_periods = 3
 """
+# Only the reaction under test at 3 periods, the other side's limit at 1000 (as configs/shared-host.toml):
+# a stall of the node that is not under test then does not end the run before the fault comes.
+DRIVE_UNDER_TEST_TOML = "[runtime]\nforce_timeout_periods = 1000\n[firmware]\nwatchdog_periods = 3\n"
+CONTROLLER_UNDER_TEST_TOML = "[runtime]\nforce_timeout_periods = 3\n[firmware]\nwatchdog_periods = 1000\n"
 _CODEC = FrameCodec()
 
 
@@ -55,7 +59,10 @@ def start_hil(*args: str) -> subprocess.Popen:
 
 def wait_for_loop(process: subprocess.Popen, timeout: float = 120.0) -> None:
     """Block until the controller of ``rtforce hil --bus hub`` runs its loop (its heartbeat on
-    the hub says ``running``)."""
+    the hub says ``running``), or the run has ended already (a stall tripped it and ``rtforce
+    hil`` closed the hub): the caller's fault then finds nothing to act on, and it tries again."""
+    import can
+
     from bus.codec import FrameReceiver
     from bus.transport import open_bus
 
@@ -70,7 +77,10 @@ def wait_for_loop(process: subprocess.Popen, timeout: float = 120.0) -> None:
     try:
         status = FrameReceiver(["ControllerStatus"])
         while time.monotonic() < deadline:
-            msg = bus.recv(timeout=0.5)
+            try:
+                msg = bus.recv(timeout=0.5)
+            except can.CanOperationError:
+                return  # the hub is gone: the run ended before its loop was seen running
             frame = status.accept(msg) if msg is not None else None
             if frame is not None and str(frame.signals["state"]) == "running":
                 return

@@ -22,6 +22,8 @@ import pytest
 from rtforce.config import Config
 from tests.hil_support import read_traces, rtforce
 from tests.safety_support import (
+    CONTROLLER_UNDER_TEST_TOML,
+    DRIVE_UNDER_TEST_TOML,
     FAST_TOML,
     alive,
     blind_tail,
@@ -48,6 +50,20 @@ STALL_TRIPS = ("force_timeout", "comm_quality", "plant_watchdog", "band_excursio
 def fast(tmp_path) -> Path:
     path = tmp_path / "fast.toml"
     path.write_text(FAST_TOML)
+    return path
+
+
+@pytest.fixture
+def drive_under_test(tmp_path) -> Path:
+    path = tmp_path / "drive.toml"
+    path.write_text(DRIVE_UNDER_TEST_TOML)
+    return path
+
+
+@pytest.fixture
+def controller_under_test(tmp_path) -> Path:
+    path = tmp_path / "controller.toml"
+    path.write_text(CONTROLLER_UNDER_TEST_TOML)
     return path
 
 
@@ -92,7 +108,7 @@ def test_force_frames_lost_controller_goes_safe_within_force_timeout_periods(tmp
     assert np.all(tail["command"][-blind:] == 0.0) and np.all(tail["mode"][-blind:] == "safe")
     # cycles 1..2 without a frame hold 0 V (recorded); the 3rd declares the fault and sends the
     # safe state (not a recorded cycle); our own overruns would be excused, not counted
-    assert blind + 1 == 3
+    assert_timed_out_at_the_limit(blind, report, limit=3)
     wire = bus_frames(out / "bus.log")
     status = [s for _, n, s in wire if n == "ControllerStatus"][-1]
     assert str(status["state"]) == "safe" and str(status["fault_code"]) == "force_timeout"
@@ -110,10 +126,11 @@ def test_force_frames_lost_controller_goes_safe_within_force_timeout_periods(tmp
     )  # fmt: skip
 
 
-def test_killed_plant_controller_goes_safe_and_the_report_says_why(tmp_path, fast):
+def test_killed_plant_controller_goes_safe_and_the_report_says_why(tmp_path, controller_under_test):
     for attempt in range(ATTEMPTS):
         out = tmp_path / f"run{attempt}"
-        process = start_hil("--bus", BUS, "--duration", "6", "--config", str(fast), "--report", str(out))
+        process = start_hil("--bus", BUS, "--duration", "6", "--config", str(controller_under_test),
+                            "--report", str(out))  # fmt: skip
         plant = child_pid(process.pid, "firmware_model")
         wait_for_loop(process)
         time.sleep(0.4)  # soon: the fewer cycles before the kill, the fewer stalls that trip first
@@ -130,7 +147,7 @@ def test_killed_plant_controller_goes_safe_and_the_report_says_why(tmp_path, fas
     assert rc == 1 and "Traceback" not in err
     assert report["faults"][0]["reason"].startswith("no valid force frame for 3 cycles")
     blind = blind_tail(out)
-    assert blind + 1 == 3
+    assert_timed_out_at_the_limit(blind, report, limit=3)
     record(
         "plant process killed (kill -9)",
         reaction="as force frames lost; report.json names force_timeout and the plant exit status -9",
@@ -141,11 +158,11 @@ def test_killed_plant_controller_goes_safe_and_the_report_says_why(tmp_path, fas
 
 
 # ------------------------------------------------------------- command loss
-def test_commands_lost_drive_applies_0_volt_and_latches_its_watchdog(tmp_path, fast):
+def test_commands_lost_drive_applies_0_volt_and_latches_its_watchdog(tmp_path, drive_under_test):
     report, _, rc = run_until(
         tmp_path,
         lambda r: injected(r, "controller", "tx", "dropped") > 0,
-        "--duration", "4", "--config", str(fast), "--faults", "tx.cut=1.0",
+        "--duration", "4", "--config", str(drive_under_test), "--faults", "tx.cut=1.0",
     )  # fmt: skip
     assert rc == 1
     watchdog = report["plant"]["watchdog"]
@@ -166,13 +183,14 @@ def test_commands_lost_drive_applies_0_volt_and_latches_its_watchdog(tmp_path, f
     )  # fmt: skip
 
 
-def test_killed_controller_drive_watchdog_drops_to_0_volt(tmp_path, fast):
+def test_killed_controller_drive_watchdog_drops_to_0_volt(tmp_path, drive_under_test):
     for attempt in range(ATTEMPTS):
         out = tmp_path / f"run{attempt}"
-        process = start_hil("--bus", BUS, "--duration", "6", "--config", str(fast), "--report", str(out))
+        process = start_hil("--bus", BUS, "--duration", "6", "--config", str(drive_under_test),
+                            "--report", str(out))  # fmt: skip
         controller = child_pid(process.pid, "spawn_main")
         wait_for_loop(process)
-        time.sleep(1.5)
+        time.sleep(1.2)  # past the first streamed piece (1000 cycles), and no longer
         with contextlib.suppress(ProcessLookupError):
             os.kill(controller, signal.SIGKILL)
         rc, err = finish(process)
@@ -240,6 +258,13 @@ def test_signal_to_hil_stops_every_process_safely_with_a_complete_record(tmp_pat
         bus=BUS, mode=mode, inject=f"kill -{name[3:]} <hil>", detection="user_stop",
         safe_state_ms=round(1e3 * (safe_at - sent), 1), exit_code=rc,
     )  # fmt: skip
+
+
+def assert_timed_out_at_the_limit(blind: int, report: dict, limit: int) -> None:
+    """The safe state came at the limit-th cycle without a frame: ``blind`` recorded blind
+    cycles, then the tripping one. A cycle in which the controller itself had overrun (a stall
+    of its own) is excused from the count, so there may be one more blind cycle per overrun."""
+    assert limit <= blind + 1 <= limit + report["loop"]["overruns"], (blind, report["loop"]["overruns"])
 
 
 # ------------------------------------------------------------ sensor faults
