@@ -38,6 +38,7 @@ from rtforce import __version__
 from rtforce.config import Config, render_config
 from rtforce.errors import RtforceError, UsageError
 from rtforce.runtime import LoopStatistics, RtConfig, measure_bare_timer
+from rtforce.runtime.baseline import format_number
 
 __all__ = [
     "BUS_KINDS",
@@ -376,14 +377,6 @@ control step (``exec_us``), the whole cycle (``cycle_us``) and the frame round t
 ``load`` is the 1-minute load average when that timer or loop started."""
 
 
-def _fmt(value: Any, digits: int = 1) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, int):
-        return str(value)
-    return f"{value:.{digits}f}"
-
-
 def _bus_label(record: dict[str, Any]) -> str:
     return f"{record['bus']} (plant thread)" if record["plant"].startswith("thread") else record["bus"]
 
@@ -397,28 +390,28 @@ def _rows(record: dict[str, Any]) -> list[tuple[str, ...]]:
         rows.append(
             (
                 _bus_label(record),
-                _fmt(r["rate_hz"], 0),
+                format_number(r["rate_hz"], 0),
                 timer if not is_loop or record["fault"] == "none" else f"loop ({record['fault']})",
                 "FIFO" if r["rt_policy"] == "SCHED_FIFO" else "OTHER",
-                _fmt(err["p50"]),
-                _fmt(err["p99"]),
-                _fmt(err["p999"]),
-                _fmt(err["max"]),
-                _fmt(r["overruns"]),
+                format_number(err["p50"]),
+                format_number(err["p99"]),
+                format_number(err["p999"]),
+                format_number(err["max"]),
+                format_number(r["overruns"]),
                 f"{r['cycles']}/{r['expected_cycles']}",
                 *(
                     (
-                        _fmt(record["exec_us"]["p50"]),
-                        _fmt(record["exec_us"]["p99"]),
-                        _fmt(record["cycle_us"]["p50"]),
-                        _fmt(record["cycle_us"]["p99"]),
-                        _fmt(record["rtt_us"]["p50"]),
-                        _fmt(record["rtt_us"]["p99"]),
+                        format_number(record["exec_us"]["p50"]),
+                        format_number(record["exec_us"]["p99"]),
+                        format_number(record["cycle_us"]["p50"]),
+                        format_number(record["cycle_us"]["p99"]),
+                        format_number(record["rtt_us"]["p50"]),
+                        format_number(record["rtt_us"]["p99"]),
                     )
                     if is_loop
                     else ("",) * 6
                 ),
-                _fmt((r.get("loadavg_before") or [None])[0], 2),
+                format_number((r.get("loadavg_before") or [None])[0], 2),
             )
         )
     return rows

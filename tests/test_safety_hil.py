@@ -85,6 +85,27 @@ def run_until(tmp_path: Path, reached: Callable[[dict], bool], *args: str) -> tu
     pytest.skip(f"{ATTEMPTS} runs stopped safely before the fault on this shared machine: {_faults(report)}")
 
 
+def kill_during_run(
+    tmp_path: Path, config: Path, child: str, after_s: float, reached: Callable[[dict], bool]
+) -> tuple[dict, Path, int, str]:
+    """Run ``rtforce hil`` in real time and ``kill -9`` its child process whose command line has
+    ``child``, ``after_s`` into the loop, until a run reaches the kill (``reached``):
+    (report, folder, exit status, stderr)."""
+    for attempt in range(ATTEMPTS):
+        out = tmp_path / f"run{attempt}"
+        process = start_hil("--bus", BUS, "--duration", "6", "--config", str(config), "--report", str(out))
+        victim = child_pid(process.pid, child)
+        wait_for_loop(process)
+        time.sleep(after_s)
+        with contextlib.suppress(ProcessLookupError):  # gone already: the run had stopped
+            os.kill(victim, signal.SIGKILL)
+        rc, err = finish(process)
+        report = check_record(out)
+        if reached(report):
+            return report, out, rc, err
+    pytest.skip(f"runs stopped safely before the kill on this shared machine: {_faults(report)}")
+
+
 def _foreign_on_the_wire(args: tuple[str, ...]) -> bool:
     """Frames the DBC does not define reach the wire (and bus.log) from a tx fault."""
     items = ",".join(args).split(",")
@@ -127,23 +148,11 @@ def test_force_frames_lost_controller_goes_safe_within_force_timeout_periods(tmp
 
 
 def test_killed_plant_controller_goes_safe_and_the_report_says_why(tmp_path, controller_under_test):
-    for attempt in range(ATTEMPTS):
-        out = tmp_path / f"run{attempt}"
-        process = start_hil("--bus", BUS, "--duration", "6", "--config", str(controller_under_test),
-                            "--report", str(out))  # fmt: skip
-        plant = child_pid(process.pid, "firmware_model")
-        wait_for_loop(process)
-        time.sleep(0.4)  # soon: the fewer cycles before the kill, the fewer stalls that trip first
-        with contextlib.suppress(ProcessLookupError):  # gone already: the run had stopped
-            os.kill(plant, signal.SIGKILL)
-        rc, err = finish(process)
-        report = check_record(out)
-        if _faults(report)[0] == "force_timeout" and any(
-            f["source"] == "plant" and "-9" in f["reason"] for f in report["faults"]
-        ):
-            break
-    else:
-        pytest.skip(f"runs stopped safely before the kill on this shared machine: {_faults(report)}")
+    report, out, rc, err = kill_during_run(
+        tmp_path, controller_under_test, "firmware_model", 0.4,  # soon: fewer stalls trip first
+        lambda r: _faults(r)[0] == "force_timeout"
+        and any(f["source"] == "plant" and "-9" in f["reason"] for f in r["faults"]),
+    )  # fmt: skip
     assert rc == 1 and "Traceback" not in err
     assert report["faults"][0]["reason"].startswith("no valid force frame for 3 cycles")
     blind = blind_tail(out)
@@ -184,21 +193,10 @@ def test_commands_lost_drive_applies_0_volt_and_latches_its_watchdog(tmp_path, d
 
 
 def test_killed_controller_drive_watchdog_drops_to_0_volt(tmp_path, drive_under_test):
-    for attempt in range(ATTEMPTS):
-        out = tmp_path / f"run{attempt}"
-        process = start_hil("--bus", BUS, "--duration", "6", "--config", str(drive_under_test),
-                            "--report", str(out))  # fmt: skip
-        controller = child_pid(process.pid, "spawn_main")
-        wait_for_loop(process)
-        time.sleep(1.2)  # past the first streamed piece (1000 cycles), and no longer
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(controller, signal.SIGKILL)
-        rc, err = finish(process)
-        report = check_record(out)
-        if _faults(report)[0] == "no_report":
-            break
-    else:
-        pytest.skip(f"runs stopped safely before the kill on this shared machine: {_faults(report)}")
+    report, out, rc, err = kill_during_run(
+        tmp_path, drive_under_test, "spawn_main", 1.2,  # past the first streamed piece (1000 cycles)
+        lambda r: _faults(r)[0] == "no_report",
+    )  # fmt: skip
     assert rc == 1 and "Traceback" not in err
     assert "-9" in report["faults"][0]["reason"]
     watchdog = report["plant"]["watchdog"]

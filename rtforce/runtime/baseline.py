@@ -151,7 +151,8 @@ def measure_sleep_timer(
     return result
 
 
-def _fmt(value: float | int | None, digits: int = 1) -> str:
+def format_number(value: float | int | None, digits: int = 1) -> str:
+    """A table cell: '-' for None, integers as they are, floats with ``digits`` decimals."""
     if value is None:
         return "-"
     if isinstance(value, int):
@@ -171,7 +172,7 @@ def _timer_label(result: dict[str, Any]) -> str:
         return "sleep(period)"
     if not result["spin_us"]:
         return "deadline sleep"
-    return f"sleep+spin {_fmt(result['spin_us'], 0)}us"
+    return f"sleep+spin {format_number(result['spin_us'], 0)}us"
 
 
 TABLE_COLUMNS = (
@@ -187,13 +188,13 @@ def table_rows(results: Iterable[dict[str, Any]]) -> list[tuple[str, ...]]:
         rows.append(
             (
                 _timer_label(r),
-                _fmt(r["rate_hz"], 0),
+                format_number(r["rate_hz"], 0),
                 _policy(r),
-                _fmt(err["p50"]),
-                _fmt(err["p99"]),
-                _fmt(err["p999"]),
-                _fmt(err["max"]),
-                _fmt(r["overruns"]),
+                format_number(err["p50"]),
+                format_number(err["p99"]),
+                format_number(err["p999"]),
+                format_number(err["max"]),
+                format_number(r["overruns"]),
                 f"{r['cycles']}/{r['expected_cycles']}",
             )
         )
