@@ -33,7 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _progress(iteration: int, iterations: int, best: float) -> None:
-    print(f"\riteration {iteration:3d}/{iterations}  best fitness {best:.6g}", end="", file=sys.stderr)
+    line = f"iteration {iteration:3d}/{iterations}  best fitness {best:.6g}"
+    if not sys.stderr.isatty():  # a log: one line per iteration
+        print(line, file=sys.stderr)
+        return
+    print(f"\r{line}", end="", file=sys.stderr)  # a terminal: one line, rewritten
     if iteration == iterations:
         print(file=sys.stderr)
 
