@@ -306,7 +306,11 @@ def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
     # law pushes (bang-bang, ~1 N a cycle), and stuck_cycles pushed readings later it stops
     if onset >= 1000:
         pytest.skip(f"stalls moved the freeze (sample {onset}) past the step on this shared machine")
-    assert 0 < len(force) - 1000 <= stuck_cycles + 3
+    # readings after the step: stuck_cycles that count, plus those that do not (a frame lost or
+    # late, or a command not yet latched, says nothing about the sensor)
+    fresh_after_step = int(np.count_nonzero(traces(out)["fresh"][1000:]))
+    assert len(force) > 1000
+    assert fresh_after_step <= stuck_cycles + 3 + report["frames"]["late_commands"], fresh_after_step
     record(
         "force reading stuck while the commands push",
         reaction=(
@@ -315,6 +319,7 @@ def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
         ),
         bus=BUS, mode="realtime", inject="--faults rx.stuck=0.9", detection="sensor_fault",
         frozen_from_sample=onset, safe_state_cycles_after_the_push_began=len(force) - 1000,
+        fresh_readings_after_the_push_began=fresh_after_step,
         should_have_moved_n=float(reason.split("moved it ")[1].split(" N")[0]), limit_cycles=stuck_cycles,
     )  # fmt: skip
 
@@ -410,8 +415,8 @@ def test_random_loss_of_5_percent_both_ways_for_30_seconds(tmp_path):
     # the policy: hold the band, or stop safely (a named trip) when the link is worse than it
     assert not faults or faults[0] in STALL_TRIPS
     excursion = report.get("max_excursion_beyond_band_after_entry")
-    if "tracked_samples" in report:
-        assert excursion <= 0.25
+    if "tracked_samples" in report and faults[:1] != ["band_excursion"]:
+        assert excursion <= 0.25  # (a band_excursion stop records the reading beyond it that tripped)
     injected_rx = report["injected"]["controller"]["rx"]
     injected_tx = report["injected"]["controller"]["tx"]
     record(
