@@ -498,18 +498,20 @@ class ControllerNode:
             self.stats.record_cycle_ns(time.monotonic_ns() - start)
             self._after_cycle(wait=False)
             if count == _PHASE_WINDOW:
-                self._rephase(scheduler, leads, offset, timing.deadline_ns)
+                self._rephase(scheduler, leads, offset)
                 count = 0
 
-    def _rephase(self, scheduler: FixedRateScheduler, leads: array, offset: int, deadline_ns: int) -> None:
+    def _rephase(self, scheduler: FixedRateScheduler, leads: array, offset: int) -> None:
         """Keep the lock: if over the last window the frames arrived, in the median, more than
         a fifth of a period earlier or later than ``phase_offset`` before the wake (the first
-        frame was itself late, or the bus's delay changed), move the grid by the difference.
-        A loop that wakes too late sends its commands after the drive's tick (late commands)."""
-        median = sorted(leads)[len(leads) // 2]
-        shift = median - offset
-        if abs(shift) > self.period_ns // 5:
-            scheduler.start(deadline_ns - shift)  # the next wake: one period after, moved by shift
+        frame was itself late, or the bus's delay changed), move the grid by the difference,
+        taken modulo the period (the frames come every period: the shorter way round). A loop
+        that wakes too late sends its commands after the drive's tick (late commands)."""
+        period = self.period_ns
+        error = sorted(leads)[len(leads) // 2] - offset
+        if abs(error) > period // 5:
+            shift = error % period
+            scheduler.shift(-shift if shift <= period // 2 else period - shift)
             self.rephased += 1
 
     def _run_lockstep(self) -> None:

@@ -386,23 +386,25 @@ def test_no_run_ever_puts_a_non_finite_or_out_of_limit_voltage_on_the_wire(
 
 
 class _Grid:
-    """Stands in for the FixedRateScheduler: records where the loop re-anchors its grid."""
+    """Stands in for the FixedRateScheduler: records how the loop moves its grid."""
 
     def __init__(self) -> None:
-        self.starts: list[int] = []
+        self.shifts: list[int] = []
 
-    def start(self, now_ns: int) -> None:
-        self.starts.append(now_ns)
+    def shift(self, delta_ns: int) -> None:
+        self.shifts.append(delta_ns)
 
 
 @pytest.mark.parametrize(
-    "late_us, moves",
-    [(500, True), (850, True), (-90, False), (150, False), (-250, False)],
+    "late_us, moved_us",
+    # 400 us late: 400 us earlier; 850 us late (the newest frame is nearly a period old): the
+    # short way round, 150 us later, to the frame that is about to come; within a fifth: stay
+    [(400, -400), (850, 150), (300, -300), (-90, 0), (150, 0), (-250, 0)],
 )
-def test_the_loop_moves_its_grid_by_the_median_phase_error(wire, late_us, moves):
+def test_the_loop_moves_its_grid_by_the_median_phase_error(wire, late_us, moved_us):
     """Frames that arrive, in the median, more than a fifth of a period off ``phase_offset``
-    before the wake move the grid by that much; within a fifth, or for a few stalled outliers,
-    it stays. (-250 us: a lead below zero cannot happen, the wake is after the frame.)"""
+    before the wake move the grid by that much, modulo the period; a tenth of stalled outliers
+    does not count. (-250 us: a lead below zero cannot happen, the wake is after the frame.)"""
     from rtforce.control_node import _PHASE_WINDOW
 
     spec, _ = wire
@@ -412,13 +414,12 @@ def test_the_loop_moves_its_grid_by_the_median_phase_error(wire, late_us, moves)
     leads = offset + late_us * 1000 + rng.integers(-30_000, 30_000, _PHASE_WINDOW)
     leads[: _PHASE_WINDOW // 10] += 5_000_000  # a tenth of the window stalled: the median ignores it
     leads = np.maximum(leads, 0)
-    grid, deadline = _Grid(), 10_000_000_000
-    node._rephase(grid, array("q", leads.tolist()), offset, deadline)
-    shift = int(sorted(leads)[len(leads) // 2]) - offset  # the median the loop takes
-    assert grid.starts == ([deadline - shift] if moves else [])
-    assert node.rephased == int(moves)
-    if moves:
-        assert abs(shift - late_us * 1000) < 30_000
+    grid = _Grid()
+    node._rephase(grid, array("q", leads.tolist()), offset)
+    assert node.rephased == int(moved_us != 0)
+    assert len(grid.shifts) == int(moved_us != 0)
+    if moved_us:
+        assert abs(grid.shifts[0] - moved_us * 1000) < 40_000, grid.shifts
 
 
 @pytest.mark.slow
@@ -438,9 +439,9 @@ def test_the_real_time_loop_checks_its_phase_every_window(wire, monkeypatch):
     _NODES.append(node)
     rephase, windows = node._rephase, []
 
-    def counted(scheduler, leads, offset, deadline_ns) -> None:
+    def counted(scheduler, leads, offset) -> None:
         windows.append(len(leads))
-        rephase(scheduler, leads, offset, deadline_ns)
+        rephase(scheduler, leads, offset)
 
     monkeypatch.setattr(node, "_rephase", counted)
     with plant_on_thread(config, spec):

@@ -40,12 +40,14 @@ class RecordingScheduler(FixedRateScheduler):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.waits: list[tuple[int, object]] = []
+        self.grid: list[int] = []
         RecordingScheduler.instances.append(self)
 
     def wait_next(self):
         called_ns = time.monotonic_ns()
         timing = super().wait_next()
         self.waits.append((called_ns, timing))
+        self.grid.append(self.deadline_ns(timing.index))  # the grid then (a re-phase moves it)
         return timing
 
 
@@ -83,9 +85,9 @@ def test_a_5ms_stall_in_the_control_step_is_counted_and_skipped(monkeypatch):
     _, after_stall = waits[stall_at + 1]
     assert after_stall.missed >= 5  # deadlines that passed during the 5 ms are counted ...
     assert after_stall.period_error_ns >= 4 * MS
-    for called_ns, timing in waits:  # ... and never run late to catch up: skip-ahead on the grid
-        assert timing.deadline_ns >= called_ns
-        assert timing.deadline_ns == scheduler.deadline_ns(timing.index)
+    for (called_ns, timing), on_grid in zip(waits, scheduler.grid, strict=True):
+        assert timing.deadline_ns >= called_ns  # ... and never run late to catch up: skip-ahead
+        assert timing.deadline_ns == on_grid  # on the grid
     for (_, previous), (_, current) in itertools.pairwise(waits):
         assert current.index == previous.index + 1 + current.missed
     assert scheduler.overruns == sum(t.missed for _, t in waits)

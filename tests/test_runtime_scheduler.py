@@ -221,3 +221,17 @@ def test_real_clock_sanity_1khz() -> None:
     assert abs(statistics.median(errors)) < 1 * MS
     assert abs(sched.cycles + sched.overruns - expected) <= 0.2 * expected
     assert sched.cycles > 0
+
+
+def test_a_shifted_grid_keeps_its_index_and_counters() -> None:
+    sched, clock = make()
+    sched.start()
+    t0 = sched.start_ns
+    first = sched.wait_next()
+    clock.work(300 * US)
+    sched.shift(-300 * US)  # re-phase: 0.3 ms earlier
+    second = sched.wait_next()
+    assert (first.index, second.index) == (1, 2)
+    assert second.deadline_ns == t0 + 2 * MS - 300 * US == sched.deadline_ns(2)
+    assert 0 <= second.lateness_ns <= clock.tick_ns and second.missed == 0
+    assert sched.cycles == 2 and sched.overruns == 0

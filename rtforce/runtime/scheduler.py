@@ -137,6 +137,11 @@ class FixedRateScheduler:
         self._cycles = 0
         self._started = True
 
+    def shift(self, delta_ns: int) -> None:
+        """Move the grid by ``delta_ns`` (later if positive), keeping its index and counters:
+        re-phasing a started loop to an external clock is not a restart."""
+        self._t0_ns += delta_ns
+
     def wait_next(self) -> CycleTiming:
         """Block until the next deadline on the grid and report the wake.
 
