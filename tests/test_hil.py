@@ -49,7 +49,11 @@ def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     assert report["cycles"] == report["samples"] == len(traces["force"])
     assert report["faults"] == []
     rejected = report["frames"]["rejected"]
-    assert sum(rejected.values()) == 0 and report["frames"]["lost"] == 0
+    # nothing lost or damaged; a command re-sent because its answer was slow (the emulated VM)
+    # is answered again, and the late first answer is then a duplicate: stale, at most one a re-send
+    assert report["frames"]["lost"] == 0
+    assert all(count == 0 for reason, count in rejected.items() if reason != "stale"), rejected
+    assert rejected["stale"] <= report["frames"]["resent"]
 
 
 def test_lockstep_agrees_within_the_frame_quantization_when_the_simulator_ignores_the_wire(tmp_path):

@@ -529,7 +529,9 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--env", action="append", default=[], help="KEY=VALUE for CMD (repeatable)")
     p.add_argument("--vcan", default="vcan0", help="name of the vcan interface to create")
     p.add_argument("--smp", type=int, default=2)
-    p.add_argument("--memory", type=int, default=1024, help="MiB")
+    # 3 GiB: the guest's writes go to a tmpfs overlay and each node process holds numpy and numba;
+    # with 1 GiB a realtime HIL run once lost its controller to SIGKILL (most likely the OOM killer)
+    p.add_argument("--memory", type=int, default=3072, help="MiB")
     p.add_argument("--accel", choices=("tcg", "kvm"), default=os.environ.get("RTFORCE_VM_ACCEL", "tcg"))
     p.add_argument("--cache", type=Path, default=Path(os.environ.get(
         "RTFORCE_VM_CACHE", Path.home() / ".cache" / "rtforce-vm")))  # fmt: skip
