@@ -36,6 +36,7 @@ BUSES = [
     ),
 ]
 RUN_S = 3.0
+STATUS_INTERVAL = 0.2
 LOG_COUNT = 3
 # certified by `rtforce certify --gains 0.01,0.1,50` at 100 Hz, defaults otherwise: the vcan variant
 # uses it while it still holds for the test's configuration (else it certifies), which spares the
@@ -95,7 +96,7 @@ def _config(folder: Path, spec: str, rate: float, supervisor: bool) -> Path:
     path.write_text(
         ("" if spec.startswith("remote:") else VM_TOLERANT) + f"[loop]\nrate_hz = {rate}\n[gateway]\n"
         f'bus = "{spec}"\nbitrate = 500000\ngains_file = "gains.json"\nlog_dir = "logs"\n'
-        f'status_file = "run/status.json"\nstatus_interval = 0.2\nlog_max_bytes = {max_bytes}\n'
+        f'status_file = "run/status.json"\nstatus_interval = {STATUS_INTERVAL}\nlog_max_bytes = {max_bytes}\n'
         f"log_count = {LOG_COUNT}\nsupervisor = {'true' if supervisor else 'false'}\n"
     )
     return path
@@ -221,7 +222,11 @@ def test_gateway_runs_and_stops_into_the_safe_state_on_sigterm(tmp_path, bus, ra
     if bus != "hub":
         assert "bit rate: not reported (vcan has no bit rate)" in out
     assert status["gains"]["damper"] == float(gains.split(",")[2]) and status["rate_hz"] == rate
-    assert status["uptime_s"] > RUN_S and status["frames"]["accepted"]["ForceMeasurement"] > 0
+    # the test saw "running" at its first poll of the status file, which the gateway writes every
+    # STATUS_INTERVAL s: the uptime in the last file written may trail the test's RUN_S by that much
+    assert (
+        status["uptime_s"] > RUN_S - STATUS_INTERVAL and status["frames"]["accepted"]["ForceMeasurement"] > 0
+    )
     frames = _check_safe_state_and_logs(tmp_path, status, rate)
     if rc == 1:  # a stall on this shared machine can stop the loop first: it must have stopped safely
         assert status["state"] == "safe" and status["exit"]["fault"] != "none", err

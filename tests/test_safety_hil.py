@@ -308,8 +308,15 @@ def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
         pytest.skip(f"stalls moved the freeze (sample {onset}) past the step on this shared machine")
     # readings after the step: stuck_cycles that count, plus those that do not (a frame lost or
     # late, or a command not yet latched, says nothing about the sensor)
-    fresh_after_step = int(np.count_nonzero(traces(out)["fresh"][1000:]))
-    assert len(force) > 1000
+    fresh = traces(out)["fresh"]
+    should_have_moved_n = float(reason.split("moved it ")[1].split(" N")[0])
+    assert should_have_moved_n >= Config().safety.stuck_motion
+    if len(force) <= 1000:
+        # the freeze came while the law was still pushing (recovering from a stall) and was caught
+        # before the step: never before stuck_cycles frozen fresh readings
+        assert np.count_nonzero(fresh[onset:]) >= stuck_cycles
+        return
+    fresh_after_step = int(np.count_nonzero(fresh[1000:]))
     assert fresh_after_step <= stuck_cycles + 3 + report["frames"]["late_commands"], fresh_after_step
     record(
         "force reading stuck while the commands push",
@@ -320,7 +327,7 @@ def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
         bus=BUS, mode="realtime", inject="--faults rx.stuck=0.9", detection="sensor_fault",
         frozen_from_sample=onset, safe_state_cycles_after_the_push_began=len(force) - 1000,
         fresh_readings_after_the_push_began=fresh_after_step,
-        should_have_moved_n=float(reason.split("moved it ")[1].split(" N")[0]), limit_cycles=stuck_cycles,
+        should_have_moved_n=should_have_moved_n, limit_cycles=stuck_cycles,
     )  # fmt: skip
 
 
