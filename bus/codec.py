@@ -499,6 +499,7 @@ class _RxChannel:
         "length",
         "lost",
         "name",
+        "out_of_window",
         "resyncs",
         "stale",
         "wrong_length",
@@ -512,6 +513,7 @@ class _RxChannel:
         self.length = layout.message.length
         self.data_ids = layout.e2e.data_ids if layout.e2e is not None else None
         self.last_counter: int | None = None
+        self.out_of_window: int | None = None  # the last counter that jumped too far
         self.accepted = self.crc = self.stale = self.wrong_length = 0
         self.decode = self.lost = self.resyncs = 0
 
@@ -541,8 +543,8 @@ class FrameReceiver:
     * ``crc``: profile-2 CRC mismatch (bad data, or the data ID of another message);
     * ``stale``: counter equal to the last accepted one (repeated/duplicate frame) or a
       jump larger than ``max_delta_counter`` (an old frame, or a gap too long to count:
-      the receiver re-synchronises on it, as profile 2's WRONGSEQUENCE, and counts a
-      resync).
+      profile 2's WRONGSEQUENCE). The counter stays; when the next frame follows the jump
+      in sequence the receiver re-synchronises on that one (accepted, a resync counted).
     * ``decode``: cantools could not decode the payload (not expected to happen).
 
     A counter jump of ``d`` (1 <= d <= max_delta_counter, modulo 16) adds ``d - 1`` to
@@ -622,20 +624,30 @@ class FrameReceiver:
         return DecodedFrame(channel.name, channel.frame_id, signals, counter, lost, msg.timestamp)
 
     def _advance_counter(self, channel: _RxChannel, counter: int) -> int:
-        """Frames lost before ``counter`` (>= 0), or -1 when the frame is stale."""
+        """Frames lost before ``counter`` (>= 0), or -1 when the frame is stale.
+
+        A jump beyond ``max_delta_counter`` is stale and does not move the counter: it may be an
+        old frame (held back, reordered), and taking its counter would make the repeat of a
+        frame already accepted look new again (in lockstep, a command applied twice). The
+        receiver re-synchronises only when the next frame follows that jump in sequence (a
+        sender that restarted, or a gap too long to count)."""
         last = channel.last_counter
-        channel.last_counter = counter
         if last is None:
+            channel.last_counter = counter
             return 0
         delta = (counter - last) % COUNTER_MODULO
-        if delta == 0:
-            channel.stale += 1
-            return -1
-        if delta > self._max_delta:
-            channel.stale += 1
+        if 1 <= delta <= self._max_delta:
+            channel.last_counter, channel.out_of_window = counter, None
+            return delta - 1
+        pending = channel.out_of_window
+        if delta != 0 and pending is not None and (counter - pending) % COUNTER_MODULO == 1:
+            channel.last_counter, channel.out_of_window = counter, None  # confirmed: resync on it
             channel.resyncs += 1
-            return -1
-        return delta - 1
+            return 0
+        if delta != 0:
+            channel.out_of_window = counter
+        channel.stale += 1
+        return -1
 
     def reset(self) -> None:
         """Forget the counter history (e.g. after the sender restarted); keeps the stats."""

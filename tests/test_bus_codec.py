@@ -457,11 +457,28 @@ def test_jump_beyond_max_delta_is_stale_and_resyncs(codec: FrameCodec) -> None:
 
     assert send(0) is not None
     assert send(DEFAULT_MAX_DELTA_COUNTER) is not None  # largest accepted jump
-    assert send(DEFAULT_MAX_DELTA_COUNTER + DEFAULT_MAX_DELTA_COUNTER + 1 & 15) is None
-    stats = receiver.stats
-    assert stats["rejected"]["stale"] == 1 and stats["resyncs"] == 1
-    frame = send((2 * DEFAULT_MAX_DELTA_COUNTER + 2) & 15)  # in sequence after the resync
+    jump = DEFAULT_MAX_DELTA_COUNTER + DEFAULT_MAX_DELTA_COUNTER + 1 & 15
+    assert send(jump) is None
+    assert receiver.stats["rejected"]["stale"] == 1 and receiver.stats["resyncs"] == 0
+    frame = send(jump + 1 & 15)  # in sequence after the jump: the receiver resyncs on it
     assert frame is not None and frame.lost == 0
+    assert receiver.stats["resyncs"] == 1
+    assert send(jump + 2 & 15) is not None
+
+
+def test_an_old_frame_does_not_move_the_counter(codec: FrameCodec) -> None:
+    """A command held back behind its successor (reorder) is stale, and the repeat of the
+    successor (a lockstep re-send) must stay a repeat: taking the old frame's counter made it
+    look new, and the drive applied one command twice."""
+    receiver = receiver_for(codec)
+
+    def send(counter: int) -> DecodedFrame | None:
+        return receiver.accept(codec.encode("VoltageCommand", SAMPLES["VoltageCommand"], counter=counter))
+
+    assert send(4) is not None and send(5) is not None
+    assert send(4) is None  # old (a jump of 15)
+    assert send(5) is None  # the re-send of 5: still a repeat
+    assert send(6) is not None and receiver.stats["resyncs"] == 0
 
 
 def test_reset_forgets_the_counter(codec: FrameCodec) -> None:
