@@ -51,7 +51,7 @@ class PlantReport:
     # real time: deadlines the emulator itself missed, and its longest gaps between two ticks
     # (StallLog: [end_ns, gap_ms]): a stall of the emulator's host, not of the bus
     overruns: int = 0
-    stalls: list = field(default_factory=list)
+    stalls: list[list[float]] = field(default_factory=list)
 
 
 def build_firmware(config: Config) -> DriveFirmware:

@@ -45,3 +45,15 @@ def read_traces(folder: Path) -> dict[str, np.ndarray]:
 
 def read_report(folder: Path) -> dict:
     return json.loads((folder / "report.json").read_text())
+
+
+def cantools_decode(bus_log: Path) -> str:
+    """``python -m cantools decode bus/rtforce.dbc < bus_log``: what a person at the bus sees."""
+    with bus_log.open() as handle:
+        return subprocess.run(
+            [sys.executable, "-m", "cantools", "decode", "bus/rtforce.dbc"],
+            stdin=handle,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout

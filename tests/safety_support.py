@@ -21,7 +21,7 @@ import can
 import numpy as np
 
 from bus.codec import FrameCodec
-from tests.hil_support import read_report
+from tests.hil_support import cantools_decode, read_report
 
 FAST_TOML = """
 # the reaction times under test: 3 periods (the defaults are 10, see docs/safety.md)
@@ -154,13 +154,7 @@ def check_record(folder: Path, *, foreign_on_the_wire: bool = False) -> dict:
     assert report["cycles"] == report["samples"] == rows, (report["cycles"], report["samples"], rows)
     frames = list(can.LogReader(str(folder / "bus.log")))
     assert frames, "empty bus.log"
-    decoded = subprocess.run(
-        [sys.executable, "-m", "cantools", "decode", "bus/rtforce.dbc"],
-        stdin=(folder / "bus.log").open(),
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
+    decoded = cantools_decode(folder / "bus.log")
     assert len(decoded.splitlines()) >= len(frames)
     if not foreign_on_the_wire:
         assert "Unknown frame id" not in decoded

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 
 import can
 import numpy as np
@@ -14,7 +12,7 @@ from rtforce.config import Config, load_config
 from rtforce.simulate import simulate
 from rtforce.system import build_system
 from rtforce.tune import tune_offline
-from tests.hil_support import WIRE_TOML, read_report, read_traces, rtforce
+from tests.hil_support import WIRE_TOML, cantools_decode, read_report, read_traces, rtforce
 from tests.vcan_support import VCAN_CHANNEL, requires_vcan
 
 # The same tests run over every multi-process bus this machine offers: the python-can-remote
@@ -148,13 +146,7 @@ def test_lockstep_online_tuning_matches_the_offline_tuner(tmp_path):
 def test_bus_log_decodes_with_cantools_and_equals_the_traces(tmp_path):
     out = tmp_path / "run"
     assert rtforce("hil", "--mode", "lockstep", "--duration", "0.5", "--report", str(out)).returncode == 0
-    decoded = subprocess.run(
-        [sys.executable, "-m", "cantools", "decode", "bus/rtforce.dbc"],
-        stdin=(out / "bus.log").open(),
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
+    decoded = cantools_decode(out / "bus.log")
     lines = [line for line in decoded.splitlines() if "#" in line or "::" in line]
     assert lines and all("Unknown frame id" not in line for line in decoded.splitlines())
     # a lockstep command re-sent after a late answer is the very same frame, and the plant's
