@@ -129,6 +129,7 @@ class ControllerNode:
         self._plant_watchdog = False
         self._signalled = 0
         self.resent = 0
+        self.backlog = 0  # frames queued before the controller was ready (unused)
         self.late = 0  # fresh frames that showed our previous command had not been applied in time
         self.rephased = 0  # times the real-time loop moved its phase to the frames' arrival
         self.stalls = StallLog(threshold_ns=3 * self.period_ns)
@@ -449,10 +450,14 @@ class ControllerNode:
             raise _Stopped("none", "stopped by the supervisor")
 
     def _wait_first_measurement(self) -> Any:
-        """The first force frame that arrives after any backlog queued while we started up."""
+        """The first force frame that arrives after any backlog queued while we started up.
+
+        The backlog is counted and dropped unchecked: a receive queue that filled while we
+        started (SocketCAN drops the newest frames once a socket's buffer is full) has counter
+        gaps that are no loss of the run, and the receiver's counters start with the live frames."""
         deadline = time.monotonic() + max(5.0, self.config.runtime.lockstep_timeout)
-        while (msg := self.bus.recv(timeout=0.0)) is not None and time.monotonic() < deadline:
-            self.rx.accept(msg)  # frames the plant sent before we were ready: checked, counted, unused
+        while self.bus.recv(timeout=0.0) is not None and time.monotonic() < deadline:
+            self.backlog += 1
         while time.monotonic() < deadline:
             self._check_signal()
             msg = self.bus.recv(timeout=0.05)
@@ -602,6 +607,7 @@ class ControllerNode:
             frames={
                 "sent": self.sent,
                 "resent": self.resent,
+                "backlog": self.backlog,
                 "late_commands": self.late,
                 "rephased": self.rephased,
                 **self.rx.stats,

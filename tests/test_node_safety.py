@@ -451,3 +451,29 @@ def test_the_real_time_loop_checks_its_phase_every_window(wire, monkeypatch):
     assert windows and all(n == _PHASE_WINDOW for n in windows)
     assert len(windows) <= report.cycles // _PHASE_WINDOW
     assert report.frames["rephased"] == node.rephased <= len(windows)
+
+
+def test_a_receive_queue_that_overflowed_before_the_start_is_no_loss_of_the_run(wire):
+    """SocketCAN drops the newest frames once a socket's buffer is full: a controller that took
+    long to start finds the oldest announcements, then a counter gap, then the live frames."""
+    from bus.transport import open_bus
+
+    spec, _ = wire
+    config = Config()
+    bus = open_bus(spec)
+    try:
+        with plant_thread(config, spec) as plant:
+            while plant.sent < 8:  # four announcements, each a measurement and a status
+                threading.Event().wait(0.01)
+            queued = []
+            while (msg := bus.recv(timeout=0.0)) is not None:
+                queued.append(msg)
+            for msg in queued[:2]:  # the oldest announcement stays; the later ones were dropped
+                bus.queue.put(msg)
+            gains = config.gains.initial
+            report = ControllerNode(config, bus, None, mode="lockstep", gains=gains, duration=0.1).run()
+    finally:
+        bus.shutdown()
+    assert report.fault == "none" and report.cycles == 100
+    assert report.frames["backlog"] >= 2
+    assert report.frames["lost"] == 0
