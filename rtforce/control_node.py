@@ -108,6 +108,7 @@ class ControllerNode:
         self.mode = mode
         self.codec = codec or FrameCodec()
         self.rx = FrameReceiver(["ForceMeasurement", "PlantStatus"], codec=self.codec)
+        self.backlog_rx = FrameReceiver(["ForceMeasurement", "PlantStatus"], codec=self.codec)
         self.system = build_system(config)
         self.loop = ControlLoop(self.system, gains)
         self.stats = LoopStatistics(rate_hz=config.loop.rate_hz)
@@ -129,7 +130,6 @@ class ControllerNode:
         self._plant_watchdog = False
         self._signalled = 0
         self.resent = 0
-        self.backlog = 0  # frames queued before the controller was ready (unused)
         self.late = 0  # fresh frames that showed our previous command had not been applied in time
         self.rephased = 0  # times the real-time loop moved its phase to the frames' arrival
         self.stalls = StallLog(threshold_ns=3 * self.period_ns)
@@ -452,12 +452,13 @@ class ControllerNode:
     def _wait_first_measurement(self) -> Any:
         """The first force frame that arrives after any backlog queued while we started up.
 
-        The backlog is counted and dropped unchecked: a receive queue that filled while we
-        started (SocketCAN drops the newest frames once a socket's buffer is full) has counter
-        gaps that are no loss of the run, and the receiver's counters start with the live frames."""
+        The backlog is checked and counted by a receiver of its own, then dropped: a receive
+        queue that filled while we started (SocketCAN drops the newest frames once a socket's
+        buffer is full) has counter gaps that are no loss of the run, whose counts start with
+        the live frames."""
         deadline = time.monotonic() + max(5.0, self.config.runtime.lockstep_timeout)
-        while self.bus.recv(timeout=0.0) is not None and time.monotonic() < deadline:
-            self.backlog += 1
+        while (msg := self.bus.recv(timeout=0.0)) is not None and time.monotonic() < deadline:
+            self.backlog_rx.accept(msg)
         while time.monotonic() < deadline:
             self._check_signal()
             msg = self.bus.recv(timeout=0.05)
@@ -607,10 +608,10 @@ class ControllerNode:
             frames={
                 "sent": self.sent,
                 "resent": self.resent,
-                "backlog": self.backlog,
                 "late_commands": self.late,
                 "rephased": self.rephased,
                 **self.rx.stats,
+                "backlog": self.backlog_rx.stats,  # frames queued before we were ready: not the run's
             },
             loop=self.stats.to_dict(),
             rt_setup=setup.to_dict(),

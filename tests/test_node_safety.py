@@ -475,5 +475,5 @@ def test_a_receive_queue_that_overflowed_before_the_start_is_no_loss_of_the_run(
     finally:
         bus.shutdown()
     assert report.fault == "none" and report.cycles == 100
-    assert report.frames["backlog"] >= 2
     assert report.frames["lost"] == 0
+    assert report.frames["backlog"]["accepted"] >= 2

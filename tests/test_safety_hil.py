@@ -476,7 +476,9 @@ def test_bad_frames_both_ways_are_each_rejected_and_counted(tmp_path):
     )  # fmt: skip
     for side, frames in (("controller", report["frames"]), ("plant", report["plant"]["frames"])):
         done = report["injected"][side]["rx"]
-        rejected = frames["rejected"]
+        rejected = dict(frames["rejected"])
+        for reason, count in frames.get("backlog", {}).get("rejected", {}).items():
+            rejected[reason] += count  # damaged frames the controller found queued at its start
         # every damaged frame the node took in was rejected (the last one or two damaged may
         # still wait in the fault injector when the run ends: never delivered, never accepted)
         assert done["corrupted"] > 0 and 0 <= done["corrupted"] - rejected["crc"] <= 2
