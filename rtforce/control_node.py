@@ -521,8 +521,12 @@ class ControllerNode:
             self.rephased += 1
 
     def _run_lockstep(self) -> None:
-        frame = self._wait_first_measurement()
+        # the plan first: the plant announces itself while we wait for it, and those frames are
+        # the backlog that _wait_first_measurement sets aside, not frames of the run
         self._next_segment(wait=True)
+        if self._stop_requested and self.loop.segment is None:
+            raise _Stopped("none", "stopped by the supervisor")
+        frame = self._wait_first_measurement()
         timeout_ns = int(self.config.runtime.lockstep_timeout * _NS)
         while True:
             self._check_signal()
