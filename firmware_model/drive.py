@@ -9,7 +9,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from rtforce.jit import njit
 
 __all__ = ["compile_now", "drive_voltage", "plant_step", "quantize"]
 

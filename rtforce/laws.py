@@ -26,8 +26,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from scipy.linalg import expm
+
+from rtforce.jit import njit
 
 __all__ = [
     "IMP_SIZE",

@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from firmware_model.drive import drive_voltage, plant_step, quantize
+from rtforce.jit import njit
 from rtforce.laws import STATE_SIZE, controller_step, rebase_state
 from rtforce.metrics import tracking_metrics
 from rtforce.reference import reference_samples
