@@ -73,6 +73,7 @@ _STATUS_FAULT = {  # our fault -> ControllerStatus.fault_code (DBC FaultCodeTabl
 }
 _NS = 1_000_000_000
 _SAFE_REPEATS = 3
+_RECEIVED = ("ForceMeasurement", "PlantStatus")  # the plant's frames the controller reads
 _STASH_SIZE = 64  # frames held between two cycles before the stash grows (only after a stall)
 _PHASE_WINDOW = 500  # cycles over which the real-time loop checks its phase to the frames
 
@@ -107,8 +108,8 @@ class ControllerNode:
         self.link = link
         self.mode = mode
         self.codec = codec or FrameCodec()
-        self.rx = FrameReceiver(["ForceMeasurement", "PlantStatus"], codec=self.codec)
-        self.backlog_rx = FrameReceiver(["ForceMeasurement", "PlantStatus"], codec=self.codec)
+        self.rx = FrameReceiver(_RECEIVED, codec=self.codec)
+        self.backlog_rx = FrameReceiver(_RECEIVED, codec=self.codec)  # frames queued before the start
         self.system = build_system(config)
         self.loop = ControlLoop(self.system, gains)
         self.stats = LoopStatistics(rate_hz=config.loop.rate_hz)
