@@ -447,6 +447,9 @@ class ControllerNode:
             self._poll_link()
             if self._stop_requested and self.loop.segment is not None and self.loop.segment.kind == "hold":
                 self._close_segment()
+        self._stop_if_plan_ended()
+
+    def _stop_if_plan_ended(self) -> None:
         if self._stop_requested and self.loop.segment is None:
             raise _Stopped("none", "stopped by the supervisor")
 
@@ -525,8 +528,7 @@ class ControllerNode:
         # the plan first: the plant announces itself while we wait for it, and those frames are
         # the backlog that _wait_first_measurement sets aside, not frames of the run
         self._next_segment(wait=True)
-        if self._stop_requested and self.loop.segment is None:
-            raise _Stopped("none", "stopped by the supervisor")
+        self._stop_if_plan_ended()
         frame = self._wait_first_measurement()
         timeout_ns = int(self.config.runtime.lockstep_timeout * _NS)
         while True:

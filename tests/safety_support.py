@@ -61,8 +61,6 @@ def wait_for_loop(process: subprocess.Popen, timeout: float = 120.0) -> None:
     """Block until the controller of ``rtforce hil --bus hub`` runs its loop (its heartbeat on
     the hub says ``running``), or the run has ended already (a stall tripped it and ``rtforce
     hil`` closed the hub): the caller's fault then finds nothing to act on, and it tries again."""
-    import can
-
     from bus.codec import FrameReceiver
     from bus.transport import open_bus
 

@@ -15,6 +15,7 @@ import itertools
 import math
 import random
 import threading
+import time
 from array import array
 from dataclasses import dataclass
 from typing import Any
@@ -464,7 +465,7 @@ def test_a_receive_queue_that_overflowed_before_the_start_is_no_loss_of_the_run(
     try:
         with plant_thread(config, spec) as plant:
             while plant.sent < 8:  # four announcements, each a measurement and a status
-                threading.Event().wait(0.01)
+                time.sleep(0.01)
             queued = []
             while (msg := bus.recv(timeout=0.0)) is not None:
                 queued.append(msg)
