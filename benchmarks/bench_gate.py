@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.stability import StabilityGate
 
 

@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rtforce.config import load_config
+from rtforce.core.config import load_config
 from rtforce.stability import make_gate_screen
 from rtforce.system import build_system
 from rtforce.tune import tune_offline

@@ -22,10 +22,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from rtforce.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
-from rtforce.runtime.plot import plot_loop_histograms
-from rtforce.runtime.realtime import RtConfig
-from rtforce.runtime.stats import LoopStatistics
+from rtforce.core.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
+from rtforce.core.runtime.plot import plot_loop_histograms
+from rtforce.core.runtime.realtime import RtConfig
+from rtforce.core.runtime.stats import LoopStatistics
 
 VARIANTS = ("sleep", "other", "fifo")
 

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.simulate import swarm_fitness
 from rtforce.system import build_system
 from rtforce.tune import tune_offline

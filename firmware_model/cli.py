@@ -27,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the node until SIGTERM/SIGINT; user errors raise UsageError (exit 2 in the CLI)."""
     from firmware_model.node import PlantNode
-    from rtforce.cli.common import check_output_file, node_payload, open_node_bus, write_json
-    from rtforce.config import load_config
+    from rtforce.core.config import load_config
+    from rtforce.core.node_io import check_output_file, node_payload, open_node_bus, write_json
 
     config = load_config(args.config)
     if args.report_json:
@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from rtforce.errors import UsageError
+    from rtforce.core.errors import UsageError
 
     parser = argparse.ArgumentParser(prog="python -m firmware_model", description="Plant emulator node.")
     add_arguments(parser)

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_model.drive import drive_voltage, plant_step, quantize
-from firmware_model.plant import DiscretePlant
+from rtforce.core.drive import drive_voltage, quantize
+from rtforce.core.physics import DiscretePlant, plant_step
 
 __all__ = ["DriveFirmware", "DriveState", "Measurement"]
 

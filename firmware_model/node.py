@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 import can
 
 from bus.codec import FrameCodec, FrameReceiver
-from firmware_model.drive import compile_now
 from firmware_model.firmware import DriveFirmware, DriveState, Measurement
-from firmware_model.plant import discretize, motor_parameters
-from rtforce.config import Config
-from rtforce.runtime import FixedRateScheduler, RtConfig, StallLog, realtime_section
+from rtforce.core.config import Config
+from rtforce.core.drive import compile_now
+from rtforce.core.physics import configured_plant
+from rtforce.core.runtime import FixedRateScheduler, RtConfig, StallLog, realtime_section
 
 __all__ = ["PlantNode", "PlantReport", "build_firmware"]
 
@@ -58,7 +58,7 @@ def build_firmware(config: Config) -> DriveFirmware:
     """The drive firmware the configuration describes (same limits as the simulator)."""
     ts = config.loop.ts
     return DriveFirmware(
-        discretize(motor_parameters(config.plant.model), ts),
+        configured_plant(config),
         k_env=config.plant.k_env,
         k_env_schedule=config.plant.k_env_schedule,
         voltage_limit=config.drive.voltage_limit,

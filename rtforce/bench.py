@@ -2,7 +2,7 @@
 
 For each bus and rate, one *run* is
 
-1. the bare timer (:func:`rtforce.runtime.baseline.measure_bare_timer`: the same scheduler, the
+1. the bare timer (:func:`rtforce.core.runtime.baseline.measure_bare_timer`: the same scheduler, the
    same spin and real-time set-up, no work) for ``duration`` seconds, the baseline the loop is
    judged against on this machine at this moment;
 2. the plant emulator started on that bus, and the controller's real-time loop
@@ -35,10 +35,10 @@ from pathlib import Path
 from typing import Any
 
 from rtforce import __version__
-from rtforce.config import Config, render_config
-from rtforce.errors import RtforceError, UsageError
-from rtforce.runtime import LoopStatistics, RtConfig, measure_bare_timer
-from rtforce.runtime.baseline import format_number
+from rtforce.core.config import Config, render_config
+from rtforce.core.errors import RtforceError, UsageError
+from rtforce.core.runtime import LoopStatistics, RtConfig, measure_bare_timer
+from rtforce.core.runtime.baseline import format_number
 
 __all__ = [
     "BUS_KINDS",

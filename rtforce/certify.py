@@ -28,8 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from rtforce import __version__
-from rtforce.config import Config
-from rtforce.errors import UsageError
+from rtforce.core.config import Config
+from rtforce.core.errors import UsageError
 
 __all__ = [
     "FORMAT",

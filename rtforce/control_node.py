@@ -47,11 +47,11 @@ from typing import Any
 import can
 
 from bus.codec import FrameCodec, FrameReceiver
-from rtforce.config import Config
 from rtforce.controller import ControlLoop
+from rtforce.core.config import Config
+from rtforce.core.runtime import FixedRateScheduler, LoopStatistics, RtConfig, StallLog, realtime_section
 from rtforce.laws import MODE_NAMES, MODE_SAFE
 from rtforce.protocol import ControllerReport, Segment, Stop
-from rtforce.runtime import FixedRateScheduler, LoopStatistics, RtConfig, StallLog, realtime_section
 from rtforce.system import build_system
 
 __all__ = ["FAULTS", "ControllerNode"]

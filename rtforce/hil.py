@@ -32,8 +32,8 @@ import numpy as np
 from bus.errors import BusError
 from bus.logging import open_bus_log
 from bus.transport import parse_bus_spec, resolve_auto
-from rtforce.config import Config, render_config
-from rtforce.errors import UsageError
+from rtforce.core.config import Config, render_config
+from rtforce.core.errors import UsageError
 from rtforce.laws import MODE_NAMES
 from rtforce.metrics import metrics_to_json, tracking_metrics_of
 from rtforce.protocol import ControllerReport, SegmentResult
@@ -484,7 +484,7 @@ def host_stall(report: dict, config: Config) -> str | None:
     before the trip, the emulator's ticks (or the controller's wakes) stopped for at least half
     the limit that tripped. A shared VM stalls every process now and then (docs/timing.md).
     Both nodes stamp their stalls on CLOCK_MONOTONIC, which one host's processes share."""
-    from rtforce.runtime import stall_near
+    from rtforce.core.runtime import stall_near
 
     tripped = report["faults"][0]["fault"] if report["faults"] else None
     stop = report.get("controller_stopped_ns", 0)

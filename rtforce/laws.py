@@ -28,7 +28,7 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
-from rtforce.jit import njit
+from rtforce.core.jit import njit
 
 __all__ = [
     "IMP_SIZE",

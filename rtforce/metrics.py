@@ -11,7 +11,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
 
 __all__ = ["fitness", "metrics_to_json", "tracking_metrics", "tracking_metrics_of"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtforce.config import PsoConfig
+from rtforce.core.config import PsoConfig
 
 __all__ = ["ParticleSwarm", "bounds_of"]
 

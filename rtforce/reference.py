@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtforce.config import ReferenceConfig
+from rtforce.core.config import ReferenceConfig
 
 __all__ = ["reference_samples", "step_indices"]
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.metrics import tracking_metrics
 from rtforce.plots import plot_comparison, plot_convergence
 from rtforce.simulate import LoopState, simulate_swarm, swarm_fitness

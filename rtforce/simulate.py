@@ -11,8 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_model.drive import drive_voltage, plant_step, quantize
-from rtforce.jit import njit
+from rtforce.core.drive import drive_voltage, quantize
+from rtforce.core.jit import njit
+from rtforce.core.physics import plant_step
 from rtforce.laws import STATE_SIZE, controller_step, rebase_state
 from rtforce.metrics import tracking_metrics
 from rtforce.reference import reference_samples

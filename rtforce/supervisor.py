@@ -20,7 +20,7 @@ from multiprocessing.connection import Connection
 
 import numpy as np
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.laws import impedance_coefficients
 from rtforce.metrics import tracking_metrics_of
 from rtforce.protocol import ControllerReport, Segment, SegmentResult, Stop

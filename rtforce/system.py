@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_model.plant import DiscretePlant, discretize, motor_parameters
-from rtforce.config import Config
+from rtforce.core.config import Config
+from rtforce.core.physics import DiscretePlant, configured_plant
 from rtforce.laws import impedance_coefficients, loop_parameters
 
 __all__ = ["ControlSystem", "bang_bang_voltage", "build_system"]
@@ -62,7 +62,7 @@ class ControlSystem:
 def build_system(config: Config, *, hybrid: bool | None = None) -> ControlSystem:
     """Discretize the plant at the loop rate and pack the loop parameters."""
     ts = config.loop.ts
-    plant = discretize(motor_parameters(config.plant.model), ts)
+    plant = configured_plant(config)
     vbb = bang_bang_voltage(config, plant)
     loop = loop_parameters(
         kp=config.pi.kp,

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from bus.faults import FaultSpecError, parse_fault_spec
 from rtforce.cli.main import main
-from rtforce.config import Config, ConfigError, parse_config
+from rtforce.core.config import Config, ConfigError, parse_config
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +212,7 @@ def test_any_fault_spec_text_parses_or_says_why(text):
 
 
 def test_a_file_path_that_is_not_a_config_says_so(tmp_path: Path):
-    from rtforce.config import load_config
+    from rtforce.core.config import load_config
 
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path)

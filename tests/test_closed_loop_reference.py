@@ -8,8 +8,8 @@ import control
 import numpy as np
 import pytest
 
-from firmware_model.plant import motor_parameters
-from rtforce.config import Config
+from rtforce.core.config import Config
+from rtforce.core.physics import motor_parameters
 from rtforce.simulate import simulate_swarm
 from rtforce.system import build_system
 

@@ -5,7 +5,7 @@ import typing
 
 import pytest
 
-from rtforce.config import Config, ConfigError, load_config, parse_config
+from rtforce.core.config import Config, ConfigError, load_config, parse_config
 
 SECTIONS = [(f.name, typing.get_type_hints(Config)[f.name]) for f in dataclasses.fields(Config)]
 FIELDS = [(name, f.name) for name, cls in SECTIONS for f in dataclasses.fields(cls)]

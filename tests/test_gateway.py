@@ -22,8 +22,8 @@ from rtforce.certify import (
     load_certified,
 )
 from rtforce.cli.main import main
-from rtforce.config import Config, load_config, parse_config
-from rtforce.errors import UsageError
+from rtforce.core.config import Config, load_config, parse_config
+from rtforce.core.errors import UsageError
 from rtforce.gateway.buslog import RotatingBusLog, log_files
 from rtforce.gateway.checks import check_bitrate, check_socketcan_up, parse_ip_details
 from rtforce.gateway.monitor import BusMonitor

@@ -58,7 +58,7 @@ def _cli(*args: str, env: dict[str, str] | None = None, timeout: float = 900) ->
 
 def _certify(config: Path, gains: str, out: Path, bus: str) -> None:
     from rtforce.certify import conditions_hash
-    from rtforce.config import load_config
+    from rtforce.core.config import load_config
 
     fixture = json.loads(FIXTURE.read_text())
     same_gains = ",".join(f"{fixture['gains'][k]:g}" for k in ("mass", "spring", "damper")) == gains

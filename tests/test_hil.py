@@ -8,7 +8,7 @@ import can
 import numpy as np
 import pytest
 
-from rtforce.config import Config, load_config
+from rtforce.core.config import Config, load_config
 from rtforce.simulate import simulate
 from rtforce.system import build_system
 from rtforce.tune import tune_offline

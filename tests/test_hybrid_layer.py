@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.laws import MODE_ADAPTIVE, MODE_BANG_DOWN, MODE_BANG_UP
 from rtforce.metrics import tracking_metrics
 from rtforce.simulate import simulate_swarm

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.laws import (
     MODE_SAFE,
     S_INTEG,
@@ -118,7 +118,7 @@ def test_the_compiled_laws_are_cached_on_disk_only_when_asked(tmp_path, cache):
     import sys
 
     env = {**os.environ, "RTFORCE_NUMBA_CACHE": cache, "NUMBA_CACHE_DIR": str(tmp_path)}
-    code = "from firmware_model.drive import compile_now; compile_now()"
+    code = "from rtforce.core.drive import compile_now; compile_now()"
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
     cached = list(tmp_path.rglob("*.nbi"))
     assert bool(cached) == (cache == "1"), cached

@@ -29,8 +29,8 @@ from hypothesis import strategies as st
 from bus.codec import FrameCodec, profile2_crc
 from bus.faults import FaultyBus
 from firmware_model.node import PlantNode
-from rtforce.config import Config
 from rtforce.control_node import FAULTS, ControllerNode, _Stopped
+from rtforce.core.config import Config
 from rtforce.protocol import Segment
 from tests.safety_support import record
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import scipy.signal as sig
 
-from firmware_model.plant import PLANT_MODELS, discretize, motor_parameters
+from rtforce.core.physics import PLANT_MODELS, discretize, motor_parameters
 
 EQ8_DEN = [3.944e-10, 8.6448e-6, 0.0433, 0.0]
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rtforce.config import PsoConfig
+from rtforce.core.config import PsoConfig
 from rtforce.pso import ParticleSwarm
 
 BOX = np.array([[-5.12, 5.12]] * 3)

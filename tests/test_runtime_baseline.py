@@ -7,9 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rtforce.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
-from rtforce.runtime.plot import plot_loop_histograms
-from rtforce.runtime.stats import LoopStatistics
+from rtforce.core.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
+from rtforce.core.runtime.plot import plot_loop_histograms
+from rtforce.core.runtime.stats import LoopStatistics
 
 
 class FakeClock:
@@ -72,7 +72,7 @@ def test_plot_handles_empty_statistics(tmp_path: Path) -> None:
 
 def test_import_has_no_side_effects() -> None:
     code = (
-        "import gc, os, sys; import rtforce.runtime; "
+        "import gc, os, sys; import rtforce.core.runtime; "
         "assert 'matplotlib' not in sys.modules; assert gc.isenabled(); "
         "assert not hasattr(os, 'sched_getscheduler') or os.sched_getscheduler(0) == 0"
     )

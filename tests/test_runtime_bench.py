@@ -22,9 +22,9 @@ from bus.transport import open_bus, vcan_available
 from rtforce import control_node
 from rtforce.bench import BUS_KINDS, BusTarget, parse_bus_argument, plant_on_thread
 from rtforce.cli.main import main
-from rtforce.config import load_config
 from rtforce.control_node import ControllerNode
-from rtforce.runtime.scheduler import FixedRateScheduler
+from rtforce.core.config import load_config
+from rtforce.core.runtime.scheduler import FixedRateScheduler
 
 MS = 1_000_000
 STALL_FAULTS = ("force_timeout", "plant_watchdog", "comm_quality", "sensor_fault")

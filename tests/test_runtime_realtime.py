@@ -12,8 +12,8 @@ import sys
 
 import pytest
 
-from rtforce.runtime import realtime
-from rtforce.runtime.realtime import RtConfig, frozen_gc, realtime_section
+from rtforce.core.runtime import realtime
+from rtforce.core.runtime.realtime import RtConfig, frozen_gc, realtime_section
 
 linux_sched = pytest.mark.skipif(
     not hasattr(os, "sched_setscheduler"), reason="needs os.sched_setscheduler (Linux)"
@@ -121,7 +121,7 @@ def test_config_rejects_priority_out_of_range(priority: int) -> None:
 
 
 _UNPRIVILEGED_CHILD = """
-from rtforce.runtime import RtConfig, realtime_section
+from rtforce.core.runtime import RtConfig, realtime_section
 with realtime_section(RtConfig()) as setup:
     print(setup.describe())
 """

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtforce.runtime.scheduler import FixedRateScheduler
+from rtforce.core.runtime.scheduler import FixedRateScheduler
 
 MS = 1_000_000
 US = 1_000

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtforce.runtime.stats import PERCENTILE_METHOD, LatencyRecorder, LoopStatistics, RunningStats
+from rtforce.core.runtime.stats import PERCENTILE_METHOD, LatencyRecorder, LoopStatistics, RunningStats
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
 
@@ -170,7 +170,7 @@ def test_rejects_non_positive_capacity() -> None:
 
 
 def test_stall_log_keeps_only_gaps_beyond_its_threshold_with_their_end():
-    from rtforce.runtime import StallLog
+    from rtforce.core.runtime import StallLog
 
     log = StallLog(threshold_ns=3_000_000, keep=2)
     for wake in (1_000_000, 2_000_000, 3_000_000, 9_000_000, 10_000_000, 30_000_000, 31_000_000, 45_000_000):
@@ -180,7 +180,7 @@ def test_stall_log_keeps_only_gaps_beyond_its_threshold_with_their_end():
 
 
 def test_stall_near_finds_a_gap_that_overlaps_the_window_before_a_stop():
-    from rtforce.runtime import stall_near
+    from rtforce.core.runtime import stall_near
 
     stalls = [[100_000_000, 40.0], [500_000_000, 8.0], [900_000_000, 60.0]]
     # a stop at 120 ms with a 10 ms window: the 40 ms gap (60..100 ms) ended 20 ms before: outside

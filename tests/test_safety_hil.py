@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from tests.hil_support import read_traces, rtforce
 from tests.safety_support import (
     CONTROLLER_UNDER_TEST_TOML,

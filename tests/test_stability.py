@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rtforce.cli.main import main
-from rtforce.config import Config, ConfigError, parse_config
+from rtforce.core.config import Config, ConfigError, parse_config
 from rtforce.reference import reference_samples
 from rtforce.simulate import simulate_swarm
 from rtforce.stability import StabilityGate, balance, make_gate_screen
@@ -283,8 +283,9 @@ def test_screen_is_a_boolean_mask_usable_by_the_tuner():
 def test_the_controller_side_never_imports_cvxpy():
     code = """
 import importlib, importlib.util, sys
-required = ["rtforce.laws", "rtforce.system", "rtforce.simulate", "rtforce.config", "rtforce.stability.model"]
-optional = ["rtforce.controller", "rtforce.runtime", "rtforce.control_node"]
+required = ["rtforce.laws", "rtforce.system", "rtforce.simulate", "rtforce.core.config",
+            "rtforce.core.runtime", "rtforce.stability.model"]
+optional = ["rtforce.controller", "rtforce.control_node"]
 for name in required + [m for m in optional if importlib.util.find_spec(m) is not None]:
     importlib.import_module(name)
     assert "cvxpy" not in sys.modules, f"importing {name} imported cvxpy"

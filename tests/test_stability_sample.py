@@ -12,7 +12,7 @@ import itertools
 import numpy as np
 import pytest
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.stability import StabilityGate
 
 BOX = np.array([[0.01, 20.0], [0.01, 20.0], [1.0, 700.0]])

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.simulate import swarm_fitness
 from rtforce.system import build_system
 from rtforce.tune import tune_offline

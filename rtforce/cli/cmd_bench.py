@@ -7,8 +7,9 @@ import argparse
 import math
 import sys
 
-from rtforce.cli.common import add_config_argument, config_from_args, write_json
-from rtforce.errors import RtforceError, UsageError
+from rtforce.cli.common import add_config_argument, config_from_args
+from rtforce.core.errors import RtforceError, UsageError
+from rtforce.core.node_io import write_json
 
 __all__ = ["register"]
 
@@ -79,7 +80,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, document)
     if args.plot:
-        from rtforce.runtime import plot_bench_runs
+        from rtforce.core.runtime import plot_bench_runs
 
         titles = [f"{r.record['bus']} {r.record['rate_hz']:g} Hz" for r in runs]
         plot_bench_runs([(t, r.loop, r.bare) for t, r in zip(titles, runs, strict=True)], args.plot)

@@ -14,7 +14,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, write_json
+from rtforce.cli.common import add_config_argument, config_from_args, parse_gains
+from rtforce.core.node_io import write_json
 
 __all__ = ["register"]
 

@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from rtforce.cli.common import add_config_argument, config_from_args, parse_gains
-from rtforce.errors import UsageError
+from rtforce.core.errors import UsageError
 
 __all__ = ["register"]
 

@@ -5,17 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rtforce.cli.common import (
-    add_config_argument,
-    check_gains,
-    check_output_file,
-    config_from_args,
-    duration,
-    node_payload,
-    open_node_bus,
-    parse_gains,
-    write_json,
-)
+from rtforce.cli.common import add_config_argument, check_gains, config_from_args, duration, parse_gains
+from rtforce.core.node_io import check_output_file, node_payload, open_node_bus, write_json
 
 __all__ = ["register"]
 

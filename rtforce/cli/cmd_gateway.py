@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 
 from rtforce.cli.common import config_from_args
-from rtforce.errors import UsageError
+from rtforce.core.errors import UsageError
 
 __all__ = ["register"]
 

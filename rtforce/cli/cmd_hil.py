@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 from rtforce.cli.common import add_config_argument, check_gains, config_from_args, duration, parse_gains
-from rtforce.config import Config
-from rtforce.errors import UsageError
+from rtforce.core.config import Config
+from rtforce.core.errors import UsageError
 from rtforce.tune import Screen
 
 __all__ = ["register"]

@@ -7,14 +7,13 @@ import argparse
 from rtforce.cli.common import (
     add_config_argument,
     check_gains,
-    check_output_file,
     check_plot_file,
     config_from_args,
     duration,
     parse_gains,
-    write_json,
 )
-from rtforce.errors import UsageError
+from rtforce.core.errors import UsageError
+from rtforce.core.node_io import check_output_file, write_json
 from rtforce.metrics import metrics_to_json
 
 __all__ = ["register"]

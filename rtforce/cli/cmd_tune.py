@@ -5,15 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rtforce.cli.common import (
-    add_config_argument,
-    check_output_file,
-    check_plot_file,
-    config_from_args,
-    write_json,
-)
-from rtforce.config import Config
-from rtforce.errors import UsageError
+from rtforce.cli.common import add_config_argument, check_plot_file, config_from_args
+from rtforce.core.config import Config
+from rtforce.core.errors import UsageError
+from rtforce.core.node_io import check_output_file, write_json
 from rtforce.tune import Screen
 
 __all__ = ["register"]

@@ -2,7 +2,7 @@
 
 A subcommand module defines ``register(subparsers)``, which adds a parser and sets its handler
 with ``parser.set_defaults(handler=...)``; the handler takes the parsed arguments and returns
-the exit code. User errors (:class:`rtforce.errors.UsageError`) print one line and exit 2.
+the exit code. User errors (:class:`rtforce.core.errors.UsageError`) print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from rtforce import __version__
-from rtforce.errors import UsageError
+from rtforce.core.errors import UsageError
 
 __all__ = ["main"]
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rtforce.errors import UsageError
+from rtforce.core.errors import UsageError
 
 __all__ = ["LinkState", "check_bitrate", "check_socketcan_up", "link_state", "parse_ip_details"]
 

@@ -25,7 +25,7 @@ import os
 import signal
 from multiprocessing.connection import Connection
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 
 __all__ = ["controller_main", "rt_config_of"]
 
@@ -34,7 +34,7 @@ _PR_SET_PDEATHSIG = 1
 
 def rt_config_of(config: Config):
     """The RtConfig ControllerNode.run() uses in real time (kept in step with it)."""
-    from rtforce.runtime import RtConfig
+    from rtforce.core.runtime import RtConfig
 
     runtime = config.runtime
     return RtConfig(
@@ -89,7 +89,7 @@ def controller_main(
     stop = []
     signal.signal(signal.SIGTERM, lambda signum, _frame: stop.append(signum))
     _die_with_parent(parent_pid)
-    from rtforce.runtime import realtime_section
+    from rtforce.core.runtime import realtime_section
 
     with realtime_section(rt_config_of(config)) as setup:
         pass

@@ -41,8 +41,8 @@ from bus.errors import BusError
 from bus.transport import BusSpec, open_bus, parse_bus_spec
 from rtforce import __version__
 from rtforce.certify import CertifiedGains, load_certified, recheck
-from rtforce.config import Config
-from rtforce.errors import UsageError
+from rtforce.core.config import Config
+from rtforce.core.errors import UsageError
 from rtforce.gateway.buslog import RotatingBusLog
 from rtforce.gateway.checks import check_bitrate, check_socketcan_up
 from rtforce.gateway.monitor import BusMonitor
@@ -108,8 +108,8 @@ def _in_fresh_process(function: Callable[..., Any], *args: Any) -> Any:
 
 def probe_realtime(config: Config) -> dict[str, Any]:
     """What realtime_section achieves with the loop's settings in a process like the controller."""
+    from rtforce.core.runtime import realtime_section
     from rtforce.gateway.controller import rt_config_of
-    from rtforce.runtime import realtime_section
 
     with realtime_section(rt_config_of(config)) as setup:
         pass

@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 from typing import Any
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 
 __all__ = ["WindowPlanner"]
 

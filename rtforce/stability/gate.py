@@ -23,9 +23,9 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from firmware_model.plant import DiscretePlant, discretize, motor_parameters
-from rtforce.config import Config
-from rtforce.errors import ConfigError
+from rtforce.core.config import Config
+from rtforce.core.errors import ConfigError
+from rtforce.core.physics import DiscretePlant, configured_plant
 from rtforce.stability.certificates import CertificateProblem
 from rtforce.stability.margins import certified_margins, classical_margins
 from rtforce.stability.model import balance, closed_loop
@@ -105,7 +105,7 @@ class StabilityGate:
                 f"[gate] decay_rate: must be < Ki/Kp = {floor:.4g} 1/s (every loop of this structure keeps "
                 f"a mode near the PI zero, so nothing could be accepted), got {gate.decay_rate!r}"
             )
-        self.plant: DiscretePlant = discretize(motor_parameters(config.plant.model), self.ts)
+        self.plant: DiscretePlant = configured_plant(config)
         stiffness = [config.plant.k_env]
         if gate.check_schedule:
             stiffness += [k for _, k in config.plant.k_env_schedule]

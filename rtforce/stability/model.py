@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from firmware_model.plant import DiscretePlant
+from rtforce.core.physics import DiscretePlant
 from rtforce.laws import impedance_coefficients
 
 __all__ = ["STATE_NAMES", "BalancedLoop", "ClosedLoop", "balance", "closed_loop"]

@@ -196,7 +196,7 @@ class LoopStatistics:
       sent (take the newest frame, decode it, the control step, encode, send).
     * ``rtt_us``: frame round trip over the bus (command sent to matching state received).
     * ``overruns``: grid deadlines missed (see
-      :class:`~rtforce.runtime.scheduler.FixedRateScheduler`).
+      :class:`~rtforce.core.runtime.scheduler.FixedRateScheduler`).
     """
 
     def __init__(self, capacity: int = DEFAULT_CAPACITY, rate_hz: float | None = None) -> None:

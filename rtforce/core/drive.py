@@ -1,7 +1,8 @@
-"""Arithmetic shared by the offline simulator and the plant-emulator process.
+"""The drive's arithmetic, shared by the offline simulator and the drive firmware.
 
-Compiled with numba so the simulator's inner loop and the emulator run the same code, and a
-lockstep run over the bus reproduces the simulation to the last bit.
+What the drive does to a command (limit, slew) and what a finite resolution does to a command or
+a reading. Compiled with numba so the simulator's inner loop and the plant emulator run the same
+code, and a lockstep run over the bus reproduces the simulation to the last bit.
 """
 
 from __future__ import annotations
@@ -10,9 +11,10 @@ import math
 
 import numpy as np
 
-from rtforce.jit import njit
+from rtforce.core.jit import njit
+from rtforce.core.physics import plant_step
 
-__all__ = ["compile_now", "drive_voltage", "plant_step", "quantize"]
+__all__ = ["compile_now", "drive_voltage", "quantize"]
 
 
 @njit
@@ -37,23 +39,15 @@ def drive_voltage(command: float, previous: float, limit: float, max_step: float
 
 @njit
 def quantize(value: float, step: float) -> float:
-    """Round to the sensor's resolution; ``step <= 0`` means no quantization."""
+    """Round to a resolution (a sensor's, or the drive's command step); ``step <= 0``: unchanged."""
     if step > 0.0:
         return round(value / step) * step
     return value
 
 
-@njit
-def plant_step(ad: np.ndarray, bd: np.ndarray, x: np.ndarray, voltage: float) -> None:
-    """x <- ad @ x + bd * voltage, in place, in a fixed order: simulator and emulator agree bit for bit."""
-    x0, x1, x2 = x[0], x[1], x[2]
-    x[0] = ad[0, 0] * x0 + ad[0, 1] * x1 + ad[0, 2] * x2 + bd[0] * voltage
-    x[1] = ad[1, 0] * x0 + ad[1, 1] * x1 + ad[1, 2] * x2 + bd[1] * voltage
-    x[2] = ad[2, 0] * x0 + ad[2, 1] * x1 + ad[2, 2] * x2 + bd[2] * voltage
-
-
 def compile_now() -> None:
-    """Compile the functions above (numba compiles on first call: ~50 ms each, not in a tick)."""
+    """Compile the functions above and :func:`~rtforce.core.physics.plant_step` (numba compiles on
+    first call: ~50 ms each, not in a tick)."""
     drive_voltage(0.0, 0.0, 1.0, 0.0)
     quantize(0.0, 0.0)
     plant_step(np.eye(3), np.zeros(3), np.zeros(3), 0.0)

@@ -15,9 +15,9 @@ from collections.abc import Callable, Iterable, Sequence
 from contextlib import nullcontext
 from typing import Any
 
-from rtforce.runtime.realtime import RtConfig, realtime_section
-from rtforce.runtime.scheduler import DEFAULT_SPIN_S, NS_PER_S, FixedRateScheduler
-from rtforce.runtime.stats import LoopStatistics
+from rtforce.core.runtime.realtime import RtConfig, realtime_section
+from rtforce.core.runtime.scheduler import DEFAULT_SPIN_S, NS_PER_S, FixedRateScheduler
+from rtforce.core.runtime.stats import LoopStatistics
 
 DEFAULT_WARMUP_S = 0.2
 
@@ -108,7 +108,7 @@ def measure_bare_timer(
     """Run the scheduler with no work at ``rate_hz`` for ``duration_s`` and report its timing.
 
     ``realtime`` (None: no set-up) is applied around the run and restored after. Pass ``stats``
-    to keep the raw samples (e.g. for :func:`rtforce.runtime.plot.plot_loop_histograms`).
+    to keep the raw samples (e.g. for :func:`rtforce.core.runtime.plot.plot_loop_histograms`).
     Returns a JSON-serialisable dict: period error and wake latency summaries in microseconds,
     cycles, expected cycles, overruns, the real-time set-up and the load average before the run.
     """

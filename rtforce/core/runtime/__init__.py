@@ -3,11 +3,11 @@
 Importing this package has no side effects (no scheduling change, no matplotlib import).
 """
 
-from rtforce.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
-from rtforce.runtime.plot import plot_bench_runs, plot_loop_histograms
-from rtforce.runtime.realtime import RtConfig, RtSetup, frozen_gc, realtime_section
-from rtforce.runtime.scheduler import DEFAULT_SPIN_S, CycleTiming, FixedRateScheduler
-from rtforce.runtime.stats import LatencyRecorder, LoopStatistics, RunningStats, StallLog, stall_near
+from rtforce.core.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
+from rtforce.core.runtime.plot import plot_bench_runs, plot_loop_histograms
+from rtforce.core.runtime.realtime import RtConfig, RtSetup, frozen_gc, realtime_section
+from rtforce.core.runtime.scheduler import DEFAULT_SPIN_S, CycleTiming, FixedRateScheduler
+from rtforce.core.runtime.stats import LatencyRecorder, LoopStatistics, RunningStats, StallLog, stall_near
 
 __all__ = [
     "DEFAULT_SPIN_S",

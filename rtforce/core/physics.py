@@ -15,21 +15,30 @@ Two named parameter sets:
 
 The model is stiff (electrical/mechanical poles near -7.7e3 and -1.42e4 rad/s for eq8), so it is
 discretized exactly: zero-order hold through the matrix exponential, never forward Euler.
+:func:`plant_step` is that update compiled with numba, for the simulator and the drive firmware.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.linalg import expm
+
+from rtforce.core.jit import njit
+
+if TYPE_CHECKING:
+    from rtforce.core.config import Config
 
 __all__ = [
     "PLANT_MODELS",
     "DiscretePlant",
     "MotorParameters",
+    "configured_plant",
     "discretize",
     "motor_parameters",
+    "plant_step",
 ]
 
 _R = 118.6  # ohm
@@ -128,3 +137,17 @@ def discretize(motor: MotorParameters, ts: float) -> DiscretePlant:
     augmented[:n, n] = bu
     phi = expm(augmented * ts)
     return DiscretePlant(ad=phi[:n, :n].copy(), bd=phi[:n, n].copy(), ts=ts, motor=replace(motor))
+
+
+def configured_plant(config: Config) -> DiscretePlant:
+    """The configuration's motor (``[plant] model``) discretized at the loop's sample time."""
+    return discretize(motor_parameters(config.plant.model), config.loop.ts)
+
+
+@njit
+def plant_step(ad: np.ndarray, bd: np.ndarray, x: np.ndarray, voltage: float) -> None:
+    """x <- ad @ x + bd * voltage, in place, in a fixed order: simulator and emulator agree bit for bit."""
+    x0, x1, x2 = x[0], x[1], x[2]
+    x[0] = ad[0, 0] * x0 + ad[0, 1] * x1 + ad[0, 2] * x2 + bd[0] * voltage
+    x[1] = ad[1, 0] * x0 + ad[1, 1] * x1 + ad[1, 2] * x2 + bd[1] * voltage
+    x[2] = ad[2, 0] * x0 + ad[2, 1] * x1 + ad[2, 2] * x2 + bd[2] * voltage

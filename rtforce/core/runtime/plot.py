@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from rtforce.runtime.stats import LatencyRecorder, LoopStatistics
+from rtforce.core.runtime.stats import LatencyRecorder, LoopStatistics
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from rtforce.errors import ConfigError
+from rtforce.core.errors import ConfigError
 
 __all__ = ["Config", "ConfigError", "load_config", "parse_config"]
 
