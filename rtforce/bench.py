@@ -23,9 +23,6 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import os
-import platform
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -37,6 +34,7 @@ from typing import Any
 from rtforce import __version__
 from rtforce.core.config import Config, render_config
 from rtforce.core.errors import RtforceError, UsageError
+from rtforce.core.host import describe_host, load_average
 from rtforce.core.runtime import LoopStatistics, RtConfig, measure_bare_timer
 from rtforce.core.runtime.baseline import format_number
 
@@ -90,13 +88,6 @@ class BenchRun:
     """JSON-ready summary (see :func:`run_bench`)."""
     loop: LoopStatistics
     bare: LoopStatistics
-
-
-def _loadavg() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        return None
 
 
 def available_kinds() -> list[str]:
@@ -177,23 +168,19 @@ def plant_on_thread(config: Config, spec: str) -> Iterator[dict[str, Any]]:
 @contextlib.contextmanager
 def _plant_process(config: Config, spec: str) -> Iterator[dict[str, Any]]:
     """The plant emulator as its own process (``python -m firmware_model``) on ``spec``."""
-    from rtforce.hil import stop_process
+    from rtforce.plant_process import start_plant_process, stop_plant_process
 
     with tempfile.TemporaryDirectory(prefix="rtforce-bench-") as folder:
         config_file = Path(folder) / "config.toml"
         config_file.write_text(render_config(config, "rtforce bench: plant configuration"), encoding="utf-8")
-        command = [
-            sys.executable, "-m", "firmware_model", "--bus", spec, "--mode", "realtime",
-            "--config", str(config_file),
-        ]  # fmt: skip
-        plant = subprocess.Popen(command, start_new_session=True, stdin=subprocess.DEVNULL)
+        plant = start_plant_process(spec, config_file, mode="realtime")
         try:
             yield {
                 "plant": f"process (python -m firmware_model, pid {plant.pid})",
                 "alive": lambda: plant.poll() is None,
             }
         finally:
-            stop_process(plant, _PLANT_STOP_TIMEOUT_S)
+            stop_plant_process(plant, _PLANT_STOP_TIMEOUT_S)
 
 
 def _wait_for_plant(bus: Any, frame_id: int, timeout_s: float, alive: Callable[[], bool]) -> None:
@@ -233,13 +220,9 @@ def _summary(report: dict[str, Any], name: str) -> dict[str, float | None]:
     return {key: summary[key] for key in _SUMMARY_KEYS[name]}
 
 
-def _capacity(rate_hz: float, duration_s: float) -> int:
-    return int(rate_hz * duration_s * 1.25) + 64
-
-
 def _bare_timer(config: Config, rt: RtConfig, duration_s: float) -> tuple[dict[str, Any], LoopStatistics]:
     rate = config.loop.rate_hz
-    stats = LoopStatistics(_capacity(rate, duration_s), rate_hz=rate)
+    stats = LoopStatistics.for_run(rate, duration_s)
     result = measure_bare_timer(
         rate, duration_s, spin_s=config.runtime.spin_us * 1e-6, realtime=rt, stats=stats
     )
@@ -273,11 +256,11 @@ def _loop(
         node = ControllerNode(
             config, bus, None, mode="realtime", gains=config.gains.initial, codec=codec, duration=duration_s
         )
-        node.stats = LoopStatistics(_capacity(rate, duration_s), rate_hz=rate)
+        node.stats = LoopStatistics.for_run(rate, duration_s)
         with plant(config, spec) as plant_info:
             force_id = codec.message("ForceMeasurement").frame_id
             _wait_for_plant(bus, force_id, _PLANT_START_TIMEOUT_S, plant_info["alive"])
-            load = _loadavg()
+            load = load_average()
             started = time.monotonic()
             report = node.run()
             wall_s = time.monotonic() - started
@@ -301,7 +284,7 @@ def _loop(
         "exit_reason": report.exit_reason,
         "frames": report.frames,
         "loadavg_before": load,
-        "loadavg_after": _loadavg(),
+        "loadavg_after": load_average(),
     }
     progress(
         f"{target.label} {rate:g} Hz: {record['cycles']} cycles, {record['overruns']} overruns, "
@@ -332,14 +315,8 @@ def run_bench(
         "tool": "rtforce bench",
         "version": __version__,
         "started_utc": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "host": {
-            "machine": platform.machine(),
-            "kernel": platform.release(),
-            "python": platform.python_version(),
-            "cpus": os.cpu_count(),
-            "euid": os.geteuid() if hasattr(os, "geteuid") else None,
-        },
-        "loadavg_before": _loadavg(),
+        "host": describe_host(),
+        "loadavg_before": load_average(),
         "runs": [],
     }
     runs: list[BenchRun] = []
@@ -361,9 +338,9 @@ def run_bench(
                 document["runs"].append(record)
                 runs.append(BenchRun(record, loop_stats, bare_stats))
                 if record["fault"] == "user_stop":
-                    document["loadavg_after"] = _loadavg()
+                    document["loadavg_after"] = load_average()
                     return document, runs
-    document["loadavg_after"] = _loadavg()
+    document["loadavg_after"] = load_average()
     return document, runs
 
 

@@ -17,7 +17,6 @@ import json
 import multiprocessing
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -36,6 +35,7 @@ from rtforce.core.config import Config, render_config
 from rtforce.core.errors import UsageError
 from rtforce.laws import MODE_NAMES
 from rtforce.metrics import metrics_to_json, tracking_metrics_of
+from rtforce.plant_process import start_plant_process, stop_plant_process
 from rtforce.protocol import ControllerReport, SegmentResult
 from rtforce.supervisor import ControllerGone, OnlineTuneResult, Supervisor
 
@@ -247,34 +247,9 @@ def _bus_log(spec: str, path: Path) -> Iterator[_PlantWatch]:
         bus.shutdown()
 
 
-def _start_plant(spec: str, options: HilOptions, config_file: Path, report_dir: Path) -> subprocess.Popen:
-    command = [
-        sys.executable, "-m", "firmware_model",
-        "--bus", spec, "--mode", options.mode, "--config", str(config_file),
-        "--report-json", str(report_dir / "plant.json"),
-    ]  # fmt: skip
-    if options.dbc:
-        command += ["--dbc", str(options.dbc)]
-    if options.plant_faults:
-        command += ["--faults", options.plant_faults]
-    return subprocess.Popen(command, start_new_session=True, stdin=subprocess.DEVNULL)
-
-
-def stop_process(process: subprocess.Popen, timeout_s: float = _STOP_TIMEOUT_S) -> int:
-    """SIGTERM, then after ``timeout_s`` SIGKILL; the exit status."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-    return process.returncode
-
-
 def prepare_report_dir(path: Path) -> None:
     """Create the report folder, or raise UsageError saying why it cannot be used."""
-    from rtforce.cli.common import check_output_folder
+    from rtforce.core.node_io import check_output_folder
 
     check_output_folder(str(path), "report folder")
 
@@ -305,7 +280,14 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
         ):
             processes["hub"] = hub_pid
             progress(f"bus {spec}, mode {options.mode}, {config.loop.rate_hz:g} Hz")
-            plant = _start_plant(spec, options, config_file, report_dir)
+            plant = start_plant_process(
+                spec,
+                config_file,
+                mode=options.mode,
+                report_json=report_dir / "plant.json",
+                dbc=options.dbc,
+                faults=options.plant_faults,
+            )
             processes["plant"] = plant.pid
             try:
                 if signals.name is None:
@@ -321,7 +303,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
                     if not watch.wait_safe(max(1.0, wait)):
                         progress("the drive did not report 0 V (watchdog) before the plant was stopped")
             finally:
-                plant_rc = stop_process(plant)
+                plant_rc = stop_plant_process(plant, _STOP_TIMEOUT_S)
         report = _build_report(
             config, options, spec, segments, controller_report, tune, signals.name, plant_rc, controller_rc
         )

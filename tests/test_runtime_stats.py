@@ -189,3 +189,14 @@ def test_stall_near_finds_a_gap_that_overlaps_the_window_before_a_stop():
     # a gap still running at the stop (it ended after it) counts; a short one does not
     assert stall_near(stalls, 880_000_000, 10_000_000, min_ms=5.0) == 60.0
     assert stall_near(stalls, 505_000_000, 10_000_000, min_ms=10.0) is None
+
+
+@pytest.mark.parametrize(("rate_hz", "duration_s"), [(1000.0, 2.0), (100.0, 0.5), (2000.0, 30.0)])
+def test_statistics_for_a_run_keep_every_sample_of_it(rate_hz: float, duration_s: float) -> None:
+    stats = LoopStatistics.for_run(rate_hz, duration_s)
+    cycles = round(rate_hz * duration_s)
+    for k in range(cycles):
+        stats.record_wake(k, 0, 0)
+    assert stats.rate_hz == rate_hz
+    assert stats.period_error_us.stored == cycles  # nothing overwritten by the ring buffer
+    assert stats.period_error_us.capacity > cycles  # room for the cycles a late finish adds

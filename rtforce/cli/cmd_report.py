@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from rtforce.cli.common import add_config_argument, check_output_folder, config_from_args
+from rtforce.cli.common import add_config_argument, config_from_args
+from rtforce.core.node_io import check_output_folder
 
 __all__ = ["register"]
 

@@ -1,14 +1,12 @@
-"""Argument helpers shared by the subcommands: gains, config, durations, plot files and folders.
+"""Argument helpers shared by the subcommands: gains, config, durations, plot files.
 
-A node's bus and its output files are opened by :mod:`rtforce.core.node_io`.
+A node's bus and the output files and folders are checked and opened by :mod:`rtforce.core.node_io`.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import os
-from pathlib import Path
 
 from rtforce.core.config import Config, load_config
 from rtforce.core.errors import UsageError
@@ -18,7 +16,6 @@ __all__ = [
     "MAX_DURATION_S",
     "add_config_argument",
     "check_gains",
-    "check_output_folder",
     "check_plot_file",
     "config_from_args",
     "duration",
@@ -57,20 +54,6 @@ def check_gains(gains: tuple[float, float, float], config: Config, option: str =
 
 def check_plot_file(path: str | None, option: str = "--plot") -> None:
     check_output_file(path, option, _PLOT_SUFFIXES)
-
-
-def check_output_folder(path: str, option: str) -> Path:
-    """Create the folder ``path`` now, or UsageError naming ``option``."""
-    folder = Path(path)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise UsageError(f"{option}: {path}: a file of that name exists") from None
-    except OSError as err:
-        raise UsageError(f"{option}: cannot create {path}: {err.strerror}") from None
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise UsageError(f"{option}: {path} is not writable")
-    return folder
 
 
 def add_config_argument(parser: argparse.ArgumentParser) -> None:

@@ -1,4 +1,4 @@
-"""A node's command-line I/O: its bus (DBC, transport, fault injector) and its output files.
+"""A node's command-line I/O: its bus (DBC, transport, fault injector), its output files and folders.
 
 Shared by every command line, the plant emulator's (``python -m firmware_model``) included, so it
 sits in the core, below both nodes. A bad spec, DBC, bus or output path is a UsageError (one line,
@@ -16,7 +16,7 @@ from typing import Any
 
 from rtforce.core.errors import UsageError
 
-__all__ = ["check_output_file", "node_payload", "open_node_bus", "write_json"]
+__all__ = ["check_output_file", "check_output_folder", "node_payload", "open_node_bus", "write_json"]
 
 
 def check_output_file(path: str | None, option: str, suffixes: tuple[str, ...] | None = None) -> None:
@@ -36,6 +36,20 @@ def check_output_file(path: str | None, option: str, suffixes: tuple[str, ...] |
             if not os.access(parent, os.W_OK | os.X_OK):
                 raise UsageError(f"{option}: cannot write {path}: {parent} is not writable")
             return
+
+
+def check_output_folder(path: str, option: str) -> Path:
+    """Create the folder ``path`` now, or UsageError naming ``option``."""
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UsageError(f"{option}: {path}: a file of that name exists") from None
+    except OSError as err:
+        raise UsageError(f"{option}: cannot create {path}: {err.strerror}") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UsageError(f"{option}: {path} is not writable")
+    return folder
 
 
 def write_json(path: str, payload: dict[str, Any]) -> None:

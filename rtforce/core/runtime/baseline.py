@@ -9,28 +9,17 @@ distribution changes from minute to minute.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable, Iterable, Sequence
 from contextlib import nullcontext
 from typing import Any
 
+from rtforce.core.host import load_average
 from rtforce.core.runtime.realtime import RtConfig, realtime_section
 from rtforce.core.runtime.scheduler import DEFAULT_SPIN_S, NS_PER_S, FixedRateScheduler
 from rtforce.core.runtime.stats import LoopStatistics
 
 DEFAULT_WARMUP_S = 0.2
-
-
-def _capacity(rate_hz: float, duration_s: float) -> int:
-    return int(rate_hz * duration_s) + 16
-
-
-def _loadavg() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        return None
 
 
 def _run_scheduler(
@@ -112,9 +101,9 @@ def measure_bare_timer(
     Returns a JSON-serialisable dict: period error and wake latency summaries in microseconds,
     cycles, expected cycles, overruns, the real-time set-up and the load average before the run.
     """
-    stats = stats or LoopStatistics(_capacity(rate_hz, duration_s), rate_hz=rate_hz)
+    stats = stats or LoopStatistics.for_run(rate_hz, duration_s)
     scheduler = FixedRateScheduler(rate_hz, spin_s=spin_s, clock=clock, sleep=sleep)
-    load = _loadavg()
+    load = load_average()
     section = realtime_section(realtime) if realtime is not None else nullcontext(None)
     with section as setup:
         _run_scheduler(scheduler, stats, warmup_s, duration_s)
@@ -139,8 +128,8 @@ def measure_sleep_timer(
     Period error is wake-to-wake time minus the period; ``overruns`` is ``None`` because such a
     loop has no deadline grid (its lag shows as ``cycles`` below ``expected_cycles``).
     """
-    stats = stats or LoopStatistics(_capacity(rate_hz, duration_s), rate_hz=rate_hz)
-    load = _loadavg()
+    stats = stats or LoopStatistics.for_run(rate_hz, duration_s)
+    load = load_average()
     section = realtime_section(realtime) if realtime is not None else nullcontext(None)
     with section as setup:
         _run_sleep_loop(rate_hz, stats, warmup_s, duration_s, clock, sleep)

@@ -27,6 +27,9 @@ from typing import Any
 import numpy as np
 
 PERCENTILES = (50.0, 99.0, 99.9)
+# LoopStatistics.for_run: room for every sample of a run, plus the cycles a late finish adds
+_RUN_HEADROOM = 1.25
+_RUN_EXTRA_SAMPLES = 64
 PERCENTILE_METHOD = "linear"
 """numpy.percentile method used for p50/p99/p99.9 (numpy's default, type 7 of Hyndman & Fan)."""
 
@@ -208,6 +211,11 @@ class LoopStatistics:
         self.rtt_us = LatencyRecorder(capacity)
         self.overruns = 0
         self.cycles = 0
+
+    @classmethod
+    def for_run(cls, rate_hz: float, duration_s: float) -> LoopStatistics:
+        """Recorders that keep every sample of a run of ``duration_s`` seconds at ``rate_hz`` Hz."""
+        return cls(int(rate_hz * duration_s * _RUN_HEADROOM) + _RUN_EXTRA_SAMPLES, rate_hz=rate_hz)
 
     def record_wake(self, period_error_ns: int, lateness_ns: int, missed: int) -> None:
         """Record one scheduler wake (values as given by ``CycleTiming``)."""
