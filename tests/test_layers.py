@@ -58,6 +58,21 @@ def test_every_module_of_rtforce_sits_in_a_layer():
     assert {"bus", "firmware_model"} <= layered
 
 
+def test_the_forbidden_contracts_name_the_modules_of_the_layers():
+    """The module lists of the three contracts agree: a module renamed or added in one is in all."""
+    contracts = _contracts()
+    layers = [[name.strip() for name in layer.split(":")] for layer in contracts[LAYERS_CONTRACT]["layers"]]
+    middle = next(layer for layer in layers if "firmware_model" in layer)
+    controller = [name for name in middle if name != "firmware_model"]
+    above_core = [name for layer in layers[: layers.index(["rtforce.core"])] for name in layer]
+    assert contracts[CONTROLLER_CONTRACT]["source_modules"] == controller
+    assert contracts[CONTROLLER_CONTRACT]["forbidden_modules"] == ["firmware_model"]
+    assert contracts[PLANT_CONTRACT]["source_modules"] == ["firmware_model"]
+    assert sorted(contracts[PLANT_CONTRACT]["forbidden_modules"]) == sorted(
+        set(above_core) - {"firmware_model"}
+    )
+
+
 def _copy_packages(destination: Path) -> None:
     ignore = shutil.ignore_patterns("__pycache__")
     for package in PACKAGES:
