@@ -6,7 +6,7 @@ For each bus and rate, one *run* is
    same spin and real-time set-up, no work) for ``duration`` seconds, the baseline the loop is
    judged against on this machine at this moment;
 2. the plant emulator started on that bus, and the controller's real-time loop
-   (:class:`rtforce.control_node.ControllerNode`, phase-locked to the plant, running the
+   (:class:`rtforce.controller_node.ControllerNode`, phase-locked to the plant, running the
    reference profile with fixed gains) for ``duration * rate`` cycles in this process's main
    thread, then the plant stopped.
 
@@ -263,7 +263,7 @@ def _loop(
 ) -> tuple[dict[str, Any], LoopStatistics]:
     from bus.codec import FrameCodec
     from bus.transport import open_bus
-    from rtforce.control_node import ControllerNode
+    from rtforce.controller_node import ControllerNode
 
     rate = config.loop.rate_hz
     codec = FrameCodec()
@@ -271,9 +271,15 @@ def _loop(
     bus = open_bus(spec)
     try:
         node = ControllerNode(
-            config, bus, None, mode="realtime", gains=config.gains.initial, codec=codec, duration=duration_s
+            config,
+            bus,
+            None,
+            mode="realtime",
+            gains=config.gains.initial,
+            codec=codec,
+            duration=duration_s,
+            stats=LoopStatistics(_capacity(rate, duration_s), rate_hz=rate),
         )
-        node.stats = LoopStatistics(_capacity(rate, duration_s), rate_hz=rate)
         with plant(config, spec) as plant_info:
             force_id = codec.message("ForceMeasurement").frame_id
             _wait_for_plant(bus, force_id, _PLANT_START_TIMEOUT_S, plant_info["alive"])

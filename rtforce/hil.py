@@ -29,10 +29,10 @@ from typing import Any
 import can
 import numpy as np
 
-from bus.errors import BusError
 from bus.logging import open_bus_log
 from bus.transport import parse_bus_spec, resolve_auto
 from rtforce.config import Config, render_config
+from rtforce.controller_process import controller_main
 from rtforce.errors import UsageError
 from rtforce.laws import MODE_NAMES
 from rtforce.metrics import metrics_to_json, tracking_metrics_of
@@ -111,60 +111,6 @@ class _SignalForwarder:
         if self.name is None:
             self.name, self.number = signal.Signals(signum).name, signum
             self._forward()
-
-
-def controller_main(
-    config: Config,
-    spec: str,
-    mode: str,
-    gains: tuple[float, float, float],
-    link: Any,
-    dbc: str | None,
-    faults: str | None = None,
-    ready: Any = None,
-) -> None:
-    """Entry point of the controller process (spawned: a fresh interpreter, its own GIL);
-    ``ready`` (an Event) is set once a stop signal is handled, no longer fatal."""
-    os.setpgrp()  # out of the terminal's process group: the supervisor decides when to stop
-    node = None
-    pending: list[int] = []
-
-    def early_stop(signum: int, _frame: object) -> None:  # before run() installs its own handler
-        if node is not None:
-            node.request_stop(signum)
-        else:
-            pending.append(signum)
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, early_stop)
-    if ready is not None:
-        ready.set()
-    from bus.codec import FrameCodec
-    from bus.faults import FaultyBus
-    from bus.transport import open_bus
-    from rtforce.control_node import ControllerNode
-
-    try:
-        codec = FrameCodec(dbc) if dbc else FrameCodec()
-        bus = open_bus(spec)
-        if faults:
-            bus = FaultyBus(bus, faults, codec=codec)
-    except BusError as err:
-        link.send(ControllerReport("bus_error", "bus_error", 0, {}, {}))
-        print(f"rtforce control: error: {err}", file=sys.stderr)
-        return
-    try:
-        node = ControllerNode(
-            config, bus, link, mode=mode, gains=gains, codec=codec, stream_every=_STREAM_SAMPLES
-        )
-        if pending:
-            node.request_stop(pending[0])
-        report = node.run()
-        if isinstance(bus, FaultyBus):
-            report.injected = bus.stats
-        link.send(report)
-    finally:
-        bus.shutdown()
 
 
 @contextlib.contextmanager
@@ -348,7 +294,15 @@ def _run_controller(
     ready = ctx.Event()
     controller = ctx.Process(
         target=controller_main,
-        args=(config, spec, options.mode, gains, child, dbc, options.faults, ready),
+        args=(config, spec, child),
+        kwargs={
+            "gains": gains,
+            "mode": options.mode,
+            "dbc": dbc,
+            "faults": options.faults,
+            "stream_every": _STREAM_SAMPLES,
+            "ready": ready,
+        },
         name="rtforce-controller",
     )
     controller.start()

@@ -1,9 +1,15 @@
-"""Messages between the supervisor and the controller process (a multiprocessing pipe).
+"""Messages between the controller process and the process that started it (a multiprocessing pipe).
 
 The supervisor plans *segments*; the controller runs them back to back on the live loop and
 reports each one's samples when it ends. New gains therefore reach the loop only at a segment
 (window) boundary. When the controller has no segment queued it holds (0 N reference, last
 gains) rather than stop, in real time; in lockstep it waits.
+
+To the controller: :class:`Segment` (the plan), :class:`Go` (start the loop, under the gateway's
+start-up handshake), :class:`Stop`. From it, in order: :class:`RealtimeSetup` and
+:class:`Ready` (handshake only), :class:`SegmentResult` per segment, and at its end one of
+:class:`ControllerReport` (the loop ran and ended in the safe state), :class:`Refused` (it will
+not run) or :class:`NotStarted` (a stop signal came before the loop started; nothing was sent).
 """
 
 from __future__ import annotations
@@ -13,7 +19,17 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ControllerReport", "Segment", "SegmentResult", "Stop"]
+__all__ = [
+    "ControllerReport",
+    "Go",
+    "NotStarted",
+    "Ready",
+    "RealtimeSetup",
+    "Refused",
+    "Segment",
+    "SegmentResult",
+    "Stop",
+]
 
 SEGMENT_KINDS = ("run", "evaluate", "settle", "hold")
 
@@ -52,14 +68,51 @@ class SegmentResult:
     command: np.ndarray
     mode: np.ndarray
     fresh: np.ndarray  # True where a new measurement arrived for the cycle
-    # False: a piece of a segment still running (ControllerNode streams long segments so that a
+    # False: a piece of a segment still running (the controller streams long segments so that a
     # killed controller loses at most the last piece); the supervisor joins the pieces
     final: bool = True
 
 
 @dataclass(frozen=True)
 class Stop:
+    """Stop: the plan is done (the loop ends when its segments are), or, before :class:`Go`,
+    do not start at all."""
+
     reason: str = "done"
+
+
+@dataclass(frozen=True)
+class Go:
+    """Every start-up check passed: start the loop (the gateway's handshake)."""
+
+
+@dataclass(frozen=True)
+class RealtimeSetup:
+    """What :func:`rtforce.runtime.realtime_section` achieves in the controller process
+    (``RtSetup.to_dict()``: a probe with the loop's own settings, undone at once)."""
+
+    setup: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Ready:
+    """The law is compiled and the bus open: the loop starts now, in process ``pid``."""
+
+    pid: int
+
+
+@dataclass(frozen=True)
+class Refused:
+    """The controller will not run (real time refused under ``require_rt``, DBC, bus)."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
+class NotStarted:
+    """A stop signal came before the loop started: nothing was sent."""
+
+    reason: str
 
 
 @dataclass

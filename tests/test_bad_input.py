@@ -179,7 +179,7 @@ def test_every_field_takes_extreme_values_safely(section, key, hint):
     """Right type, extreme value: rejected naming the field, or accepted and usable (the
     system, the control loop and the drive firmware build from it)."""
     from firmware_model.node import build_firmware
-    from rtforce.controller import ControlLoop
+    from rtforce.control_loop import ControlLoop
     from rtforce.system import build_system
 
     for value in _extremes(hint):

@@ -450,7 +450,7 @@ def test_the_gateway_side_never_imports_cvxpy():
     """The service and its controller process load the gate only in the one-shot re-check process."""
     code = """
 import sys
-import rtforce.certify, rtforce.cli.cmd_gateway, rtforce.gateway.controller, rtforce.gateway.service
+import rtforce.certify, rtforce.cli.cmd_gateway, rtforce.controller_process, rtforce.gateway.service
 assert "cvxpy" not in sys.modules
 print("ok")
 """

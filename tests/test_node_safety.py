@@ -29,9 +29,11 @@ from hypothesis import strategies as st
 from bus.codec import FrameCodec, profile2_crc
 from bus.faults import FaultyBus
 from firmware_model.node import PlantNode
+from rtforce import drivers
 from rtforce.config import Config
-from rtforce.control_node import FAULTS, ControllerNode, _Stopped
+from rtforce.controller_node import ControllerNode
 from rtforce.protocol import Segment
+from rtforce.safety_monitor import FAULTS, Stopped
 from tests.safety_support import record
 
 _channels = itertools.count()
@@ -61,7 +63,7 @@ def wire():
     yield f"virtual:{channel}", listener
     listener.shutdown()
     while _NODES:
-        _NODES.pop().bus.shutdown()
+        _NODES.pop().io.bus.shutdown()
 
 
 def node_on(spec: str, config: Config | None = None, mode: str = "realtime", **kwargs) -> ControllerNode:
@@ -89,10 +91,10 @@ def feed(node: ControllerNode, readings) -> int:
     """Cycle ``node`` on (force, fresh) readings, each reporting the last command as applied;
     return the cycle at which it stopped (or -1)."""
     for k, (force, fresh) in enumerate(readings):
-        frame = force_frame(force, 1e-3 * force, max(node._last_counter, 0)) if fresh else None
+        frame = force_frame(force, 1e-3 * force, max(node.io.last_counter, 0)) if fresh else None
         try:
-            node._cycle(frame)
-        except _Stopped as stop:
+            node.cycle(frame)
+        except Stopped as stop:
             node.stopped = stop
             return k
     return -1
@@ -105,11 +107,11 @@ def feed(node: ControllerNode, readings) -> int:
 def test_a_non_finite_reading_is_a_sensor_fault(wire, force, position):
     spec, listener = wire
     node = node_on(spec)
-    node._cycle(force_frame(1.0))
-    with pytest.raises(_Stopped) as stop:
-        node._cycle(force_frame(force, position, node._last_counter))
+    node.cycle(force_frame(1.0))
+    with pytest.raises(Stopped) as stop:
+        node.cycle(force_frame(force, position, node.io.last_counter))
     assert stop.value.fault == "sensor_fault" and "non-finite" in stop.value.reason
-    node._enter_safe_state(stop.value.fault)
+    node.enter_safe_state(stop.value.fault)
     sent = voltages_on(listener)
     assert sent[-1] == (0.0, "safe") and all(math.isfinite(v) for v, _ in sent)
     if math.isnan(force):
@@ -141,7 +143,7 @@ def test_a_stuck_reading_is_found_after_stuck_cycles_readings_that_should_have_m
     # then the reference is 10 N (the profile's step at 0.1 s): the law pushes, the reading stays
     node = node_on(spec)
     for _ in range(100):
-        node._cycle(force_frame(0.0, 0.0, max(node._last_counter, 0)))
+        node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
     stopped = feed(node, [(0.0, True)] * 20)
     cycles = node.config.safety.stuck_cycles
     assert node.stopped.fault == "sensor_fault" and "stuck" in node.stopped.reason
@@ -159,10 +161,10 @@ def test_readings_unchanged_because_the_drive_missed_the_commands_are_not_stuck(
     spec, _ = wire
     node = node_on(spec)
     for _ in range(100):
-        node._cycle(force_frame(0.0, 0.0, max(node._last_counter, 0)))
+        node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
     for _ in range(50):  # every frame says our last command was not latched (lost or late)
-        node._cycle(force_frame(0.0, 0.0, (node._last_counter - 1) % 16))
-    assert node.late > 0  # counted, and held at 0 V; never a sensor fault
+        node.cycle(force_frame(0.0, 0.0, (node.io.last_counter - 1) % 16))
+    assert node.monitor.late_commands > 0  # counted, and held at 0 V; never a sensor fault
 
 
 def test_a_force_that_leaves_the_band_after_entering_it_stops_the_run(wire):
@@ -212,8 +214,8 @@ def test_cycles_the_loop_overran_itself_do_not_count(wire):
     spec, _ = wire
     node = node_on(spec, Config().with_values("runtime", force_timeout_periods=3))
     for _ in range(500):
-        node._cycle(None, excused=True)  # our own stall: neither a timeout nor a quality loss
-    assert node._quality_misses == 0 and node._misses == 0
+        node.cycle(None, excused=True)  # our own stall: neither a timeout nor a quality loss
+    assert node.monitor.quality_misses == 0 and node.monitor.misses == 0
 
 
 # ----------------------------------------------------------- command filter
@@ -223,8 +225,8 @@ def test_cycles_the_loop_overran_itself_do_not_count(wire):
 def test_the_command_filter_sends_only_finite_voltages_within_the_limit(wire, voltage, sent):
     spec, listener = wire
     node = node_on(spec)
-    node._send_command(voltage, 0)
-    node._send_command(-abs(voltage), 0)
+    node.io.send_command(voltage, 0)
+    node.io.send_command(-abs(voltage), 0)
     got = voltages_on(listener)
     assert got[0] == sent and got[1] == ((-sent[0] if sent[0] else 0.0), sent[1])
 
@@ -260,16 +262,15 @@ def test_random_frames_through_the_controllers_receive_path(wire, seed):
     outcomes: dict[str, int] = {}
     for i in range(5000):
         for _ in range(rng.randrange(4)):
-            node._stash(_random_frame(rng, codec))
-        frame = node._take_newest_measurement()
+            node.io.stash(_random_frame(rng, codec))
+        frame = node.io.take_newest_measurement()
         try:
-            node._cycle(frame, excused=rng.random() < 0.1)
+            node.cycle(frame, excused=rng.random() < 0.1)
             outcome = "cycle"
-        except _Stopped as stop:
+        except Stopped as stop:
             outcome = stop.fault  # the run would end: the fuzz goes on, the trips reset
-            node._plant_watchdog, node._misses, node._stuck_run = False, 0, 0
-            node._quality_ring[:] = bytes(len(node._quality_ring))
-            node._quality_misses = 0
+            node.io.plant_watchdog = False
+            node.monitor.reset()
         outcomes[outcome] = outcomes.get(outcome, 0) + 1
         if i % 500 == 0:
             voltages = voltages_on(listener)
@@ -406,17 +407,15 @@ def test_the_loop_moves_its_grid_by_the_median_phase_error(wire, late_us, moved_
     """Frames that arrive, in the median, more than a fifth of a period off ``phase_offset``
     before the wake move the grid by that much, modulo the period; a tenth of stalled outliers
     does not count. (-250 us: a lead below zero cannot happen, the wake is after the frame.)"""
-    from rtforce.control_node import _PHASE_WINDOW
-
     spec, _ = wire
     node = node_on(spec)
     offset = round(node.config.runtime.phase_offset * node.period_ns)
     rng = np.random.default_rng(late_us & 0xFFFF)
-    leads = offset + late_us * 1000 + rng.integers(-30_000, 30_000, _PHASE_WINDOW)
-    leads[: _PHASE_WINDOW // 10] += 5_000_000  # a tenth of the window stalled: the median ignores it
+    leads = offset + late_us * 1000 + rng.integers(-30_000, 30_000, drivers.PHASE_WINDOW)
+    leads[: drivers.PHASE_WINDOW // 10] += 5_000_000  # a tenth of the window stalled: the median ignores it
     leads = np.maximum(leads, 0)
     grid = _Grid()
-    node._rephase(grid, array("q", leads.tolist()), offset)
+    drivers.rephase(node, grid, array("q", leads.tolist()), offset)
     assert node.rephased == int(moved_us != 0)
     assert len(grid.shifts) == int(moved_us != 0)
     if moved_us:
@@ -430,7 +429,6 @@ def test_the_real_time_loop_checks_its_phase_every_window(wire, monkeypatch):
     here the plant shares the GIL, so where its frames arrive is not a fixed thing.)"""
     from bus.transport import open_bus
     from rtforce.bench import plant_on_thread
-    from rtforce.control_node import _PHASE_WINDOW
 
     spec, _ = wire
     config = Config()
@@ -438,19 +436,19 @@ def test_the_real_time_loop_checks_its_phase_every_window(wire, monkeypatch):
         config, open_bus(spec), None, mode="realtime", gains=config.gains.initial, duration=1.5
     )
     _NODES.append(node)
-    rephase, windows = node._rephase, []
+    rephase, windows = drivers.rephase, []
 
-    def counted(scheduler, leads, offset) -> None:
+    def counted(node, scheduler, leads, offset) -> None:
         windows.append(len(leads))
-        rephase(scheduler, leads, offset)
+        rephase(node, scheduler, leads, offset)
 
-    monkeypatch.setattr(node, "_rephase", counted)
+    monkeypatch.setattr(drivers, "rephase", counted)
     with plant_on_thread(config, spec):
         report = node.run()
     if report.fault != "none":
         pytest.skip(f"run stopped safely on this shared machine: {report.exit_reason}")
-    assert windows and all(n == _PHASE_WINDOW for n in windows)
-    assert len(windows) <= report.cycles // _PHASE_WINDOW
+    assert windows and all(n == drivers.PHASE_WINDOW for n in windows)
+    assert len(windows) <= report.cycles // drivers.PHASE_WINDOW
     assert report.frames["rephased"] == node.rephased <= len(windows)
 
 

@@ -19,11 +19,11 @@ from typing import ClassVar
 import pytest
 
 from bus.transport import open_bus, vcan_available
-from rtforce import control_node
+from rtforce import drivers
 from rtforce.bench import BUS_KINDS, BusTarget, parse_bus_argument, plant_on_thread
 from rtforce.cli.main import main
 from rtforce.config import load_config
-from rtforce.control_node import ControllerNode
+from rtforce.controller_node import ControllerNode
 from rtforce.runtime.scheduler import FixedRateScheduler
 
 MS = 1_000_000
@@ -53,7 +53,7 @@ class RecordingScheduler(FixedRateScheduler):
 
 def test_a_5ms_stall_in_the_control_step_is_counted_and_skipped(monkeypatch):
     """ControllerNode at 1 kHz against the plant emulator (virtual bus, plant on a thread)."""
-    monkeypatch.setattr(control_node, "FixedRateScheduler", RecordingScheduler)
+    monkeypatch.setattr(drivers, "FixedRateScheduler", RecordingScheduler)
     RecordingScheduler.instances.clear()
     config = load_config(BENCH_TOML).with_values("loop", rate_hz=1000.0)
     spec = f"virtual:test-stall-{os.getpid()}"

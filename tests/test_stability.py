@@ -284,7 +284,8 @@ def test_the_controller_side_never_imports_cvxpy():
     code = """
 import importlib, importlib.util, sys
 required = ["rtforce.laws", "rtforce.system", "rtforce.simulate", "rtforce.config", "rtforce.stability.model"]
-optional = ["rtforce.controller", "rtforce.runtime", "rtforce.control_node"]
+optional = ["rtforce.control_loop", "rtforce.runtime", "rtforce.controller_node",
+            "rtforce.controller_process", "rtforce.safety_monitor"]
 for name in required + [m for m in optional if importlib.util.find_spec(m) is not None]:
     importlib.import_module(name)
     assert "cvxpy" not in sys.modules, f"importing {name} imported cvxpy"

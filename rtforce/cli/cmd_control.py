@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from rtforce.cli.common import (
@@ -11,8 +12,6 @@ from rtforce.cli.common import (
     check_output_file,
     config_from_args,
     duration,
-    node_payload,
-    open_node_bus,
     parse_gains,
     write_json,
 )
@@ -43,21 +42,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rtforce.control_node import ControllerNode
+    from rtforce.controller_process import controller_main
 
     config = config_from_args(args)
     gains = parse_gains(args.gains) if args.gains else config.gains.initial
     check_gains(gains, config)
     check_output_file(args.json, "--json")
-    bus, codec = open_node_bus(args.bus, args.dbc, args.faults)
-    try:
-        report = ControllerNode(
-            config, bus, None, mode=args.mode, gains=gains, codec=codec, duration=args.duration
-        ).run()
-    finally:
-        bus.shutdown()
+    report = controller_main(
+        config,
+        args.bus,
+        None,
+        gains=gains,
+        mode=args.mode,
+        dbc=args.dbc,
+        faults=args.faults,
+        duration=args.duration,
+        detach=False,
+    )
     if args.json:
-        write_json(args.json, node_payload(report, bus))
+        write_json(args.json, dataclasses.asdict(report))
     if report.fault != "none":
         print(
             f"rtforce control: safe state after {report.cycles} cycles: {report.fault}: {report.exit_reason}",

@@ -1,8 +1,9 @@
 """``rtforce gateway``: the controller as a long-running service on a configured CAN bus.
 
 Processes: this one (the service: start-up checks, bus log, status file, the supervisor when
-configured) and the controller (spawned: :mod:`rtforce.gateway.controller`, its own interpreter
-and GIL, real-time set-up, never cvxpy). No plant emulator: the drive is on the bus.
+configured) and the controller (spawned: :func:`rtforce.controller_process.controller_main`, its
+own interpreter and GIL, real-time set-up, never cvxpy). The service's states and the moves
+between them are :mod:`rtforce.gateway.lifecycle`'s. No plant emulator: the drive is on the bus.
 
 Start-up, in order, each check printing one line or refusing with one clear message (exit 2):
 configuration, certified gains file (intact, certified for this configuration), bus present and
@@ -45,9 +46,11 @@ from rtforce.config import Config
 from rtforce.errors import UsageError
 from rtforce.gateway.buslog import RotatingBusLog
 from rtforce.gateway.checks import check_bitrate, check_socketcan_up
+from rtforce.gateway.lifecycle import Lifecycle, State
 from rtforce.gateway.monitor import BusMonitor
 from rtforce.gateway.status import write_status
 from rtforce.gateway.windows import WindowPlanner
+from rtforce.protocol import ControllerReport, Go, NotStarted, Ready, RealtimeSetup, Refused, Stop
 
 __all__ = ["Gateway", "GatewayPaths", "resolve_paths"]
 
@@ -108,7 +111,7 @@ def _in_fresh_process(function: Callable[..., Any], *args: Any) -> Any:
 
 def probe_realtime(config: Config) -> dict[str, Any]:
     """What realtime_section achieves with the loop's settings in a process like the controller."""
-    from rtforce.gateway.controller import rt_config_of
+    from rtforce.controller_process import rt_config_of
     from rtforce.runtime import realtime_section
 
     with realtime_section(rt_config_of(config)) as setup:
@@ -139,7 +142,7 @@ class Gateway:
         self.spec: BusSpec | None = None
         self.cert: CertifiedGains | None = None
         self.bus: can.BusABC | None = None
-        self._state = "checking"
+        self.lifecycle = Lifecycle()
         self._started = time.monotonic()
         self._rt: dict[str, Any] | None = None
         self._report: Any = None
@@ -267,7 +270,7 @@ class Gateway:
         payload: dict[str, Any] = {
             "service": "rtforce gateway",
             "version": __version__,
-            "state": self._state,
+            "state": self.lifecycle.state.value,
             "updated_utc": _utc_now(),
             "uptime_s": round(time.monotonic() - self._started, 3),
             "pid": os.getpid(),
@@ -326,7 +329,7 @@ class Gateway:
         if drive and drive["watchdog_tripped"]:
             faults.append({"source": "drive", "fault": "watchdog_tripped", "reason": "PlantStatus"})
         stale_s = max(1.0, 3.0 / self.config.runtime.heartbeat_hz)  # three heartbeats missed
-        if heartbeat and self._state == "running" and heartbeat["age_s"] > stale_s:
+        if heartbeat and self.lifecycle.state is State.RUNNING and heartbeat["age_s"] > stale_s:
             faults.append(
                 {"source": "controller", "fault": "heartbeat_stale", "reason": f"{heartbeat['age_s']:.1f} s"}
             )
@@ -353,7 +356,7 @@ class Gateway:
                 if self._signal:
                     raise _StoppedEarly
             except _StoppedEarly:
-                self._state = "stopped"
+                self.lifecycle.transition(State.STOPPED)
                 self.progress("stopped before the controller started")
                 if self.bus is not None:
                     self.bus.shutdown()
@@ -367,22 +370,21 @@ class Gateway:
         gateway = self.config.gateway
         context = multiprocessing.get_context("spawn")
         link, child = context.Pipe()
-        from rtforce.gateway.controller import controller_main
+        from rtforce.controller_process import controller_main
 
         process = context.Process(
             target=controller_main,
-            args=(
-                self.config,
-                str(self.spec),
-                self.cert.gains,
-                child,
-                self.dbc,
-                gateway.supervisor,
-                os.getpid(),
-            ),
+            args=(self.config, str(self.spec), child),
+            kwargs={
+                "gains": self.cert.gains,
+                "dbc": self.dbc,
+                "plan_from_link": gateway.supervisor,
+                "handshake": True,
+                "parent_pid": os.getpid(),
+            },
             name="rtforce-controller",
         )
-        self._state = "starting"
+        self.lifecycle.transition(State.STARTING)
         outputs: tuple[Any, ...] = (None, None, None)
         refused = None
         try:
@@ -398,16 +400,16 @@ class Gateway:
                 refused = str(err)
             if refused is not None or self._signal:
                 with contextlib.suppress(BrokenPipeError, OSError):
-                    link.send(("abort",))
+                    link.send(Stop("aborted before the start"))
                 process.join(1.0)
                 if process.is_alive():  # still compiling: it has not sent a single frame
                     process.kill()
                 if refused is None:
-                    self._state = "stopped"
+                    self.lifecycle.transition(State.STOPPED)
                     self.progress("stopped before the controller started")
             else:
                 outputs = self._start_logging()
-                link.send(("go",))
+                link.send(Go())
                 refused = self._serve(process, link, outputs[1], outputs[0])
         finally:
             self._shut_down(process, *outputs)
@@ -462,7 +464,8 @@ class Gateway:
                 return None
             if self._signal and stop_since is None:
                 stop_since = now
-                self._state = "stopping"
+                if not self.lifecycle.ended:
+                    self.lifecycle.transition(State.STOPPING)
                 self.progress(
                     f"{signal.Signals(self._signal).name}: stopping the controller into the safe state"
                 )
@@ -499,7 +502,9 @@ class Gateway:
 
     def _controller_gone(self, process) -> None:
         if self._signal and process.exitcode == -signal.SIGTERM and not self._ready:
-            self._state = "stopped"  # SIGTERM came while it was still starting: it never sent a command
+            # SIGTERM came while it was still starting: it never sent a command
+            if not self.lifecycle.ended:
+                self.lifecycle.transition(State.STOPPED)
             return
         self._faults.append(
             {"source": "controller", "fault": "died", "reason": f"exit code {process.exitcode}"}
@@ -507,27 +512,26 @@ class Gateway:
 
     def _handle(self, message: Any, supervisor: WindowPlanner | None) -> str | None:
         """One message from the controller; 'done' at its end, a refusal message, or None."""
-        if isinstance(message, tuple) and message:
-            kind = message[0]
-            if kind == "rt":
-                self._rt = message[1]
-                self._passed("real time", self._rt["describe"])
-            elif kind == "refused":
-                self._state = "refused"
-                return message[1]
-            elif kind == "stopped":
-                self._state = "stopped"
-                self.progress(message[1])
-                return "done"
-            elif kind == "ready":
-                self._state, self._ready = "running", True
-                self.progress(
-                    f"running: controller pid {message[1]}, {self.config.loop.rate_hz:g} Hz on {self.spec}; "
-                    f"status {self.paths.status_file}"
-                )
-            elif kind == "report":
-                self._report = message[1]
-                return "done"
+        if isinstance(message, RealtimeSetup):
+            self._rt = message.setup
+            self._passed("real time", self._rt["describe"])
+        elif isinstance(message, Refused):
+            self.lifecycle.transition(State.REFUSED)
+            return message.reason
+        elif isinstance(message, NotStarted):
+            self.lifecycle.transition(State.STOPPED)
+            self.progress(message.reason)
+            return "done"
+        elif isinstance(message, Ready):
+            self.lifecycle.transition(State.RUNNING)
+            self._ready = True
+            self.progress(
+                f"running: controller pid {message.pid}, {self.config.loop.rate_hz:g} Hz on {self.spec}; "
+                f"status {self.paths.status_file}"
+            )
+        elif isinstance(message, ControllerReport):
+            self._report = message
+            return "done"
         elif supervisor is not None:
             self._windows = supervisor.scored(message)
         return None
@@ -564,12 +568,13 @@ class Gateway:
         self.bus.shutdown()
         report = self._report
         if report is not None:
-            self._state = "stopped" if report.fault in ("none", "user_stop") else "safe"
-        elif self._state not in ("refused", "stopped"):
-            self._state = "failed"
+            self.lifecycle.transition(State.STOPPED if report.fault in ("none", "user_stop") else State.SAFE)
+        elif not self.lifecycle.ended:
+            self.lifecycle.transition(State.FAILED)
         if report is not None:
             self.progress(
-                f"{self._state}: {report.cycles} cycles, {report.fault}: {report.exit_reason}; 0 V commanded"
+                f"{self.lifecycle.state.value}: {report.cycles} cycles, {report.fault}: "
+                f"{report.exit_reason}; 0 V commanded"
             )
         with contextlib.suppress(OSError):
             self._write_status(monitor, buslog)
@@ -583,7 +588,7 @@ class Gateway:
     def _exit_code(self) -> int:
         report = self._report
         if report is None:
-            if self._state == "stopped" and not self._faults:
+            if self.lifecycle.state is State.STOPPED and not self._faults:
                 return EXIT_STOPPED
             for fault in self._faults:
                 print(

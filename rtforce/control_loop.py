@@ -1,4 +1,4 @@
-"""The controller's cycle logic, free of I/O: segments, gain switches, recording.
+"""The control law between "read state" and "write command": segments, gain switches, recording.
 
 ``ControlLoop.cycle`` is what the real-time loop calls between "read the newest measurement"
 and "send the command": the same ``controller_step`` as the offline simulator, plus the
