@@ -1,7 +1,10 @@
 """Fitness (paper eq. 3-5) and tracking metrics of force traces, vectorized over particles.
 
 All metrics use the force error e = reference - measured force (N), sample by sample.
-The same functions score the offline simulator, the HIL runs and the supervisor's windows.
+The same functions score the offline simulator, the HIL runs and the supervisor's windows; the
+band excursion is the safety monitor's own measure (:func:`rtforce.safety_monitor.band_excursion_step`),
+so a run whose ``max_excursion_beyond_band_after_entry`` exceeds ``[safety] band_excursion`` is one
+the live loop stops.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import numpy as np
 
 from rtforce.config import Config
 from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
+from rtforce.safety_monitor import max_excursion_after_entry
 
 __all__ = ["fitness", "metrics_to_json", "tracking_metrics", "tracking_metrics_of"]
 
@@ -39,18 +43,6 @@ def _segments(reference: np.ndarray) -> list[tuple[int, int]]:
     starts = np.concatenate(([0], np.flatnonzero(np.diff(reference) != 0.0) + 1))
     ends = np.concatenate((starts[1:], [len(reference)]))
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
-
-
-def _excursion_after_entry(abs_error: np.ndarray, reference: np.ndarray, band: float) -> np.ndarray:
-    """Largest |e| - band after the first in-band sample of each reference segment (0 if held)."""
-    worst = np.zeros(abs_error.shape[0])
-    for start, end in _segments(reference):
-        seg = abs_error[:, start:end]
-        inside = seg <= band
-        entered = np.maximum.accumulate(inside, axis=1)
-        beyond = np.where(entered, np.nan_to_num(seg - band, nan=np.inf), 0.0)
-        worst = np.maximum(worst, np.max(np.maximum(beyond, 0.0), axis=1))
-    return worst
 
 
 def _step_response(force: np.ndarray, reference: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -101,7 +93,7 @@ def tracking_metrics_of(
         "sd": sd,
         "fitness": score,
         "max_abs_error": np.max(np.where(np.isfinite(abs_error), abs_error, np.inf), axis=1),
-        "max_excursion_beyond_band_after_entry": _excursion_after_entry(abs_error, reference, band),
+        "max_excursion_beyond_band_after_entry": max_excursion_after_entry(abs_error, reference, band),
         "time_outside_band_s": np.sum(~(abs_error <= band), axis=1) * ts,
         "overshoot_pct": overshoot,
         "settling_time_s": settling,

@@ -3,6 +3,15 @@
 The inner loop is compiled with numba and calls the same ``controller_step`` the real-time loop
 calls, and the same drive arithmetic the plant emulator uses. Timing follows the system's model:
 the command computed at sample k is applied by the drive over [k+1, k+2].
+
+:func:`simulate` (one particle, ``rtforce simulate``) runs the live loop's
+:class:`~rtforce.safety_monitor.SafetyMonitor` over the trace, as a lockstep run feeds it (every
+reading fresh, every command latched from the second cycle on), and stops where the live loop
+would: the trace ends at the tripping cycle (recorded with 0 V, mode safe, when the reading is
+finite) and the metrics cover the samples up to it. Until a trip the monitor does not change the
+loop, so the trace up to it is the untripped one, sample for sample. :func:`simulate_swarm` and
+:func:`swarm_fitness` (the tuner's many particles) stay untripped for speed: there an unsafe
+candidate keeps its whole window, scored (or penalised when it diverges) as before.
 """
 
 from __future__ import annotations
@@ -13,12 +22,22 @@ import numpy as np
 
 from firmware_model.drive import drive_voltage, plant_step, quantize
 from rtforce.jit import njit
-from rtforce.laws import STATE_SIZE, controller_step, rebase_state
+from rtforce.laws import MODE_SAFE, STATE_SIZE, controller_step, rebase_state
 from rtforce.metrics import tracking_metrics
 from rtforce.reference import reference_samples
+from rtforce.safety_monitor import Fault, SafetyMonitor
 from rtforce.system import ControlSystem
 
-__all__ = ["LoopState", "SwarmTraces", "k_env_samples", "simulate", "simulate_swarm", "swarm_fitness"]
+__all__ = [
+    "LoopState",
+    "SafetyStop",
+    "SwarmTraces",
+    "first_safety_stop",
+    "k_env_samples",
+    "simulate",
+    "simulate_swarm",
+    "swarm_fitness",
+]
 
 
 @dataclass(frozen=True)
@@ -186,8 +205,60 @@ def swarm_fitness(
     return tracking_metrics(traces, system.config)["fitness"]
 
 
-def simulate(system: ControlSystem, gains: tuple[float, float, float], duration: float | None = None) -> dict:
-    """One particle: metrics (JSON-ready) plus its traces."""
+@dataclass(frozen=True)
+class SafetyStop:
+    """Where the safety monitor stopped a simulated run: the fault at ``sample`` (``time_s``)."""
+
+    fault: Fault
+    sample: int
+    time_s: float
+
+
+def _wire_command_step() -> float:
+    from bus.codec import FrameCodec
+    from rtforce.controller_io import voltage_command_step
+
+    return voltage_command_step(FrameCodec())
+
+
+def first_safety_stop(system: ControlSystem, traces: SwarmTraces, row: int = 0) -> SafetyStop | None:
+    """The first cycle of ``traces[row]`` at which the live loop's safety monitor trips, fed as
+    a lockstep run feeds it; None if it never does. (The simulator's angle is finite wherever
+    its force is, so the force alone stands for the reading's finiteness.)"""
+    monitor = SafetyMonitor(
+        system.config, force_per_volt=system.force_per_volt, command_step=_wire_command_step()
+    )
+    force, command, reference = traces.force[row], traces.command[row], traces.reference
+    for k in range(len(force)):
+        fault = monitor.check(True, float(force[k]), 0.0, float(reference[k]), k > 0)
+        if fault is not None:
+            return SafetyStop(fault, k, k * traces.ts)
+        monitor.commanded(float(command[k]))
+    return None
+
+
+def _stopped_at(traces: SwarmTraces, stop: SafetyStop) -> SwarmTraces:
+    """The trace as the live loop records it when ``stop`` ends the run."""
+    n = max(stop.sample + 1 if stop.fault.holds_reading else stop.sample, 1)
+    command, mode = traces.command[:, :n].copy(), traces.mode[:, :n].copy()
+    if stop.fault.holds_reading:  # that cycle: its reading, 0 V, mode safe
+        command[:, stop.sample], mode[:, stop.sample] = 0.0, MODE_SAFE
+    return SwarmTraces(traces.force[:, :n], command, mode, traces.reference[:n], traces.diverged, traces.ts)
+
+
+def simulate(
+    system: ControlSystem,
+    gains: tuple[float, float, float],
+    duration: float | None = None,
+    *,
+    safety: bool = True,
+) -> dict:
+    """One particle: metrics (JSON-ready), its traces, and ``stop``: the :class:`SafetyStop` that
+    ended it early (None if none; then the metrics cover the whole run). ``safety=False``: run
+    the whole duration whatever the monitor says."""
     traces = simulate_swarm(system, np.array([gains]), duration)
+    stop = first_safety_stop(system, traces) if safety else None
+    if stop is not None:
+        traces = _stopped_at(traces, stop)
     metrics = {key: value[0] for key, value in tracking_metrics(traces, system.config).items()}
-    return {"metrics": metrics, "traces": traces}
+    return {"metrics": metrics, "traces": traces, "stop": stop}

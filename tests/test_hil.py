@@ -54,6 +54,35 @@ def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     assert rejected["stale"] <= report["frames"]["resent"]
 
 
+@pytest.mark.parametrize(
+    "toml, fault",
+    [
+        ("[hybrid]\nenabled = false\n", "band_excursion"),
+        ("[hybrid]\nenabled = false\n[safety]\nband_excursion = 0.0\n", "sensor_fault"),
+    ],
+    ids=["band_excursion", "force_limit"],
+)
+def test_the_simulator_stops_where_the_lockstep_loop_stops(tmp_path, toml, fault):
+    """An unstable particle (gate and hybrid layer off): the live loop's safety monitor trips,
+    and ``simulate`` trips at the same cycle with the same fault and the same trace up to it."""
+    gains = (0.01, 0.01, 1.0)
+    config_file = tmp_path / "unsafe.toml"
+    config_file.write_text(toml)
+    out = tmp_path / "run"
+    result = rtforce("hil", "--bus", "hub", "--mode", "lockstep", "--gains", "0.01,0.01,1", "--duration", "2",
+                     "--report", str(out), "--config", str(config_file))  # fmt: skip
+    assert result.returncode == 1, result.stderr
+    report = read_report(out)
+    traces = read_traces(out)
+    sim = simulate(build_system(load_config(config_file)), gains, 2.0)
+    stop = sim["stop"]
+    assert report["faults"][0]["fault"] == stop.fault.name == fault
+    assert report["cycles"] == len(traces["force"]) == len(sim["traces"].force[0]) == stop.sample + 1
+    np.testing.assert_array_equal(traces["force"], sim["traces"].force[0])
+    np.testing.assert_array_equal(traces["command"], sim["traces"].command[0])
+    assert report["fitness"] == pytest.approx(float(sim["metrics"]["fitness"]), rel=1e-12)
+
+
 def test_lockstep_agrees_within_the_frame_quantization_when_the_simulator_ignores_the_wire(tmp_path):
     """Sensor and command resolutions 0: only the frames quantize (1e-4 N, 1e-6 rad, 1 mV)."""
     config_file = tmp_path / "no-wire.toml"

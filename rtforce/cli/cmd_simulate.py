@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from rtforce.cli.common import (
     add_config_argument,
@@ -42,7 +43,7 @@ def _run(args: argparse.Namespace) -> int:
     check_plot_file(args.plot)
     system = build_system(config, hybrid=False if args.no_hybrid else None)
     result = simulate(system, gains, args.duration)
-    metrics = metrics_to_json(result["metrics"])
+    metrics = {**metrics_to_json(result["metrics"]), **_safety_stop_json(result["stop"])}
     if args.json:
         write_json(args.json, metrics)
     if args.json != "-":
@@ -59,7 +60,26 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _safety_stop_json(stop: Any) -> dict[str, Any]:
+    """Where the safety monitor stopped the run, as the live loop would have (rtforce.simulate)."""
+    if stop is None:
+        return {"fault": "none", "fault_reason": None, "stopped_at_s": None, "fitness_partial": False}
+    return {
+        "fault": stop.fault.name,
+        "fault_reason": stop.fault.reason,
+        "stopped_at_s": stop.time_s,
+        "fitness_partial": True,  # over the samples up to the stop, not the whole run
+    }
+
+
 def _print_summary(gains: tuple[float, float, float], metrics: dict, *, hybrid: bool) -> None:
     print(f"gains M={gains[0]:g} K={gains[1]:g} B={gains[2]:g}  hybrid={'on' if hybrid else 'off'}")
+    if metrics["fault"] != "none":
+        print(
+            f"  stopped by the safety monitor at {metrics['stopped_at_s']:g} s: {metrics['fault']}: "
+            f"{metrics['fault_reason']} (the metrics are partial: up to the stop)"
+        )
     for key, value in metrics.items():
+        if key in ("fault_reason", "stopped_at_s"):
+            continue
         print(f"  {key:40s} {value:.6g}" if isinstance(value, float) else f"  {key:40s} {value}")
