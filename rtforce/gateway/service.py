@@ -346,7 +346,7 @@ class Gateway:
         """Run until SIGTERM/SIGINT or a controller fault; 0 stopped, 1 fault; UsageError to refuse.
 
         The controller is spawned once the quick checks passed and compiles its law while the gate
-        re-check runs; it starts its loop only when told to ("go"), after every check passed.
+        re-check runs; it starts its loop only when told to (`Go`), after every check passed.
         """
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
         try:
