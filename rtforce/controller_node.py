@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import signal
 import time
-from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -212,7 +211,7 @@ class ControllerNode:
         with contextlib.suppress(can.CanError):
             self._send_heartbeat("safe" if fault != "none" else "stopped", fault)
 
-    def run(self, on_signal: Callable[[], None] | None = None) -> ControllerReport:
+    def run(self) -> ControllerReport:
         """Run until stopped; always ends with 0 V commanded and a report. A stop requested
         before (``request_stop``, e.g. a signal that came while the law compiled) is kept."""
         from rtforce import drivers

@@ -523,7 +523,8 @@ class Gateway:
             self.progress(message.reason)
             return "done"
         elif isinstance(message, Ready):
-            self.lifecycle.transition(State.RUNNING)
+            if self.lifecycle.state is not State.STOPPING:  # a stop asked for meanwhile still holds
+                self.lifecycle.transition(State.RUNNING)
             self._ready = True
             self.progress(
                 f"running: controller pid {message.pid}, {self.config.loop.rate_hz:g} Hz on {self.spec}; "
