@@ -28,7 +28,7 @@ _NS = 1_000_000_000
 _SAFE_REPEATS = 3
 _RECEIVED = ("ForceMeasurement", "PlantStatus")  # the plant's frames the controller reads
 _STASH_SIZE = 64  # frames held between two cycles before the stash grows (only after a stall)
-STATUS_FAULT = {  # a controller fault -> ControllerStatus.fault_code (DBC FaultCodeTable)
+_STATUS_FAULT = {  # a controller fault -> ControllerStatus.fault_code (DBC FaultCodeTable)
     "none": "none",
     "force_timeout": "force_timeout",
     "comm_quality": "comm_quality",
@@ -176,7 +176,7 @@ class ControllerIO:
 
     def send_status(self, state: str, fault: str, cycle: int, telemetry: dict[str, Any]) -> None:
         """The heartbeat (ControllerStatus) and the telemetry frame."""
-        status = {"state": state, "fault_code": STATUS_FAULT[fault], "cycle_count": cycle % 2**32}
+        status = {"state": state, "fault_code": _STATUS_FAULT[fault], "cycle_count": cycle % 2**32}
         self.bus.send(self.codec.encode("ControllerStatus", status))
         self.bus.send(self.codec.encode("ControllerTelemetry", telemetry))
         self.sent += 2

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -181,3 +183,14 @@ def test_the_metric_and_the_monitor_measure_the_band_excursion_alike(error, leve
         ]
         tripped = [f.name for f in faults if f is not None][:1] == ["band_excursion"]
         assert tripped == (worst[row] > limit)
+
+
+def test_the_monitor_imports_no_bus_and_no_plant():
+    code = (
+        "import sys, rtforce.safety_monitor\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('can', 'bus', 'firmware_model')]\n"
+        "assert not bad, bad\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
