@@ -16,6 +16,7 @@ candidate keeps its whole window, scored (or penalised when it diverges) as befo
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -214,6 +215,7 @@ class SafetyStop:
     time_s: float
 
 
+@functools.cache
 def _wire_command_step() -> float:
     from bus.codec import FrameCodec
     from rtforce.controller_io import voltage_command_step
