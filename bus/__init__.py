@@ -7,6 +7,7 @@ Modules (import what you need; importing ``bus`` itself loads nothing):
 * ``bus.transport``: :func:`open_bus` and :func:`parse_bus_spec` for spec strings such as
   ``socketcan:vcan0``, ``remote:ws://127.0.0.1:PORT`` or ``virtual:NAME``;
   :func:`resolve_auto`.
+* ``bus.frames``: :func:`signal_facts` and :func:`value_names`, frame facts read from the DBC.
 * ``bus.hub``: :class:`Hub`, a python-can-remote server in its own process.
 * ``bus.logging``: :func:`open_bus_log`, python-can's writer by file suffix.
 * ``bus.errors``: :class:`BusError` and its subclasses.
@@ -22,6 +23,8 @@ from typing import Any
 _EXPORTS = {
     "FrameCodec": "bus.codec",
     "FrameReceiver": "bus.codec",
+    "signal_facts": "bus.frames",
+    "value_names": "bus.frames",
     "DecodedFrame": "bus.codec",
     "DEFAULT_DBC": "bus.codec",
     "open_bus": "bus.transport",

@@ -18,6 +18,10 @@ E2E protection follows AUTOSAR profile 2: the CRC-8 (polynomial 0x2F, init 0xFF,
 xor-out 0xFF, as ``cantools.autosar.end_to_end.compute_profile2_crc``) covers payload
 bytes 1..7 followed by one data ID byte, picked by the 4-bit counter from the message's
 16-entry data ID list; the CRC sits in byte 0, the counter in the low nibble of byte 1.
+The DBC declares all of it per message (attributes ``E2ECRCSignal``, ``E2ECounterSignal``,
+``E2EDataIDList``, ``E2ECRCPolynomial``, ``E2ECRCInit``, ``E2ECRCXorOut``), so a reader
+with plain cantools can check a frame; the codec reads the signals and data IDs from
+there and refuses a DBC whose positions or CRC parameters are not profile 2's.
 The DBC loader of cantools does not populate ``Message.autosar.e2e``, so the codec
 fills it from the DBC attributes (cantools' own profile-2 functions then work on these
 messages) and computes the CRC with a 256-entry table built once (~0.5 us; a test keeps
@@ -54,6 +58,7 @@ __all__ = [
     "E2EProtection",
     "FrameCodec",
     "FrameReceiver",
+    "load_dbc",
     "profile2_crc",
 ]
 
@@ -61,6 +66,11 @@ DEFAULT_DBC: Final = Path(__file__).with_name("rtforce.dbc")
 
 E2E_PROFILE_ATTRIBUTE: Final = "E2EProfile"
 E2E_DATA_IDS_ATTRIBUTE: Final = "E2EDataIDList"
+E2E_COUNTER_SIGNAL_ATTRIBUTE: Final = "E2ECounterSignal"
+E2E_CRC_SIGNAL_ATTRIBUTE: Final = "E2ECRCSignal"
+E2E_CRC_POLYNOMIAL_ATTRIBUTE: Final = "E2ECRCPolynomial"
+E2E_CRC_INIT_ATTRIBUTE: Final = "E2ECRCInit"
+E2E_CRC_XOR_OUT_ATTRIBUTE: Final = "E2ECRCXorOut"
 E2E_PROFILE2: Final = "Profile2"
 E2E_NONE: Final = "None"
 
@@ -79,6 +89,8 @@ _CRC_START_BIT: Final = 0
 _CRC_LENGTH: Final = 8
 _COUNTER_START_BIT: Final = 8
 _COUNTER_LENGTH: Final = 4
+_COUNTER_BYTE: Final = _COUNTER_START_BIT // 8
+_COUNTER_MASK: Final = COUNTER_MODULO - 1
 
 SignalValue = int | float | str
 
@@ -271,7 +283,8 @@ class DecodedFrame:
     timestamp: float
 
 
-def _load_dbc(path: Path) -> cantools.database.can.Database:
+def load_dbc(path: str | Path) -> cantools.database.can.Database:
+    """Load a DBC file strictly; :class:`DbcError` names the file when it is missing or malformed."""
     try:
         database = cantools.database.load_file(path, database_format="dbc", strict=True)
     except FileNotFoundError as exc:
@@ -296,14 +309,36 @@ def _attribute_text(message: DbcMessage, name: str) -> str | None:
     return str(value)
 
 
-def _signal_at(message: DbcMessage, start: int, length: int, role: str, path: Path) -> str:
-    for signal in message.signals:
-        if signal.start == start and signal.length == length and not signal.is_signed:
-            return signal.name
-    raise DbcError(
-        f"{path}: message {message.name} is E2E profile 2 protected but has no unsigned "
-        f"{length}-bit {role} signal at start bit {start}"
-    )
+def _named_signal(message: DbcMessage, attribute: str, start: int, length: int, path: Path) -> str:
+    """The signal the ``attribute`` names; profile 2 fixes its ``start`` bit and ``length``."""
+    name = _attribute_text(message, attribute)
+    where = f"{path}: message {message.name} attribute {attribute}"
+    if not name:
+        raise DbcError(f"{where} is missing (profile 2 needs it)")
+    signal = next((signal for signal in message.signals if signal.name == name), None)
+    if signal is None:
+        raise DbcError(f"{where} names {name!r}, which is not a signal of {message.name}")
+    if signal.start != start or signal.length != length or signal.is_signed:
+        raise DbcError(
+            f"{where}: profile 2 puts it at start bit {start}, unsigned, {length} bits; "
+            f"{name!r} is at start bit {signal.start}, {signal.length} bits"
+        )
+    return name
+
+
+def _check_crc_parameters(message: DbcMessage, path: Path) -> None:
+    """The DBC states the CRC-8 parameters for third parties; they must be profile 2's."""
+    for attribute, expected in (
+        (E2E_CRC_POLYNOMIAL_ATTRIBUTE, CRC8_POLYNOMIAL),
+        (E2E_CRC_INIT_ATTRIBUTE, CRC8_INIT),
+        (E2E_CRC_XOR_OUT_ATTRIBUTE, CRC8_XOR_OUT),
+    ):
+        text = _attribute_text(message, attribute)
+        where = f"{path}: message {message.name} attribute {attribute}"
+        if text is None:
+            raise DbcError(f"{where} is missing (profile 2: 0x{expected:02X})")
+        if int(text, 0) != expected:
+            raise DbcError(f"{where} is 0x{int(text, 0):02X}; profile 2 fixes it to 0x{expected:02X}")
 
 
 def _parse_data_ids(text: str | None, message: DbcMessage, path: Path) -> tuple[int, ...]:
@@ -327,9 +362,12 @@ def _read_protection(message: DbcMessage, path: Path) -> E2EProtection | None:
         raise DbcError(f"{path}: message {message.name} has unsupported E2E profile {profile!r}")
     if message.length < 2 or message.is_multiplexed():
         raise DbcError(f"{path}: message {message.name} cannot carry E2E profile 2")
+    _check_crc_parameters(message, path)
     return E2EProtection(
-        counter_signal=_signal_at(message, _COUNTER_START_BIT, _COUNTER_LENGTH, "counter", path),
-        crc_signal=_signal_at(message, _CRC_START_BIT, _CRC_LENGTH, "CRC", path),
+        counter_signal=_named_signal(
+            message, E2E_COUNTER_SIGNAL_ATTRIBUTE, _COUNTER_START_BIT, _COUNTER_LENGTH, path
+        ),
+        crc_signal=_named_signal(message, E2E_CRC_SIGNAL_ATTRIBUTE, _CRC_START_BIT, _CRC_LENGTH, path),
         data_ids=_parse_data_ids(_attribute_text(message, E2E_DATA_IDS_ATTRIBUTE), message, path),
     )
 
@@ -354,7 +392,7 @@ class FrameCodec:
 
     def __init__(self, dbc_path: str | Path = DEFAULT_DBC) -> None:
         self._path = Path(dbc_path)
-        self._database = _load_dbc(self._path)
+        self._database = load_dbc(self._path)
         self._layouts: dict[str, _Layout] = {}
         for message in self._database.messages:
             protection = _read_protection(message, self._path)
@@ -362,6 +400,7 @@ class FrameCodec:
                 _publish_to_cantools(message, protection)
             fast = _FastLayout(message) if _FastLayout.supports(message) else None
             self._layouts[message.name] = _Layout(message, protection, fast)
+        self._by_frame_id = {layout.message.frame_id: layout for layout in self._layouts.values()}
         self._next_counter: dict[str, int] = dict.fromkeys(self._layouts, 0)
 
     @property
@@ -388,6 +427,18 @@ class FrameCodec:
     def protection(self, message_name: str) -> E2EProtection | None:
         """The E2E protection of ``message_name`` (None when unprotected)."""
         return self._layout(message_name).e2e
+
+    def counter_of(self, msg: can.Message) -> int | None:
+        """The E2E counter ``msg`` carries (0..15); None when its message is not protected.
+
+        Raises :class:`UnknownMessageError` for an ID the DBC does not define.
+        """
+        layout = self._by_frame_id.get(msg.arbitration_id)
+        if layout is None:
+            raise UnknownMessageError(f"no message with ID 0x{msg.arbitration_id:X} in {self._path.name}")
+        if layout.e2e is None:
+            return None
+        return msg.data[_COUNTER_BYTE] & _COUNTER_MASK
 
     def _layout(self, message_name: str) -> _Layout:
         try:
@@ -607,7 +658,7 @@ class FrameReceiver:
         counter = None
         lost = 0
         if data_ids is not None:
-            counter = data[1] & 0x0F
+            counter = data[_COUNTER_BYTE] & _COUNTER_MASK
             if profile2_crc(data, data_ids[counter]) != data[0]:
                 channel.crc += 1
                 return None

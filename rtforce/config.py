@@ -16,11 +16,17 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from bus.frames import signal_facts
 from rtforce.errors import ConfigError
 
 __all__ = ["Config", "ConfigError", "load_config", "parse_config"]
 
 Check = Callable[[Any], str | None]
+
+# what the frames of bus/rtforce.dbc carry: the wire quantization defaults and range limits
+_FORCE_FRAME = signal_facts("ForceMeasurement", "force")
+_POSITION_FRAME = signal_facts("ForceMeasurement", "position")
+_COMMAND_FRAME = signal_facts("VoltageCommand", "voltage_cmd")
 
 
 def _range(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False) -> Check:
@@ -114,10 +120,14 @@ class PlantConfig:
 class SensorConfig:
     force_noise_std: float = _spec(0.0, _range(0.0), "force sensor noise, standard deviation (N)")
     force_resolution: float = _spec(
-        1e-4, _range(0.0), "force quantization step (N); 0 = none; 1e-4 = the ForceMeasurement frame's"
+        _FORCE_FRAME.scale,
+        _range(0.0),
+        "force quantization step (N); 0 = none; default: the ForceMeasurement frame's step",
     )
     position_resolution: float = _spec(
-        1e-6, _range(0.0), "encoder quantization step (rad); 1e-6 = the ForceMeasurement frame's"
+        _POSITION_FRAME.scale,
+        _range(0.0),
+        "encoder quantization step (rad); default: the ForceMeasurement frame's step",
     )
     seed: int = _spec(0, _range(0), "seed of the sensor noise")
 
@@ -127,7 +137,9 @@ class DriveConfig:
     voltage_limit: float = _spec(12.0, _range(0.0, 1000.0, open_lo=True), "+-V at the drive (V)")
     slew_rate: float = _spec(0.0, _range(0.0), "max voltage change (V/s); 0 = unlimited")
     command_resolution: float = _spec(
-        1e-3, _range(0.0), "voltage command quantization (V); 0 = none; 1e-3 = the VoltageCommand frame's"
+        _COMMAND_FRAME.scale,
+        _range(0.0),
+        "voltage command quantization (V); 0 = none; default: the VoltageCommand frame's step",
     )
 
 
@@ -238,7 +250,9 @@ class SafetyConfig:
     """The controller's checks on what it receives (docs/safety.md); each trip -> safe state."""
 
     force_limit: float = _spec(
-        100.0, _range(0.0, 838.0, open_lo=True), "|force reading| above this (N) -> sensor_fault"
+        100.0,
+        _range(0.0, _FORCE_FRAME.maximum, open_lo=True),
+        "|force reading| above this (N) -> sensor_fault; at most the ForceMeasurement frame's range",
     )
     stuck_cycles: int = _spec(
         3, _range(1, 100000), "force reading unchanged for this many fresh cycles while the commands..."

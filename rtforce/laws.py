@@ -28,6 +28,7 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
+from bus.frames import value_names
 from rtforce.jit import njit
 
 __all__ = [
@@ -51,7 +52,8 @@ __all__ = [
 ]
 
 MODE_ADAPTIVE, MODE_BANG_UP, MODE_BANG_DOWN, MODE_SAFE = 0, 1, 2, 3
-MODE_NAMES = ("adaptive", "bang_bang_up", "bang_bang_down", "safe")
+#: Names by MODE_* number: the VoltageCommand controller_mode value table of bus/rtforce.dbc.
+MODE_NAMES = value_names("VoltageCommand", "controller_mode")
 
 # impedance coefficient indices: x+ = a11 x + a12 v + b1 e ; v+ = a21 x + a22 v + b2 e
 I_A11, I_A12, I_A21, I_A22, I_B1, I_B2 = range(6)

@@ -10,13 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
-WIRE_TOML = """
+from bus.frames import signal_facts
+
 # the frame quantization of bus/rtforce.dbc, so the simulator sees exactly what the wire carries
+WIRE_TOML = f"""
 [sensor]
-force_resolution = 0.0001
-position_resolution = 1e-6
+force_resolution = {signal_facts("ForceMeasurement", "force").scale!r}
+position_resolution = {signal_facts("ForceMeasurement", "position").scale!r}
 [drive]
-command_resolution = 0.001
+command_resolution = {signal_facts("VoltageCommand", "voltage_cmd").scale!r}
 [runtime]
 lockstep_timeout = 30.0  # generous: the CI VM emulates its CPU
 """

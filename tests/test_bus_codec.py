@@ -568,6 +568,39 @@ def test_bad_e2e_data_ids_are_refused(tmp_path: Path) -> None:
         FrameCodec(bad)
 
 
+@pytest.mark.parametrize(
+    ("old", "new", "refusal"),
+    [
+        ('"E2ECounterSignal" BO_ 256 "command_counter"', '"E2ECounterSignal" BO_ 256 "controller_mode"',
+         r"VoltageCommand attribute E2ECounterSignal: profile 2 puts it at start bit 8"),
+        ('"E2ECRCSignal" BO_ 272 "crc"', '"E2ECRCSignal" BO_ 272 "crc_byte"',
+         r"ForceMeasurement attribute E2ECRCSignal names 'crc_byte'"),
+        ('BA_ "E2ECounterSignal" BO_ 1792 "counter";\n', "",
+         r"ControllerStatus attribute E2ECounterSignal is missing"),
+        ('"E2ECRCPolynomial" BO_ 1808 47', '"E2ECRCPolynomial" BO_ 1808 7',
+         r"PlantStatus attribute E2ECRCPolynomial is 0x07; profile 2 fixes it to 0x2F"),
+    ],
+)  # fmt: skip
+def test_e2e_attributes_that_are_not_profile2_are_refused(
+    tmp_path: Path, old: str, new: str, refusal: str
+) -> None:
+    text = DEFAULT_DBC.read_text()
+    assert old in text
+    bad = tmp_path / "bad_e2e.dbc"
+    bad.write_text(text.replace(old, new))
+    with pytest.raises(DbcError, match=refusal):
+        FrameCodec(bad)
+
+
+def test_counter_of_reads_the_e2e_counter(codec: FrameCodec) -> None:
+    for expected in (5, 6, 7):
+        msg = codec.encode("VoltageCommand", SAMPLES["VoltageCommand"], counter=expected)
+        assert codec.counter_of(msg) == expected
+    assert codec.counter_of(codec.encode("ControllerTelemetry", SAMPLES["ControllerTelemetry"])) is None
+    with pytest.raises(UnknownMessageError, match="0x123"):
+        codec.counter_of(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
+
+
 # --- following a run with cantools ----------------------------------------------------------
 
 
