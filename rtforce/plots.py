@@ -22,7 +22,7 @@ def _pyplot():
 
 
 def _save(fig, path: str | Path) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    """Write the figure into an existing folder (the caller checked or created it)."""
     fig.savefig(path, dpi=120)
     _pyplot().close(fig)
 

@@ -93,12 +93,12 @@ def _row(name: str, gains: tuple[float, float, float], m: dict) -> str:
     )
 
 
-def write_reproduction(out_dir: str | Path = "docs", config: Config | None = None) -> Path:
+def write_reproduction(out_dir: str | Path = "report", config: Config | None = None) -> Path:
     """Run the reproduction and write ``out_dir/reproduction.md`` with figures under figures/."""
     config = config or Config()
     out = Path(out_dir)
     figures = out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
+    (figures / "paper").mkdir(parents=True, exist_ok=True)
     system = build_system(config)
     from rtforce.stability import StabilityGate
 

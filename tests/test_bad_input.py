@@ -31,6 +31,7 @@ def files(tmp_path_factory) -> dict[str, str]:
         "dir": str(d),
         "file": str(d / "file.txt"),
         "under_file": str(d / "file.txt" / "x.json"),
+        "no_folder": str(d / "no-such-folder"),
         "bad_toml": str(d / "bad.toml"),
         "bad_value": str(d / "badval.toml"),
         "binary": str(d / "binary.toml"),
@@ -66,12 +67,16 @@ CASES = [
     (["simulate", *G, "--json", "{dir}"], "is a folder"),
     (["simulate", *G, "--plot", "{under_file}.png"], "not a folder"),
     (["simulate", *G, "--plot", "{dir}/x.xyz"], "suffix picks the format"),
+    (["simulate", *G, "--plot", "{no_folder}/x.png"], "no such folder"),
+    (["simulate", *G, "--json", "{no_folder}/x.json"], "no such folder"),
     # tune
     (["tune"], "--offline"),
     (["tune", "--offline", "--seed", "-1"], "--seed must be >= 0"),
     (["tune", "--offline", "--seed", "x"], "invalid int value"),
     (["tune", "--offline", "--json", "{under_file}"], "not a folder"),
     (["tune", "--offline", "--plot", "{dir}/x.txt"], "suffix picks the format"),
+    (["tune", "--offline", "--plot", "{no_folder}/x.png"], "no such folder"),
+    (["tune", "--offline", "--json", "{no_folder}/x.json"], "no such folder"),
     (["tune", "--offline", "--config", "{bad_value}"], "[pso] particles"),
     # report
     (["report", "--out", "{file}"], "a file of that name exists"),
@@ -93,6 +98,7 @@ CASES = [
     (["plant", *VB, "--faults", "drop=2"], "fault spec item 'drop=2'"),
     (["plant", *VB, "--report-json", "{under_file}"], "not a folder"),
     (["plant", *VB, "--report-json", "{dir}"], "is a folder"),
+    (["plant", *VB, "--report-json", "{no_folder}/p.json"], "no such folder"),
     (["plant", *VB, "--mode", "fast"], "invalid choice"),
     (["plant", *VB, "--config", "{bad_toml}"], "invalid TOML"),
     # control
@@ -102,6 +108,7 @@ CASES = [
     (["control", *VB, "--duration", "-1"], "finite number > 0"),
     (["control", *VB, "--duration", "1e9"], "at most 3600"),
     (["control", *VB, "--json", "{under_file}"], "not a folder"),
+    (["control", *VB, "--json", "{no_folder}/c.json"], "no such folder"),
     (["control", *VB, "--dbc", "/nonexistent.dbc"], "DBC file not found"),
     (["control", *VB, "--faults", "x"], "not KEY=VALUE"),
     (["control", *VB, "--config", "{bad_value}"], "[pso] particles"),
@@ -137,6 +144,31 @@ def test_every_bad_argument_exits_2_with_one_clear_line(files, capsys, args, fra
     assert "Traceback" not in err
     last = err.strip().splitlines()[-1]
     assert last.startswith("rtforce"), last
+
+
+def test_a_refused_output_path_creates_no_folder(files, capsys):
+    for option, name in (("--plot", "x.png"), ("--json", "x.json")):
+        assert main(["simulate", *G, option, f"{files['no_folder']}/deeper/{name}"]) == 2
+    assert not Path(files["no_folder"]).exists()
+    capsys.readouterr()
+
+
+def test_bench_refuses_an_output_in_a_missing_folder_before_it_runs(files, capsys):
+    assert main(["bench", "--bus", "virtual:x", "--json", f"{files['no_folder']}/b.json"]) == 2
+    assert "no such folder" in capsys.readouterr().err
+
+
+def test_hil_help_lists_the_hub_bus(capsys):
+    with pytest.raises(SystemExit):
+        main(["hil", "--help"])
+    assert "auto|hub|SPEC" in capsys.readouterr().out
+
+
+def test_report_writes_to_a_folder_of_its_own_not_docs():
+    from rtforce.cli.main import _build_parser
+
+    assert _build_parser().parse_args(["report"]).out == "report"
+    assert _build_parser().parse_args(["report", "--out", "docs"]).out == "docs"
 
 
 # ------------------------------------------------------------ configuration

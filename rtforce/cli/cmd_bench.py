@@ -7,7 +7,7 @@ import argparse
 import math
 import sys
 
-from rtforce.cli.common import add_config_argument, config_from_args, write_json
+from rtforce.cli.common import add_config_argument, check_output_file, config_from_args, write_json
 from rtforce.errors import RtforceError, UsageError
 
 __all__ = ["register"]
@@ -63,6 +63,8 @@ def _run(args: argparse.Namespace) -> int:
     targets = parse_bus_argument(args.bus)
     if args.plot and not args.plot.lower().endswith(".png"):
         raise UsageError(f"--plot: expected a .png path, got {args.plot!r}")
+    check_output_file(args.plot, "--plot")
+    check_output_file(args.json, "--json")
     try:
         document, runs = run_bench(config, targets, rates, duration, progress=_progress)
     except BusError as err:

@@ -1,4 +1,8 @@
-"""``rtforce report``: regenerate docs/reproduction.md and its figures."""
+"""``rtforce report``: the paper reproduction (reproduction.md and its figures) into a folder.
+
+The folder is the user's (default ``./report``); ``--out docs`` regenerates the repository's
+docs/reproduction.md.
+"""
 
 from __future__ import annotations
 
@@ -10,8 +14,13 @@ __all__ = ["register"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("report", help="regenerate the paper reproduction report")
-    parser.add_argument("--out", default="docs", metavar="DIR", help="output folder (default: docs)")
+    parser = subparsers.add_parser("report", help="write the paper reproduction report into a folder")
+    parser.add_argument(
+        "--out",
+        default="report",
+        metavar="DIR",
+        help="folder for reproduction.md and figures/ (default: ./report; --out docs regenerates docs/)",
+    )
     add_config_argument(parser)
     parser.set_defaults(handler=_run)
 

@@ -57,7 +57,10 @@ def check_gains(gains: tuple[float, float, float], config: Config, option: str =
 
 
 def check_output_file(path: str | None, option: str, suffixes: tuple[str, ...] | None = None) -> None:
-    """Before any work: ``path`` ('-' = stdout) can be written, or UsageError naming ``option``."""
+    """Before any work: ``path`` ('-' = stdout) can be written, or UsageError naming ``option``.
+
+    The folder must exist already: like ``cp`` or ``tee``, a file option never creates folders.
+    """
     if path is None or path == "-":
         return
     target = Path(path)
@@ -70,6 +73,8 @@ def check_output_file(path: str | None, option: str, suffixes: tuple[str, ...] |
         if parent.exists():
             if not parent.is_dir():
                 raise UsageError(f"{option}: cannot write {path}: {parent} is not a folder")
+            if parent != folder:
+                raise UsageError(f"{option}: cannot write {path}: no such folder {folder}")
             if not os.access(parent, os.W_OK | os.X_OK):
                 raise UsageError(f"{option}: cannot write {path}: {parent} is not writable")
             return
@@ -127,8 +132,9 @@ def write_json(path: str, payload: dict[str, Any]) -> None:
         sys.stdout.write(text + "\n")
         return
     try:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(text + "\n", encoding="utf-8")
+    except FileNotFoundError:
+        raise UsageError(f"cannot write {path}: no such folder {Path(path).parent}") from None
     except OSError as err:
         raise UsageError(f"cannot write {path}: {err.strerror}") from None
 
