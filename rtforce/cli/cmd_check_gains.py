@@ -165,6 +165,8 @@ def _print_verdict(verdict, decay_rate: float) -> None:
                 f"phase margin {verdict.pc_phase_margin_deg:.2f} deg"
             )
             rows.append(("python-control", pc + " (not a certificate)"))
+        elif not verdict.spectral_radius < 1.0:
+            rows.append(("python-control", "no margins: the closed loop is unstable"))
     solver = f"in {verdict.solver}" if verdict.solver else "no solve"
     rows.append(("time", f"{verdict.solve_ms:.1f} ms {solver}, {verdict.check_ms:.1f} ms in all"))
     for label, text in rows:

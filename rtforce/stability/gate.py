@@ -55,7 +55,8 @@ class Verdict:
     ``gamma`` is the certified bound on ||S||_inf (inf when none was proved) and the three margins
     follow from it: modulus 1/gamma, gain gamma/(gamma-1), phase 2 asin(1/(2 gamma)). ``solve_ms``
     is the time in cvxpy and the solver (0 when the pre-filter answered), ``check_ms`` the whole
-    check. The ``pc_`` fields are python-control's margins of the same loop (NaN when not computed).
+    check. The ``pc_`` fields are python-control's margins of the same loop, with its sign (NaN when
+    not computed, and when the closed loop is unstable: spectral radius >= 1).
     """
 
     accepted: bool
@@ -156,7 +157,8 @@ class StabilityGate:
         loop = self.loop(*gains, k_env=k_env)
         balanced = balance(loop)
         radius = balanced.spectral_radius()
-        pc = classical_margins(loop) if cross_check else None
+        # margins of an unstable closed loop mislead (python-control may call them positive): null
+        pc = classical_margins(loop) if cross_check and radius < 1.0 else None
         if not radius < self.rho:
             what = "unstable" if not radius < 1.0 else "too slow"
             reason = f"{what}: spectral radius {radius:.7f} >= rho {self.rho:.7f} (at k_env {k_env:g})"

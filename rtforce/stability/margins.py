@@ -7,6 +7,9 @@ the state ``applied_voltage`` (w_{k+1} = u_k), and the ZOH plant. python-control
 (``method="frd"``, crossings refined by interpolation): its polynomial method falls back to the
 same anyway, warning about badly conditioned coefficients (the current pole sits at z ~ 1e-4
 next to modes at z ~ 0.9998).
+
+The margins keep python-control's sign (a negative phase margin: the crossover is past -180 deg).
+They describe a stable closed loop only; the gate does not report them for an unstable one.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ class ClassicalMargins:
 
     gain_margin: float  # smallest gain-increase margin (> 1), inf if the plot never crosses beyond
     gain_margins: tuple[float, ...]
-    phase_margin_deg: float  # smallest |phase margin| over the gain crossovers, inf if none
+    phase_margin_deg: float  # at the crossover nearest to -180 deg, python-control's sign; inf if none
     modulus_margin: float  # min |1 + L|, i.e. 1 / ||S||_inf on the grid
     crossover_rad_s: float
 
@@ -74,7 +77,7 @@ def classical_margins(loop: ClosedLoop) -> ClassicalMargins:
         modulus = min(modulus, float(np.min(sms)))
     if len(pms):
         index = int(np.argmin(np.abs(pms)))
-        phase, crossover = float(abs(pms[index])), float(np.atleast_1d(wgc)[index])
+        phase, crossover = float(pms[index]), float(np.atleast_1d(wgc)[index])
     else:
         phase, crossover = math.inf, math.nan
     return ClassicalMargins(
