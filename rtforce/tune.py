@@ -12,12 +12,30 @@ from rtforce.pso import ParticleSwarm, bounds_of
 from rtforce.simulate import LoopState, swarm_fitness
 from rtforce.system import ControlSystem
 
-__all__ = ["Screen", "TuneResult", "tune_offline"]
+__all__ = ["Screen", "TuneResult", "fitness_note", "tune_offline"]
 
 # A screen takes the swarm's positions (particles x 3) and returns which may be applied; the
 # stability gate is one. A screened-out particle is scored with the configured penalty.
 Screen = Callable[[np.ndarray], np.ndarray]
 Progress = Callable[[int, int, float], None]
+
+
+_FITNESS_NOTES = {
+    "chained": (
+        "windows chained: each window after the first starts where the previous particle's left the "
+        "loop, as in the paper's online learning, so best_fitness scores the best gains after another "
+        "particle's window; rtforce simulate starts from rest and can score the same gains differently"
+    ),
+    "from_rest": (
+        "windows from rest: each particle's window starts from rest, as rtforce simulate does, so "
+        "best_fitness is what rtforce simulate reports for the same gains and configuration"
+    ),
+}
+
+
+def fitness_note(evaluation: str) -> str:
+    """Why a tuned fitness does (chained) or does not (from_rest) differ from ``simulate``'s."""
+    return _FITNESS_NOTES[evaluation]
 
 
 @dataclass
@@ -30,12 +48,15 @@ class TuneResult:
     wall_s: float
     positions: list[np.ndarray] = field(default_factory=list, repr=False)
     fitness: list[np.ndarray] = field(default_factory=list, repr=False)
+    evaluation: str = "chained"  # [pso] evaluation: "chained" or "from_rest"
 
     def to_json(self) -> dict:
         mass, spring, damper = self.best
         return {
             "best": {"mass": mass, "spring": spring, "damper": damper},
             "best_fitness": self.best_fitness,
+            "evaluation": self.evaluation,
+            "fitness_note": fitness_note(self.evaluation),
             "history": self.history,
             "evaluations": self.evaluations,
             "rejected": self.rejected,
@@ -52,15 +73,15 @@ def tune_offline(
 ) -> TuneResult:
     """Run the whole PSO offline; ``progress(iteration, iterations, best_fitness)`` per iteration.
 
-    With ``[pso] evaluation = "from_rest"`` (default) each particle's window starts from rest
-    (online, the supervisor lets the loop settle under the incumbent gains first). With
-    ``"chained"`` the windows run back to back from the state the previous one left, exactly as
-    an online learning period without settling; a screened-out particle takes no window.
+    With ``[pso] evaluation = "chained"`` (default) the windows run back to back from the state
+    the previous one left, exactly as an online learning period without settling; a screened-out
+    particle takes no window. With ``"from_rest"`` each particle's window starts from rest
+    (online, the supervisor lets the loop settle under the incumbent gains first), as ``simulate``.
     """
     pso_config = system.config.pso
     swarm = ParticleSwarm(bounds_of(pso_config), pso_config, seed=seed)
     start = time.perf_counter()
-    result = TuneResult((0.0, 0.0, 0.0), np.inf, [], 0, 0, 0.0)
+    result = TuneResult((0.0, 0.0, 0.0), np.inf, [], 0, 0, 0.0, evaluation=pso_config.evaluation)
     online = LoopState() if pso_config.evaluation == "chained" else None
     windows = 0
     while not swarm.done:

@@ -66,6 +66,7 @@ def _run(args: argparse.Namespace) -> int:
             f"fitness {payload['best_fitness']:.6g}  ({payload['evaluations']} evaluations, "
             f"{payload['rejected']} rejected by the gate, {payload['wall_s']:.2f} s)"
         )
+        print(f"  {payload['fitness_note']} ([pso] evaluation = {payload['evaluation']})")
     if args.plot:
         from rtforce.plots import plot_convergence
 
