@@ -420,6 +420,13 @@ def _build_report(
         report["samples"] = samples
     report["frames"] = controller.frames if controller else {}
     report["faults"] = _faults(controller, interrupted, plant_rc, controller_rc)
+    if tune is None:
+        gains = options.gains or config.gains.initial
+        report["gains"] = dict(zip(("mass", "spring", "damper"), gains, strict=True))
+    if "fitness" in report:
+        report["fitness_partial"] = bool(report["faults"])
+        if report["faults"]:
+            report["fitness_note"] = _partial_fitness_note(report["faults"][0], len(tracked["force"]), config)
     report["loop"] = controller.loop if controller else {}
     report["controller_stopped_ns"] = controller.stopped_ns if controller else 0
     report["controller_stalls"] = controller.stalls if controller else []
@@ -436,6 +443,12 @@ def _build_report(
             "history": tune.history,
         }
     return report
+
+
+def _partial_fitness_note(fault: dict, tracked_samples: int, config: Config) -> str:
+    """Why the fitness covers only the samples before a stop."""
+    seconds = tracked_samples * config.loop.ts
+    return f"partial: stopped by {fault['source']} {fault['fault']} after {seconds:.3g} s of tracking"
 
 
 def _faults(
@@ -476,7 +489,7 @@ def _write_outputs(report_dir: Path, report: dict, segments: list[SegmentResult]
     _write_traces(report_dir / "traces.csv", segments, config.loop.ts)
     _write_atomic(report_dir / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     if segments:
-        _plot(report_dir / "force.png", segments, config)
+        _plot(report_dir / "force.png", segments, config, report)
 
 
 def host_stall(report: dict, config: Config) -> str | None:
@@ -543,11 +556,26 @@ def _write_traces(path: Path, segments: list[SegmentResult], ts: float) -> None:
     os.replace(partial, path)
 
 
-def _plot(path: Path, segments: list[SegmentResult], config: Config) -> None:
-    from rtforce.plots import plot_response
+def _plot(path: Path, segments: list[SegmentResult], config: Config, report: dict) -> None:
+    """The force as the controller received it, titled with the run, its stops marked."""
+    from rtforce.plots import plot_response, response_title
     from rtforce.simulate import SwarmTraces
 
     traces = _concatenate(segments)
+    if "tune" in report:
+        gains = "tuned online, best " + ", ".join(f"{v:.4g}" for v in report["tune"]["best"].values())
+    else:
+        gains = ", ".join(f"{v:g}" for v in report["gains"].values())
+    title = response_title(
+        "hil (force as the controller received it)",
+        gains,
+        bus=report["bus"],
+        mode=report["mode"],
+        fitness=report.get("fitness"),
+        note=report.get("fitness_note"),
+    )
+    stop_s = len(traces["force"]) * config.loop.ts
+    events = [(stop_s, f"stopped: {fault['fault']}") for fault in report["faults"][:1]]
     plot_response(
         SwarmTraces(
             traces["force"][None, :],
@@ -558,6 +586,7 @@ def _plot(path: Path, segments: list[SegmentResult], config: Config) -> None:
             config.loop.ts,
         ),
         path,
-        title="HIL run: force as the controller received it",
+        title=title,
         band=config.hybrid.band,
+        events=events,
     )

@@ -14,7 +14,7 @@ import numpy as np
 from rtforce.config import Config
 from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
 
-__all__ = ["fitness", "metrics_to_json", "tracking_metrics", "tracking_metrics_of"]
+__all__ = ["beyond_band_after_entry", "fitness", "metrics_to_json", "tracking_metrics", "tracking_metrics_of"]
 
 SETTLING_FRACTION = 0.02  # settling band: 2 % of the step size
 
@@ -41,16 +41,22 @@ def _segments(reference: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
 
 
+def beyond_band_after_entry(abs_error: np.ndarray, reference: np.ndarray, band: float) -> np.ndarray:
+    """True where |e| is beyond ``band`` (or not finite) after the first in-band sample of its
+    reference segment: the band excursions, per row of ``abs_error`` (particles x samples)."""
+    abs_error = np.atleast_2d(abs_error)
+    beyond = np.zeros(abs_error.shape, dtype=bool)
+    for start, end in _segments(reference):
+        inside = abs_error[:, start:end] <= band
+        beyond[:, start:end] = np.maximum.accumulate(inside, axis=1) & ~inside
+    return beyond
+
+
 def _excursion_after_entry(abs_error: np.ndarray, reference: np.ndarray, band: float) -> np.ndarray:
     """Largest |e| - band after the first in-band sample of each reference segment (0 if held)."""
-    worst = np.zeros(abs_error.shape[0])
-    for start, end in _segments(reference):
-        seg = abs_error[:, start:end]
-        inside = seg <= band
-        entered = np.maximum.accumulate(inside, axis=1)
-        beyond = np.where(entered, np.nan_to_num(seg - band, nan=np.inf), 0.0)
-        worst = np.maximum(worst, np.max(np.maximum(beyond, 0.0), axis=1))
-    return worst
+    beyond = beyond_band_after_entry(abs_error, reference, band)
+    excess = np.where(beyond, np.nan_to_num(abs_error - band, nan=np.inf), 0.0)
+    return np.max(excess, axis=1, initial=0.0)
 
 
 def _step_response(force: np.ndarray, reference: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:

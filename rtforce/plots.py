@@ -8,8 +8,31 @@ from pathlib import Path
 import numpy as np
 
 from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
+from rtforce.metrics import beyond_band_after_entry
 
-__all__ = ["plot_comparison", "plot_convergence", "plot_response"]
+__all__ = ["plot_comparison", "plot_convergence", "plot_response", "response_title"]
+
+#: (time in s, label): a fault, a stop or a divergence, drawn as a vertical line on the force plot
+PlotEvent = tuple[float, str]
+
+
+def response_title(
+    command: str,
+    gains: str,
+    *,
+    bus: str,
+    mode: str,
+    fitness: float | None,
+    note: str | None = None,
+) -> str:
+    """The force plot's title: which run (gains, bus, mode) and how it scored.
+
+    ``note`` qualifies the fitness, e.g. "partial: stopped by sensor_fault after 1.2 s".
+    """
+    score = "fitness n/a" if fitness is None else f"fitness {fitness:.6g}"
+    if note:
+        score += f" ({note})"
+    return f"{command}: M, K, B = {gains}\nbus: {bus}  |  mode: {mode}  |  {score}"
 
 
 def _pyplot():
@@ -27,24 +50,50 @@ def _save(fig, path: str | Path) -> None:
     _pyplot().close(fig)
 
 
-def plot_response(traces, path: str | Path, *, title: str, band: float, row: int = 0) -> None:
-    """Force vs reference with the band, the voltage command, and where bang-bang acted."""
+def plot_response(
+    traces,
+    path: str | Path,
+    *,
+    title: str,
+    band: float,
+    row: int = 0,
+    events: Sequence[PlotEvent] = (),
+) -> None:
+    """Force vs reference with the band, the voltage command, where bang-bang acted, the band
+    excursions (beyond the band after entering it for a reference value) and ``events``."""
     plt = _pyplot()
     t = np.arange(traces.force.shape[1]) * traces.ts
-    fig, (ax_f, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(9, 6), height_ratios=[2, 1])
+    fig, (ax_f, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(11, 6.5), height_ratios=[2, 1])
     ref = traces.reference
+    force = traces.force[row]
     ax_f.fill_between(t, ref - band, ref + band, color="tab:green", alpha=0.15, label=f"±{band:g} N band")
     ax_f.plot(t, ref, "k--", lw=1, label="reference")
-    ax_f.plot(t, traces.force[row], lw=1.2, label="force")
+    ax_f.plot(t, force, lw=1.2, label="force")
+    excursion = beyond_band_after_entry(np.abs(ref - force), ref, band)[0] & np.isfinite(force)
+    if excursion.any():  # shaded where they last, dotted so that a single sample shows too
+        ax_f.fill_between(
+            t, 0, 1, where=excursion, transform=ax_f.get_xaxis_transform(),
+            color="tab:red", alpha=0.2, lw=0,
+        )  # fmt: skip
+        ax_f.plot(t[excursion], force[excursion], ".", ms=3, color="tab:red", label="band excursion")
+    for time_s, label in events:
+        for ax in (ax_f, ax_u):
+            ax.axvline(time_s, color="tab:purple", lw=1.2, ls=":")
+        left = time_s > 0.5 * t[-1]  # the label stays inside the axes
+        ax_f.annotate(
+            label, (time_s, 1.0), xycoords=("data", "axes fraction"), xytext=(-4 if left else 4, -4),
+            textcoords="offset points", ha="right" if left else "left", va="top", fontsize=9,
+            color="tab:purple", backgroundcolor="white",
+        )  # fmt: skip
     ax_f.set_ylabel("force (N)")
-    ax_f.legend(loc="upper right")
-    ax_f.set_title(title)
+    ax_f.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    ax_f.set_title(title, fontsize=10)
     ax_u.plot(t, traces.command[row], lw=0.8, label="command")
     bang = (traces.mode[row] == MODE_BANG_UP) | (traces.mode[row] == MODE_BANG_DOWN)
     ax_u.plot(t[bang], traces.command[row][bang], ".", ms=2, color="tab:red", label="bang-bang")
     ax_u.set_ylabel("voltage (V)")
     ax_u.set_xlabel("time (s)")
-    ax_u.legend(loc="upper right")
+    ax_u.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
     _save(fig, path)
 

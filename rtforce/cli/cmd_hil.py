@@ -112,7 +112,8 @@ def _summary(report: dict, folder: Path) -> None:
     )
     for key in ("fitness", "max_abs_error", "max_excursion_beyond_band_after_entry", "bang_bang_fraction"):
         if key in report:
-            print(f"  {key:40s} {report[key]}")
+            note = f"  ({report['fitness_note']})" if key == "fitness" and "fitness_note" in report else ""
+            print(f"  {key:40s} {report[key]}{note}")
     if "tune" in report:
         best = report["tune"]["best"]
         print(

@@ -43,20 +43,43 @@ def _run(args: argparse.Namespace) -> int:
     system = build_system(config, hybrid=False if args.no_hybrid else None)
     result = simulate(system, gains, args.duration)
     metrics = metrics_to_json(result["metrics"])
+    hybrid = not args.no_hybrid and config.hybrid.enabled
     if args.json:
         write_json(args.json, metrics)
     if args.json != "-":
-        _print_summary(gains, metrics, hybrid=not args.no_hybrid and config.hybrid.enabled)
+        _print_summary(gains, metrics, hybrid=hybrid)
     if args.plot:
-        from rtforce.plots import plot_response
-
-        try:
-            plot_response(
-                result["traces"], args.plot, title=f"M, K, B = {args.gains}", band=config.hybrid.band
-            )
-        except OSError as err:
-            raise UsageError(f"--plot: cannot write {args.plot}: {err.strerror}") from None
+        _plot(args.plot, result["traces"], gains, metrics, config, hybrid=hybrid)
     return 0
+
+
+def _plot(
+    path: str, traces, gains: tuple[float, float, float], metrics: dict, config, *, hybrid: bool
+) -> None:
+    """Force plot titled with the gains, the (absent) bus, the mode and the fitness; a divergence
+    (the simulator stops the particle there) is marked and labels the fitness as the penalty."""
+    import numpy as np
+
+    from rtforce.plots import plot_response, response_title
+
+    stopped = np.flatnonzero(~np.isfinite(traces.force[0]))
+    events, note = [], None
+    if stopped.size:
+        at = stopped[0] * traces.ts
+        events.append((at, f"diverged: |F| > {config.fitness.divergence_force:g} N"))
+        note = f"the penalty: diverged at {at:.3g} s"
+    title = response_title(
+        "simulate",
+        ", ".join(f"{g:g}" for g in gains),
+        bus="none (offline simulator)",
+        mode=f"offline, hybrid {'on' if hybrid else 'off'}",
+        fitness=metrics["fitness"],
+        note=note,
+    )
+    try:
+        plot_response(traces, path, title=title, band=config.hybrid.band, events=events)
+    except OSError as err:
+        raise UsageError(f"--plot: cannot write {path}: {err.strerror}") from None
 
 
 def _print_summary(gains: tuple[float, float, float], metrics: dict, *, hybrid: bool) -> None:
