@@ -16,9 +16,9 @@ import numpy as np
 
 from rtforce.core.config import Config
 from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
-from rtforce.safety_monitor import max_excursion_after_entry
+from rtforce.safety_monitor import excursions_after_entry, max_excursion_after_entry
 
-__all__ = ["fitness", "metrics_to_json", "tracking_metrics", "tracking_metrics_of"]
+__all__ = ["beyond_band_after_entry", "fitness", "metrics_to_json", "tracking_metrics", "tracking_metrics_of"]
 
 SETTLING_FRACTION = 0.02  # settling band: 2 % of the step size
 
@@ -43,6 +43,12 @@ def _segments(reference: np.ndarray) -> list[tuple[int, int]]:
     starts = np.concatenate(([0], np.flatnonzero(np.diff(reference) != 0.0) + 1))
     ends = np.concatenate((starts[1:], [len(reference)]))
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def beyond_band_after_entry(abs_error: np.ndarray, reference: np.ndarray, band: float) -> np.ndarray:
+    """True where |e| is beyond ``band`` (or not finite) after the first in-band sample of its
+    reference segment: the band excursions, per row of ``abs_error`` (particles x samples)."""
+    return excursions_after_entry(abs_error, reference, band) > 0.0
 
 
 def _step_response(force: np.ndarray, reference: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:

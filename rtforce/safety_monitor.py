@@ -92,22 +92,25 @@ def band_excursion_step(watch: np.ndarray, reference: float, abs_error: float, b
 
 
 @njit
-def _max_excursions(abs_error: np.ndarray, reference: np.ndarray, band: float, out: np.ndarray) -> None:
+def _excursions(abs_error: np.ndarray, reference: np.ndarray, band: float, out: np.ndarray) -> None:
     watch = np.empty(2)
     for row in range(abs_error.shape[0]):
         watch[0], watch[1] = math.nan, 0.0
-        worst = 0.0
         for k in range(abs_error.shape[1]):
-            worst = max(worst, band_excursion_step(watch, reference[k], abs_error[row, k], band))
-        out[row] = worst
+            out[row, k] = band_excursion_step(watch, reference[k], abs_error[row, k], band)
+
+
+def excursions_after_entry(abs_error: np.ndarray, reference: np.ndarray, band: float) -> np.ndarray:
+    """Per sample of ``abs_error`` (particles x samples): :func:`band_excursion_step` (N)."""
+    abs_error = np.atleast_2d(np.asarray(abs_error, dtype=float))
+    out = np.zeros(abs_error.shape)
+    _excursions(abs_error, np.asarray(reference, dtype=float), float(band), out)
+    return out
 
 
 def max_excursion_after_entry(abs_error: np.ndarray, reference: np.ndarray, band: float) -> np.ndarray:
     """Per row of ``abs_error`` (particles x samples): the largest :func:`band_excursion_step` (N)."""
-    abs_error = np.atleast_2d(np.asarray(abs_error, dtype=float))
-    out = np.zeros(abs_error.shape[0])
-    _max_excursions(abs_error, np.asarray(reference, dtype=float), float(band), out)
-    return out
+    return np.max(excursions_after_entry(abs_error, reference, band), axis=1, initial=0.0)
 
 
 class SafetyMonitor:

@@ -9,7 +9,7 @@ import sys
 
 from rtforce.cli.common import add_config_argument, config_from_args
 from rtforce.core.errors import RtforceError, UsageError
-from rtforce.core.node_io import write_json
+from rtforce.core.node_io import check_output_file, write_json
 
 __all__ = ["register"]
 
@@ -64,6 +64,8 @@ def _run(args: argparse.Namespace) -> int:
     targets = parse_bus_argument(args.bus)
     if args.plot and not args.plot.lower().endswith(".png"):
         raise UsageError(f"--plot: expected a .png path, got {args.plot!r}")
+    check_output_file(args.plot, "--plot")
+    check_output_file(args.json, "--json")
     try:
         document, runs = run_bench(config, targets, rates, duration, progress=_progress)
     except BusError as err:

@@ -17,7 +17,11 @@ __all__ = ["register"]
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("hil", help="hardware-in-the-loop run over CAN, optionally tuning online")
     parser.add_argument(
-        "--bus", default="auto", metavar="auto|SPEC", help="auto = vcan0 if present, else a local hub"
+        "--bus",
+        default="auto",
+        metavar="auto|hub|SPEC",
+        help="auto = vcan0 if present, else a local hub; hub = always a local python-can-remote hub; "
+        "SPEC = socketcan:vcan0, remote:ws://127.0.0.1:PORT, ... (default: auto)",
     )
     parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument(
@@ -108,7 +112,8 @@ def _summary(report: dict, folder: Path) -> None:
     )
     for key in ("fitness", "max_abs_error", "max_excursion_beyond_band_after_entry", "bang_bang_fraction"):
         if key in report:
-            print(f"  {key:40s} {report[key]}")
+            note = f"  ({report['fitness_note']})" if key == "fitness" and "fitness_note" in report else ""
+            print(f"  {key:40s} {report[key]}{note}")
     if "tune" in report:
         best = report["tune"]["best"]
         print(
