@@ -49,6 +49,7 @@ from cantools.database.can.message import Message as DbcMessage
 from cantools.database.namedsignalvalue import NamedSignalValue
 
 from bus.errors import BusSpecError, DbcError, FrameEncodeError, UnknownMessageError
+from bus.frames import DEFAULT_DBC, load_dbc
 
 __all__ = [
     "COUNTER_MODULO",
@@ -62,7 +63,6 @@ __all__ = [
     "profile2_crc",
 ]
 
-DEFAULT_DBC: Final = Path(__file__).with_name("rtforce.dbc")
 
 E2E_PROFILE_ATTRIBUTE: Final = "E2EProfile"
 E2E_DATA_IDS_ATTRIBUTE: Final = "E2EDataIDList"
@@ -281,19 +281,6 @@ class DecodedFrame:
     counter: int | None
     lost: int
     timestamp: float
-
-
-def load_dbc(path: str | Path) -> cantools.database.can.Database:
-    """Load a DBC file strictly; :class:`DbcError` names the file when it is missing or malformed."""
-    try:
-        database = cantools.database.load_file(path, database_format="dbc", strict=True)
-    except FileNotFoundError as exc:
-        raise DbcError(f"DBC file not found: {path}") from exc
-    except Exception as exc:  # cantools raises many kinds for a malformed file
-        raise DbcError(f"cannot load DBC file {path}: {exc}") from exc
-    if not isinstance(database, cantools.database.can.Database):
-        raise DbcError(f"DBC file {path} does not describe a CAN database")
-    return database
 
 
 def _attribute_text(message: DbcMessage, name: str) -> str | None:

@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
 
 import cantools
 
-from bus.codec import DEFAULT_DBC, load_dbc
 from bus.errors import DbcError, UnknownMessageError
 
-__all__ = ["SignalFacts", "signal_facts", "value_names"]
+__all__ = ["DEFAULT_DBC", "SignalFacts", "load_dbc", "signal_facts", "value_names"]
+
+DEFAULT_DBC: Final = Path(__file__).with_name("rtforce.dbc")
 
 
 @dataclass(frozen=True, slots=True)
@@ -26,6 +29,19 @@ class SignalFacts:
     minimum: float
     maximum: float
     unit: str
+
+
+def load_dbc(path: str | Path) -> cantools.database.can.Database:
+    """Load a DBC file strictly; :class:`DbcError` names the file when it is missing or malformed."""
+    try:
+        database = cantools.database.load_file(path, database_format="dbc", strict=True)
+    except FileNotFoundError as exc:
+        raise DbcError(f"DBC file not found: {path}") from exc
+    except Exception as exc:  # cantools raises many kinds for a malformed file
+        raise DbcError(f"cannot load DBC file {path}: {exc}") from exc
+    if not isinstance(database, cantools.database.can.Database):
+        raise DbcError(f"DBC file {path} does not describe a CAN database")
+    return database
 
 
 @functools.cache

@@ -18,11 +18,12 @@ from typing import Any
 import can
 
 from bus.codec import FrameCodec, FrameReceiver
+from bus.frames import signal_facts
 from rtforce.core.config import Config
 from rtforce.core.runtime import LoopStatistics
 from rtforce.laws import MODE_NAMES, MODE_SAFE
 
-__all__ = ["ControllerIO", "command_counter", "voltage_command_step"]
+__all__ = ["ControllerIO", "voltage_command_step"]
 
 _NS = 1_000_000_000
 _SAFE_REPEATS = 3
@@ -41,15 +42,9 @@ _STATUS_FAULT = {  # a controller fault -> ControllerStatus.fault_code (DBC Faul
 }
 
 
-def command_counter(msg: can.Message) -> int:
-    """The E2E counter of an encoded frame (profile 2: the low nibble of byte 1)."""
-    # the codec will read this from the DBC; until then the profile's layout, restated here
-    return msg.data[1] & 0x0F
-
-
-def voltage_command_step(codec: FrameCodec) -> float:
+def voltage_command_step() -> float:
     """The VoltageCommand frame's resolution (V): what a command is rounded to on the wire."""
-    return float(codec.message("VoltageCommand").get_signal_by_name("voltage_cmd").scale)
+    return signal_facts("VoltageCommand", "voltage_cmd").scale
 
 
 class ControllerIO:
@@ -160,7 +155,7 @@ class ControllerIO:
         signals["voltage_cmd"] = voltage
         signals["controller_mode"] = MODE_NAMES[mode]
         msg = self.codec.encode("VoltageCommand", signals)
-        counter = command_counter(msg)
+        counter = self.codec.counter_of(msg)
         self.last_command_msg = msg
         self.bus.send(msg)
         self._send_ns[counter] = time.monotonic_ns()

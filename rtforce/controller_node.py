@@ -66,7 +66,7 @@ class ControllerNode:
         self.monitor = SafetyMonitor(
             config,
             force_per_volt=self.system.force_per_volt,
-            command_step=voltage_command_step(self.io.codec),
+            command_step=voltage_command_step(),
         )
         self.period_ns = round(_NS / config.loop.rate_hz)
         self.stalls = StallLog(threshold_ns=3 * self.period_ns)

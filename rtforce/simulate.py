@@ -218,21 +218,24 @@ class SafetyStop:
 
 @functools.cache
 def _wire_command_step() -> float:
-    from bus.codec import FrameCodec
-    from rtforce.controller_io import voltage_command_step
+    from bus.frames import signal_facts
 
-    return voltage_command_step(FrameCodec())
+    return signal_facts("VoltageCommand", "voltage_cmd").scale
 
 
 def first_safety_stop(system: ControlSystem, traces: SwarmTraces, row: int = 0) -> SafetyStop | None:
     """The first cycle of ``traces[row]`` at which the live loop's safety monitor trips, fed as
     a lockstep run feeds it; None if it never does. (The simulator's angle is finite wherever
-    its force is, so the force alone stands for the reading's finiteness.)"""
+    its force is, so the force alone stands for the reading's finiteness.) A diverged particle is
+    checked up to its divergence only: past it the simulator records no reading, just its marker."""
     monitor = SafetyMonitor(
         system.config, force_per_volt=system.force_per_volt, command_step=_wire_command_step()
     )
     force, command, reference = traces.force[row], traces.command[row], traces.reference
-    for k in range(len(force)):
+    simulated = len(force)
+    if traces.diverged[row]:
+        simulated = int(np.argmax(~np.isfinite(force)))
+    for k in range(simulated):
         fault = monitor.check(True, float(force[k]), 0.0, float(reference[k]), k > 0)
         if fault is not None:
             return SafetyStop(fault, k, k * traces.ts)

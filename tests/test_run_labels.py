@@ -94,7 +94,9 @@ def test_simulate_titles_its_plot_and_marks_a_divergence(tmp_path: Path, drawn, 
     from rtforce.cli.main import main
 
     config = tmp_path / "diverge.toml"
-    config.write_text("[fitness]\ndivergence_force = 100.0\n[safety]\nforce_limit = 90.0\n")
+    config.write_text(
+        "[fitness]\ndivergence_force = 100.0\n[safety]\nforce_limit = 800.0\nband_excursion = 0.0\n"
+    )
     argv = ["simulate", "--gains", "0.01,0.01,1", "--no-hybrid", "--config", str(config)]
     assert main([*argv, "--plot", str(tmp_path / "f.png")]) == 0
     capsys.readouterr()
@@ -103,3 +105,18 @@ def test_simulate_titles_its_plot_and_marks_a_divergence(tmp_path: Path, drawn, 
     assert "M, K, B = 0.01, 0.01, 1" in title and "offline, hybrid off" in title
     assert "fitness 1e+09 (the penalty: diverged at" in title
     assert any(text.get_text() == "diverged: |F| > 100 N" for text in ax_force.texts)
+
+
+def test_simulate_marks_a_safety_stop_and_labels_its_fitness_partial(tmp_path: Path, drawn, capsys):
+    from rtforce.cli.main import main
+
+    config = tmp_path / "stop.toml"
+    config.write_text(
+        "[fitness]\ndivergence_force = 100.0\n[safety]\nforce_limit = 90.0\nband_excursion = 0.0\n"
+    )
+    argv = ["simulate", "--gains", "0.01,0.01,1", "--no-hybrid", "--config", str(config)]
+    assert main([*argv, "--plot", str(tmp_path / "f.png")]) == 0
+    capsys.readouterr()
+    ax_force = drawn[0].axes[0]
+    assert "(partial: stopped by sensor_fault at" in ax_force.get_title()
+    assert any(text.get_text() == "stopped: sensor_fault" for text in ax_force.texts)

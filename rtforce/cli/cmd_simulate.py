@@ -68,8 +68,9 @@ def _safety_stop_json(stop: Any) -> dict[str, Any]:
 def _plot(
     path: str, traces, gains: tuple[float, float, float], metrics: dict, config, *, hybrid: bool
 ) -> None:
-    """Force plot titled with the gains, the (absent) bus, the mode and the fitness; a divergence
-    (the simulator stops the particle there) is marked and labels the fitness as the penalty."""
+    """Force plot titled with the gains, the (absent) bus, the mode and the fitness; a safety
+    stop or a divergence (the simulator stops the particle there) is marked and labels the fitness
+    as partial or as the penalty."""
     import numpy as np
 
     from rtforce.plots import plot_response, response_title
@@ -80,6 +81,10 @@ def _plot(
         at = stopped[0] * traces.ts
         events.append((at, f"diverged: |F| > {config.fitness.divergence_force:g} N"))
         note = f"the penalty: diverged at {at:.3g} s"
+    elif metrics["fault"] != "none":
+        at = metrics["stopped_at_s"]
+        events.append((at, f"stopped: {metrics['fault']}"))
+        note = f"partial: stopped by {metrics['fault']} at {at:.3g} s"
     title = response_title(
         "simulate",
         ", ".join(f"{g:g}" for g in gains),
