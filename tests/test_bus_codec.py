@@ -571,6 +571,7 @@ def test_bad_e2e_data_ids_are_refused(tmp_path: Path) -> None:
 # --- following a run with cantools ----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cantools_decode_reads_a_candump_log(tmp_path: Path, codec: FrameCodec) -> None:
     log_path = tmp_path / "run.log"
     writer = open_bus_log(log_path)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -19,7 +21,7 @@ import pytest
 from bus import transport
 from bus.codec import FrameCodec, FrameReceiver
 from bus.errors import BusError, BusSpecError, BusUnavailableError
-from bus.hub import Hub
+from bus.hub import Hub, serve
 from bus.logging import open_bus_log
 from bus.transport import BusSpec, open_bus, parse_bus_spec, resolve_auto, vcan_available
 from tests.vcan_support import VCAN_CHANNEL, requires_vcan
@@ -150,6 +152,7 @@ def test_silent_peer_is_bounded_by_the_connect_timeout() -> None:
         assert isinstance(caught.value, ConnectionError) and caught.value.__cause__ is not None
 
 
+@pytest.mark.slow
 def test_http_server_that_is_not_a_hub_is_refused() -> None:
     with socket.socket() as listener:
         listener.bind(("127.0.0.1", 0))
@@ -255,10 +258,30 @@ def hub() -> Iterator[Hub]:
         yield running
 
 
+@pytest.mark.slow
 class TestRemoteHubBackToBack(BackToBackContract):
     @pytest.fixture
     def bus_spec(self, hub: Hub) -> str:
         return hub.spec
+
+
+@pytest.fixture(scope="module")
+def hub_in_this_process() -> Iterator[str]:
+    """The hub's server (``bus.hub.serve``) on a thread here: its wire without starting a process."""
+    stop, ready = threading.Event(), queue.Queue()
+    server = threading.Thread(target=serve, kwargs={"stop": stop, "on_ready": ready.put}, daemon=True)
+    server.start()
+    try:
+        yield f"remote:ws://127.0.0.1:{ready.get(timeout=10)}/"
+    finally:
+        stop.set()
+        server.join(10)
+
+
+class TestInProcessHubBackToBack(BackToBackContract):
+    @pytest.fixture
+    def bus_spec(self, hub_in_this_process: str) -> str:
+        return hub_in_this_process
 
 
 @requires_vcan  # marked vcan; skipped without the interface (fails under RTFORCE_REQUIRE_VCAN=1)
@@ -281,6 +304,7 @@ def test_auto_opens_vcan0_when_present() -> None:
 # --- the hub --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_hub_reports_where_it_listens(hub: Hub) -> None:
     assert hub.running and hub.pid != os.getpid()
     assert hub.url == f"ws://127.0.0.1:{hub.port}/"
@@ -299,6 +323,7 @@ CHILD_ECHO = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_client_in_a_child_process_exchanges_with_one_here(hub: Hub) -> None:
     here = open_bus(hub.spec)
     with subprocess.Popen(
@@ -320,6 +345,7 @@ def test_client_in_a_child_process_exchanges_with_one_here(hub: Hub) -> None:
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.slow
 def test_hub_process_exits_cleanly_on_signals(signum: int) -> None:
     with Hub() as running:
         bus = open_bus(running.spec)  # a connected client must not keep it alive
@@ -332,6 +358,7 @@ def test_hub_process_exits_cleanly_on_signals(signum: int) -> None:
         bus.shutdown()
 
 
+@pytest.mark.slow
 def test_bus_to_a_stopped_hub_raises_can_errors() -> None:
     running = Hub().start()
     bus = open_bus(running.spec)
@@ -345,6 +372,7 @@ def test_bus_to_a_stopped_hub_raises_can_errors() -> None:
     assert time.monotonic() - started < FAST_S
 
 
+@pytest.mark.slow
 def test_hub_command_line_prints_the_port() -> None:
     with subprocess.Popen(
         [sys.executable, "-m", "bus.hub", "--port", "0"],
@@ -360,6 +388,7 @@ def test_hub_command_line_prints_the_port() -> None:
         assert process.wait(10) == 0
 
 
+@pytest.mark.slow
 def test_hub_refuses_non_loopback_hosts() -> None:
     with pytest.raises(BusSpecError, match="loopback"):
         Hub(host="0.0.0.0")
@@ -383,6 +412,7 @@ def test_resolve_auto_picks_vcan_when_present(monkeypatch: pytest.MonkeyPatch) -
     assert resolve_auto() == ("socketcan:vcan0", None)
 
 
+@pytest.mark.slow
 def test_resolve_auto_starts_a_hub_otherwise(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(transport, "vcan_available", lambda name="vcan0": False)
     spec, started = resolve_auto()
