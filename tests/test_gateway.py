@@ -4,6 +4,8 @@ rotating bus log, status file, bus monitor, and the deploy/ files (systemd-analy
 from __future__ import annotations
 
 import configparser
+import contextlib
+import io
 import json
 import re
 import shutil
@@ -45,17 +47,14 @@ def _gateway_toml(folder: Path, bus: str = "socketcan:vcan7", extra: str = "") -
 
 @pytest.fixture(scope="module")
 def certified(tmp_path_factory) -> Path:
-    """One real `rtforce certify` (the gate runs once for the module)."""
+    """One real `rtforce certify`, in this process (the gate runs once for the module)."""
     folder = tmp_path_factory.mktemp("certified")
     config = _gateway_toml(folder)
     out = folder / "gains.json"
-    result = subprocess.run(
-        [sys.executable, "-m", "rtforce.cli.main", "certify", "--gains", "0.01,0.1,9.263",
-         "--config", str(config), "--out", str(out)],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    assert "certified" in result.stdout
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = main(["certify", "--gains", "0.01,0.1,9.263", "--config", str(config), "--out", str(out)])
+    assert code == 0 and "certified" in printed.getvalue(), printed.getvalue()
     return out
 
 
@@ -216,6 +215,7 @@ def test_gateway_refuses_an_invalid_configuration(tmp_path, capsys, toml, messag
     assert re.search(message, _refusal(["gateway", "--config", str(config)], capsys))
 
 
+@pytest.mark.slow
 def test_refusal_end_to_end_is_one_line_and_exit_2(certified, tmp_path):
     config = _gateway_toml(tmp_path, extra="[plant]\nk_env = 1500.0\n")
     _copy_certified(certified, tmp_path)
@@ -446,6 +446,7 @@ def test_networkd_files_define_vcan0_and_can0_at_the_configured_bit_rate():
     assert load_config(DEPLOY / "etc" / "gateway.toml").gateway.bus == "socketcan:can0"
 
 
+@pytest.mark.slow
 def test_the_gateway_side_never_imports_cvxpy():
     """The service and its controller process load the gate only in the one-shot re-check process."""
     code = """
