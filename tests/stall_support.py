@@ -33,24 +33,30 @@ HOST_STALL = "host stall"
 STALL_WINDOW_NS = 1_000_000_000
 """How far before a stop a node's gap is looked for: the trips a stall causes come within ms."""
 
+STALL_TRIPS = ("force_timeout", "plant_watchdog", "comm_quality", "band_excursion", "sensor_fault")
+"""The trips a frozen host can cause on its own: a peer silent for the timeout, too small a share of
+fresh frames, a force pushed past the band while the command waited, a reading that had no time
+to move while the commands pushed. Any other stop is a failure, never a stall."""
+
 T = TypeVar("T")
 
 
 @dataclass(frozen=True)
 class StallSeen:
-    """What one attempt showed instead of the check: the stop, and whose loop stalled before it.
+    """What one attempt showed instead of the check: how it ended (``outcome``, e.g. "stopped on
+    force_timeout (...)"), and whose loop stalled.
 
-    ``gap_ms`` is the longest gap between two wakes of ``node``'s own loop (ms) in the second
-    before the stop; None when no node recorded one (then the hub or the scheduler was late)."""
+    ``gap_ms`` is the longest gap between two wakes of ``node``'s own loop (ms), in the second
+    before a stop; None when no node recorded one (then the hub or the scheduler was late)."""
 
-    stop: str
+    outcome: str
     node: str | None = None
     gap_ms: float | None = None
 
     def describe(self) -> str:
         if self.node is None or self.gap_ms is None:
-            return f"stopped on {self.stop}, no gap of a node's own loop recorded before it"
-        return f"stopped on {self.stop} after the {self.node} stalled for {self.gap_ms:.1f} ms"
+            return f"{self.outcome}, no gap of a node's own loop recorded"
+        return f"{self.outcome}, the {self.node} stalled for {self.gap_ms:.1f} ms"
 
 
 def longest_gap(
@@ -71,20 +77,26 @@ def longest_gap(
 
 
 def seen_in_hil_report(report: Mapping) -> StallSeen:
-    """What an ``rtforce hil`` report.json shows about its stop: the first trip with its reason
-    (and the run's own diagnosis, ``host_stall``, when it made one) and the longest gap."""
-    first = report["faults"][0] if report.get("faults") else {"fault": "none", "reason": "no fault"}
-    stop = f"{first['fault']} ({first.get('reason', '')})"
+    """What an ``rtforce hil`` report.json shows: the first trip with its reason (and the run's
+    own diagnosis, ``host_stall``, when it made one), or "completed"; and the longest gap (before
+    the stop, or anywhere in a completed run)."""
+    stopped_ns = None
+    if report.get("faults"):
+        first = report["faults"][0]
+        outcome = f"stopped on {first['fault']} ({first.get('reason', '')})"
+        stopped_ns = report.get("controller_stopped_ns")
+    else:
+        outcome = "completed"
     if report.get("host_stall"):
-        stop += f"; the run says: {report['host_stall']}"
+        outcome += f"; the run says: {report['host_stall']}"
     node, gap_ms = longest_gap(
         {
             "controller": report.get("controller_stalls", []),
             "plant emulator": report.get("plant", {}).get("stalls", []),
         },
-        report.get("controller_stopped_ns"),
+        stopped_ns,
     )
-    return StallSeen(stop, node, gap_ms)
+    return StallSeen(outcome, node, gap_ms)
 
 
 def seen_in_controller_run(
@@ -92,7 +104,7 @@ def seen_in_controller_run(
 ) -> StallSeen:
     """What an in-process controller run showed: its trip and the longest gap of its own loop."""
     node, gap_ms = longest_gap({"controller": stalls}, stopped_ns)
-    return StallSeen(f"{fault} ({reason})", node, gap_ms)
+    return StallSeen(f"stopped on {fault} ({reason})", node, gap_ms)
 
 
 def seen_in_loop_statistics(fault: str, reason: str, loop: Mapping) -> StallSeen:
@@ -100,9 +112,10 @@ def seen_in_loop_statistics(fault: str, reason: str, loop: Mapping) -> StallSeen
     stands for the gap (``period_error_us.max`` plus the nominal period, in ms)."""
     error_us = (loop.get("period_error_us") or {}).get("max")
     rate_hz = loop.get("rate_hz")
+    outcome = f"stopped on {fault} ({reason})"
     if error_us is None or not rate_hz:
-        return StallSeen(f"{fault} ({reason})")
-    return StallSeen(f"{fault} ({reason})", "controller", error_us / 1e3 + 1e3 / rate_hz)
+        return StallSeen(outcome)
+    return StallSeen(outcome, "controller", error_us / 1e3 + 1e3 / rate_hz)
 
 
 def skip_for_stall(check: str, seen: Sequence[StallSeen]) -> NoReturn:

@@ -167,6 +167,7 @@ def test_burst_at_a_time_loses_exactly_n_consecutive_frames(pair):
     assert bus.stats["rx"]["dropped"] == 7 and bus.stats["first"]["rx"]["dropped"] == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_random_bursts_and_cut(pair):
     sender, wrap = pair
     bus = wrap("rx.burst=4~0.02,seed=3")

@@ -13,6 +13,7 @@ from rtforce.simulate import simulate
 from rtforce.system import build_system
 from rtforce.tune import tune_offline
 from tests.hil_support import WIRE_TOML, cantools_decode, read_report, read_traces, rtforce
+from tests.stall_support import STALL_TRIPS, StallSeen, retry_while_stalled, seen_in_hil_report
 from tests.vcan_support import VCAN_CHANNEL, requires_vcan
 
 # The same tests run over every multi-process bus this machine offers: the python-can-remote
@@ -25,10 +26,9 @@ BUSES = [
 PAPER = "0.01,0.1,9.263"
 PAPER_GAINS = (0.01, 0.1, 9.263)
 
-pytestmark = pytest.mark.slow
-
 
 @pytest.mark.parametrize("bus", BUSES)
+@pytest.mark.slow
 def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     config_file = tmp_path / "wire.toml"
     config_file.write_text(WIRE_TOML)
@@ -54,6 +54,7 @@ def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     assert rejected["stale"] <= report["frames"]["resent"]
 
 
+@pytest.mark.slow
 def test_lockstep_agrees_within_the_frame_quantization_when_the_simulator_ignores_the_wire(tmp_path):
     """Sensor and command resolutions 0: only the frames quantize (1e-4 N, 1e-6 rad, 1 mV)."""
     config_file = tmp_path / "no-wire.toml"
@@ -74,6 +75,7 @@ def test_lockstep_agrees_within_the_frame_quantization_when_the_simulator_ignore
     assert np.max(np.abs(traces["force"][run] - sim["traces"].force[0])) < 0.05  # N, far below the band
 
 
+@pytest.mark.slow
 def test_lockstep_with_the_default_config_is_the_simulation(tmp_path):
     """The default configuration models the wire's resolution: no difference at all."""
     out = tmp_path / "run"
@@ -92,36 +94,35 @@ def _host_stalls_ms(report: dict, min_ms: float) -> list[float]:
     return [gap for end, gap in both if gap >= min_ms and end - gap * 1e6 <= stop]
 
 
+@pytest.mark.slow
 def test_realtime_run_uses_separate_processes_and_tracks_like_the_simulator(tmp_path):
     """1 kHz real time over the hub (vcan: see test_vcan_system, at a low rate for the VM). The
     tracking is compared on a run neither node's host stalled in (5 ms or more): a stall holds
     0 V for its length and the force lags, which no tolerance of the loop's own should absorb."""
     expected = simulate(build_system(Config()), PAPER_GAINS, 4.0)["metrics"]
-    seen = []
-    for attempt in range(3):
-        out = tmp_path / f"rt{attempt}"
+
+    def attempt(i: int) -> dict | StallSeen:
+        out = tmp_path / f"rt{i}"
         result = rtforce("hil", "--bus", "hub", "--duration", "4", "--gains", PAPER, "--report", str(out))
         report = read_report(out)
         pids = {pid for pid in report["processes"].values() if pid}
         assert len(pids) >= 3 and os.getpid() not in pids
         if result.returncode != 0:  # a host stall may stop the run: then it must have stopped safely
             assert report["faults"], result.stderr
-            assert report["faults"][0]["fault"] in (
-                "force_timeout", "plant_watchdog", "comm_quality", "band_excursion", "sensor_fault",
-            )  # fmt: skip
-            seen.append(report["faults"][0]["fault"])
-            continue
+            assert report["faults"][0]["fault"] in STALL_TRIPS, result.stderr
+            return seen_in_hil_report(report)
         assert report["tracked_samples"] == 4000
         assert report["loop"]["cycles"] > 0 and report["loop"]["period_error_us"]["p50"] is not None
-        if stalls := _host_stalls_ms(report, min_ms=5.0):
-            seen.append(f"completed with host stalls of {max(stalls):.0f} ms")
-            continue
-        # timing tolerance: late frames (0 V held) and commands that miss a drive tick
-        assert report["fitness"] == pytest.approx(expected["fitness"], rel=0.25)
-        return
-    pytest.skip(f"no run free of host stalls on this shared machine: {seen}")
+        if _host_stalls_ms(report, min_ms=5.0):
+            return seen_in_hil_report(report)
+        return report
+
+    report = retry_while_stalled(attempt, check="the tracking of a run free of host stalls")
+    # timing tolerance: late frames (0 V held) and commands that miss a drive tick
+    assert report["fitness"] == pytest.approx(expected["fitness"], rel=0.25)
 
 
+@pytest.mark.slow
 def test_lockstep_online_tuning_matches_the_offline_tuner(tmp_path):
     """Chained evaluation (the default): the online learning period and the offline tuner agree
     exactly, gate included. 6 x 4 particles: enough windows that end away from rest, where a
@@ -143,6 +144,7 @@ def test_lockstep_online_tuning_matches_the_offline_tuner(tmp_path):
     assert online["best_fitness"] == offline.best_fitness
 
 
+@pytest.mark.slow
 def test_bus_log_decodes_with_cantools_and_equals_the_traces(tmp_path):
     out = tmp_path / "run"
     assert rtforce("hil", "--mode", "lockstep", "--duration", "0.5", "--report", str(out)).returncode == 0
@@ -200,6 +202,7 @@ def _wire_samples(log) -> tuple[list[float], list[float]]:
         (["hil", "--bus", "virtual:x"], "in-process"),
     ],
 )
+@pytest.mark.slow
 def test_bad_input_gives_one_clear_message_and_exit_2(args, fragment, tmp_path):
     if "MALFORMED" in args:
         bad = tmp_path / "bad.dbc"
@@ -211,6 +214,7 @@ def test_bad_input_gives_one_clear_message_and_exit_2(args, fragment, tmp_path):
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.slow
 def test_controller_alone_goes_safe_when_no_plant_answers(tmp_path):
     from bus.hub import Hub
 

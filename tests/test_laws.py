@@ -111,6 +111,7 @@ def test_switch_back_from_bang_bang_is_bumpless():
 
 
 @pytest.mark.parametrize("cache", ["1", ""])
+@pytest.mark.slow
 def test_the_compiled_laws_are_cached_on_disk_only_when_asked(tmp_path, cache):
     """RTFORCE_NUMBA_CACHE=1 (the CI VM) writes numba's cache; by default nothing is written."""
     import os

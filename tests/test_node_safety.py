@@ -33,6 +33,7 @@ from rtforce.config import Config
 from rtforce.control_node import FAULTS, ControllerNode, _Stopped
 from rtforce.protocol import Segment
 from tests.safety_support import record
+from tests.stall_support import STALL_TRIPS, retry_while_stalled, seen_in_controller_run
 
 _channels = itertools.count()
 LIMIT = Config().drive.voltage_limit
@@ -434,21 +435,27 @@ def test_the_real_time_loop_checks_its_phase_every_window(wire, monkeypatch):
 
     spec, _ = wire
     config = Config()
-    node = ControllerNode(
-        config, open_bus(spec), None, mode="realtime", gains=config.gains.initial, duration=1.5
-    )
-    _NODES.append(node)
-    rephase, windows = node._rephase, []
 
-    def counted(scheduler, leads, offset) -> None:
-        windows.append(len(leads))
-        rephase(scheduler, leads, offset)
+    def attempt(_: int):
+        node = ControllerNode(
+            config, open_bus(spec), None, mode="realtime", gains=config.gains.initial, duration=1.5
+        )
+        _NODES.append(node)
+        rephase, windows = node._rephase, []
 
-    monkeypatch.setattr(node, "_rephase", counted)
-    with plant_on_thread(config, spec):
-        report = node.run()
-    if report.fault != "none":
-        pytest.skip(f"run stopped safely on this shared machine: {report.exit_reason}")
+        def counted(scheduler, leads, offset) -> None:
+            windows.append(len(leads))
+            rephase(scheduler, leads, offset)
+
+        monkeypatch.setattr(node, "_rephase", counted)
+        with plant_on_thread(config, spec):
+            report = node.run()
+        if report.fault != "none":
+            assert report.fault in STALL_TRIPS, report.exit_reason
+            return seen_in_controller_run(report.fault, report.exit_reason, report.stalls, report.stopped_ns)
+        return node, report, windows
+
+    node, report, windows = retry_while_stalled(attempt, check="the phase checks of a whole run")
     assert windows and all(n == _PHASE_WINDOW for n in windows)
     assert len(windows) <= report.cycles // _PHASE_WINDOW
     assert report.frames["rephased"] == node.rephased <= len(windows)

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from rtforce.runtime.baseline import format_table, measure_bare_timer, measure_sleep_timer
 from rtforce.runtime.plot import plot_loop_histograms
 from rtforce.runtime.stats import LoopStatistics
@@ -70,6 +72,7 @@ def test_plot_handles_empty_statistics(tmp_path: Path) -> None:
     assert out.stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_import_has_no_side_effects() -> None:
     code = (
         "import gc, os, sys; import rtforce.runtime; "

@@ -1,8 +1,8 @@
 """The real-time loop under test: an injected stall, ``rtforce bench`` output, loose timing, bad input.
 
 Timing on this shared, virtualised 2-core machine is noisy (other work, hypervisor stalls of
-100-250 ms): nothing here asserts a tail percentile; bounds are loose and a run that a machine
-stall stopped safely is skipped, as in test_hil.
+100-250 ms): nothing here asserts a tail percentile; bounds are loose, and a run that a machine
+stall stopped safely is retried, then skipped naming the stall (tests/stall_support.py).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from rtforce.cli.main import main
 from rtforce.config import load_config
 from rtforce.control_node import ControllerNode
 from rtforce.runtime.scheduler import FixedRateScheduler
+from tests.stall_support import retry_while_stalled, seen_in_controller_run
 
 MS = 1_000_000
 STALL_FAULTS = ("force_timeout", "plant_watchdog", "comm_quality", "sensor_fault")
@@ -51,30 +52,36 @@ class RecordingScheduler(FixedRateScheduler):
         return timing
 
 
+@pytest.mark.slow
 def test_a_5ms_stall_in_the_control_step_is_counted_and_skipped(monkeypatch):
     """ControllerNode at 1 kHz against the plant emulator (virtual bus, plant on a thread)."""
     monkeypatch.setattr(control_node, "FixedRateScheduler", RecordingScheduler)
-    RecordingScheduler.instances.clear()
     config = load_config(BENCH_TOML).with_values("loop", rate_hz=1000.0)
-    spec = f"virtual:test-stall-{os.getpid()}"
-    bus = open_bus(spec)
-    node = ControllerNode(config, bus, None, mode="realtime", gains=config.gains.initial, duration=1.0)
-    law = node.loop.cycle
     stall_at = 400
 
-    def cycle_with_stall(*args, **kwargs):
-        if node.loop.sample == stall_at:
-            time.sleep(5e-3)  # inside the control step: exec_us sees it
-        return law(*args, **kwargs)
+    def attempt(i: int):
+        RecordingScheduler.instances.clear()
+        spec = f"virtual:test-stall-{os.getpid()}-{i}"
+        bus = open_bus(spec)
+        node = ControllerNode(config, bus, None, mode="realtime", gains=config.gains.initial, duration=1.0)
+        law = node.loop.cycle
 
-    node.loop.cycle = cycle_with_stall
-    try:
-        with plant_on_thread(config, spec):
-            report = node.run()
-    finally:
-        bus.shutdown()
-    if report.fault in STALL_FAULTS:
-        pytest.skip(f"run stopped safely on this shared machine: {report.exit_reason}")
+        def cycle_with_stall(*args, **kwargs):
+            if node.loop.sample == stall_at:
+                time.sleep(5e-3)  # inside the control step: exec_us sees it
+            return law(*args, **kwargs)
+
+        node.loop.cycle = cycle_with_stall
+        try:
+            with plant_on_thread(config, spec):
+                report = node.run()
+        finally:
+            bus.shutdown()
+        if report.fault in STALL_FAULTS:
+            return seen_in_controller_run(report.fault, report.exit_reason, report.stalls, report.stopped_ns)
+        return report
+
+    report = retry_while_stalled(attempt, check="the skip-ahead after an injected 5 ms stall")
     assert report.fault == "none", report.exit_reason
     assert report.cycles == 1000
 
@@ -115,6 +122,7 @@ def bench_output(tmp_path_factory) -> tuple[subprocess.CompletedProcess, dict, P
     return result, json.loads((folder / "bench.json").read_text()), folder
 
 
+@pytest.mark.slow
 def test_bench_json_has_the_documented_keys(bench_output):
     result, document, folder = bench_output
     assert result.returncode in (0, 1), result.stderr
@@ -137,6 +145,7 @@ def test_bench_json_has_the_documented_keys(bench_output):
     assert (folder / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_bench_timing_is_sane_on_a_loaded_machine(bench_output):
     """Loose bounds only (2 shared cores, hypervisor stalls): no tail percentile is asserted."""
     _, document, _ = bench_output

@@ -131,6 +131,7 @@ with realtime_section(RtConfig()) as setup:
     not hasattr(os, "geteuid") or os.geteuid() != 0 or shutil.which("setpriv") is None,
     reason="needs root and setpriv to run a child without capabilities",
 )
+@pytest.mark.slow
 def test_without_capabilities_the_section_reports_and_does_not_raise() -> None:
     drop = ["setpriv", "--bounding-set", "-all", "--inh-caps", "-all", "--"]
     child = subprocess.run(

@@ -35,20 +35,20 @@ def test_the_first_run_that_is_not_stalled_is_returned_and_no_more_are_made():
 
     def attempt(i: int) -> str | StallSeen:
         calls.append(i)
-        return StallSeen("force_timeout (r)") if i < 2 else f"result of run {i}"
+        return StallSeen("stopped on force_timeout (r)") if i < 2 else f"result of run {i}"
 
     assert retry_while_stalled(attempt, check="tracking", attempts=4) == "result of run 2"
     assert calls == [0, 1, 2]
 
 
 def test_every_run_stalled_is_a_skip_that_names_each_stall_never_a_pass():
-    seen = [StallSeen("force_timeout (r)", "plant emulator", 41.5), StallSeen("comm_quality (q)")]
+    seen = [StallSeen("stopped on force_timeout (r)", "plant emulator", 41.5), StallSeen("completed")]
     with pytest.raises(pytest.skip.Exception) as skipped:
         retry_while_stalled(lambda i: seen[i], check="the tracking bound", attempts=2)
     reason = str(skipped.value)
     assert reason.startswith("host stall: the tracking bound could not be made in 2 run(s): ")
-    assert "run 1: stopped on force_timeout (r) after the plant emulator stalled for 41.5 ms" in reason
-    assert "run 2: stopped on comm_quality (q), no gap of a node's own loop recorded" in reason
+    assert "run 1: stopped on force_timeout (r), the plant emulator stalled for 41.5 ms" in reason
+    assert "run 2: completed, no gap of a node's own loop recorded" in reason
     assert is_host_stall_skip(reason) and is_host_stall_skip(f"Skipped: {reason}")
 
 
@@ -87,9 +87,12 @@ def test_a_hil_report_names_the_trip_the_runs_own_diagnosis_and_the_stalled_node
     )
     seen = seen_in_hil_report(report)
     assert seen == StallSeen(
-        "force_timeout (no valid force frame); the run says: plant froze", "plant emulator", 30.0
+        "stopped on force_timeout (no valid force frame); the run says: plant froze", "plant emulator", 30.0
     )
     assert seen_in_hil_report(_hil_report([], [])).node is None
+    # a completed run: a gap anywhere in it counts (the run had no stop to look before)
+    completed = {**_hil_report([[STOP_NS - 3_000_000_000, 60.0]], []), "faults": []}
+    assert seen_in_hil_report(completed) == StallSeen("completed", "controller", 60.0)
 
 
 def test_an_in_process_run_and_the_gateways_loop_statistics_name_the_controllers_gap():
@@ -120,7 +123,7 @@ def _skip_report(nodeid: str, reason: str) -> pytest.TestReport:
 
 def test_the_session_summary_counts_only_the_host_stall_skips():
     with pytest.raises(pytest.skip.Exception) as stalled:
-        skip_for_stall("the band", [StallSeen("force_timeout (r)", "controller", 9.0)])
+        skip_for_stall("the band", [StallSeen("stopped on force_timeout (r)", "controller", 9.0)])
     skipped = [_skip_report("t.py::a", str(stalled.value)), _skip_report("t.py::b", "no vcan0 here")]
     assert [r.nodeid for r in host_stall_skips(skipped)] == ["t.py::a"]
     terminal = _Terminal(skipped)
