@@ -19,9 +19,11 @@ import pytest
 
 from bus.codec import FrameCodec
 from rtforce.gateway.buslog import log_files
+from tests.stall_support import STALL_TRIPS, StallSeen, retry_while_stalled, seen_in_loop_statistics
 from tests.vcan_support import VCAN_CHANNEL, requires_vcan
 
 pytestmark = pytest.mark.slow
+ATTEMPTS = 2  # each run takes RUN_S and more; in the emulated VM, minutes
 
 # Rates a shared 2-core machine (hub) and the emulated CI VM (vcan) keep while other work runs,
 # with gains the gate certifies there (the paper's optimum is not stable below ~300 Hz).
@@ -205,34 +207,48 @@ def _check_logs(tmp_path: Path, status: dict, rate: float) -> list[tuple[str, di
     return frames
 
 
+def _stopped_on_its_own(status: dict | None, err: str) -> StallSeen:
+    """The gateway exited 1 before the test stopped it: that must be a safe stop a stall causes."""
+    assert status is not None, err
+    fault = status["exit"]["fault"]
+    assert status["state"] == "safe" and fault in STALL_TRIPS, err
+    return seen_in_loop_statistics(fault, status["exit"]["reason"], status["exit"]["loop"])
+
+
 @pytest.mark.parametrize("bus, rate, gains", BUSES)
 def test_gateway_runs_and_stops_into_the_safe_state_on_sigterm(tmp_path, bus, rate, gains):
-    rc, out, err, status = _run(tmp_path, bus, rate, gains)
-    assert status is not None, err
-    for check in (
-        "config:",
-        "gains:",
-        "bus:",
-        "bit rate:",
-        "gate re-check: certified",
-        "real time:",
-        "running:",
-    ):
-        assert f"rtforce gateway: {check}" in out, out + err
-    if bus != "hub":
-        assert "bit rate: not reported (vcan has no bit rate)" in out
-    assert status["gains"]["damper"] == float(gains.split(",")[2]) and status["rate_hz"] == rate
-    # the test saw "running" at its first poll of the status file, which the gateway writes every
-    # STATUS_INTERVAL s: the uptime in the last file written may trail the test's RUN_S by that much
-    assert (
-        status["uptime_s"] > RUN_S - STATUS_INTERVAL and status["frames"]["accepted"]["ForceMeasurement"] > 0
-    )
-    frames = _check_safe_state_and_logs(tmp_path, status, rate)
-    if rc == 1:  # a stall on this shared machine can stop the loop first: it must have stopped safely
-        assert status["state"] == "safe" and status["exit"]["fault"] != "none", err
-        pytest.skip(
-            f"the controller stopped on its own first: {status['exit']['fault']}: {status['exit']['reason']}"
+    def attempt(i: int):
+        folder = tmp_path / f"run{i}"
+        folder.mkdir()
+        rc, out, err, status = _run(folder, bus, rate, gains)
+        assert status is not None, err
+        for check in (
+            "config:",
+            "gains:",
+            "bus:",
+            "bit rate:",
+            "gate re-check: certified",
+            "real time:",
+            "running:",
+        ):
+            assert f"rtforce gateway: {check}" in out, out + err
+        if bus != "hub":
+            assert "bit rate: not reported (vcan has no bit rate)" in out
+        assert status["gains"]["damper"] == float(gains.split(",")[2]) and status["rate_hz"] == rate
+        # the test saw "running" at its first poll of the status file, which the gateway writes every
+        # STATUS_INTERVAL s: the uptime in the last file written may trail the test's RUN_S by that much
+        assert (
+            status["uptime_s"] > RUN_S - STATUS_INTERVAL
+            and status["frames"]["accepted"]["ForceMeasurement"] > 0
         )
+        frames = _check_safe_state_and_logs(folder, status, rate)
+        if rc == 1:  # a stall on this shared machine can stop the loop first: it must have stopped safely
+            return _stopped_on_its_own(status, err)
+        return rc, out, err, status, frames
+
+    rc, out, err, status, frames = retry_while_stalled(
+        attempt, check="a run that SIGTERM ends", attempts=ATTEMPTS
+    )
     assert rc == 0, err
     heartbeats = [s for name, s in frames if name == "ControllerStatus" and str(s["state"]) == "running"]
     assert len(heartbeats) >= 2  # the run lasted RUN_S: several at 10 Hz (the oldest files are gone)
@@ -245,9 +261,13 @@ def test_gateway_supervisor_scores_windows_into_the_status(tmp_path):
     def one_window(status: dict) -> bool:
         return status["supervisor"]["windows"] >= 1
 
-    rc, _out, err, status = _run(tmp_path, "hub", 200.0, "0.01,0.1,50", supervisor=True, until=one_window)
-    if rc == 1:
-        pytest.skip(f"the controller stopped on its own first: {status['exit']['reason']}")
+    def attempt(i: int):
+        folder = tmp_path / f"run{i}"
+        folder.mkdir()
+        rc, _out, err, status = _run(folder, "hub", 200.0, "0.01,0.1,50", supervisor=True, until=one_window)
+        return _stopped_on_its_own(status, err) if rc == 1 else (rc, err, status)
+
+    rc, err, status = retry_while_stalled(attempt, check="a supervisor window", attempts=ATTEMPTS)
     assert rc == 0, err
     supervisor = status["supervisor"]
     assert supervisor["windows"] >= 1 and math.isfinite(supervisor["last"]["fitness"])
