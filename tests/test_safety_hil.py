@@ -4,7 +4,9 @@ reaction measured (``record``: docs/safety.md is made from these), and a complet
 
 Real time on this shared 2-core VM: the hypervisor stalls every process now and then, and with
 3-period limits such a stall can end a run before the fault is injected. Such a run stopped
-safely all the same; the test then runs again (a few times) for a run that reaches the fault.
+safely, on a trip a stall causes, but its check was not made: the test runs again (a few times)
+for a run that reaches the fault, and else skips naming each stall (tests/stall_support.py).
+A run that neither reaches the fault nor stops on such a trip fails.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ from tests.safety_support import (
     traces,
     wait_for_loop,
 )
+from tests.stall_support import STALL_TRIPS as TRIPS_A_STALL_CAUSES
+from tests.stall_support import StallSeen, retry_while_stalled, seen_in_hil_report
 
 pytestmark = pytest.mark.slow
 BUS = "hub"
@@ -71,18 +75,31 @@ def _faults(report: dict) -> list[str]:
     return [f["fault"] for f in report["faults"]]
 
 
+def stalled_before_the_fault(report: dict) -> StallSeen:
+    """A run that did not reach what the test injected: it must have stopped on a trip that a
+    host stall causes (else the test fails); what it saw, for the retry and the skip."""
+    assert report["faults"] and report["faults"][0]["fault"] in TRIPS_A_STALL_CAUSES, _faults(report)
+    return seen_in_hil_report(report)
+
+
+def run_once(out: Path, *args: str) -> tuple[dict, int]:
+    """One ``rtforce hil ARGS`` run into ``out``; its record checked: (report, exit status)."""
+    result = rtforce("hil", "--bus", BUS, "--report", str(out), *args)
+    assert result.returncode in (0, 1), result.stderr
+    assert "Traceback" not in result.stderr
+    return check_record(out, foreign_on_the_wire=_foreign_on_the_wire(args)), result.returncode
+
+
 def run_until(tmp_path: Path, reached: Callable[[dict], bool], *args: str) -> tuple[dict, Path, int]:
     """Run ``rtforce hil ARGS`` until a run reaches the injected fault (``reached``):
     (report, folder, exit status)."""
-    for attempt in range(ATTEMPTS):
-        out = tmp_path / f"run{attempt}"
-        result = rtforce("hil", "--bus", BUS, "--report", str(out), *args)
-        assert result.returncode in (0, 1), result.stderr
-        assert "Traceback" not in result.stderr
-        report = check_record(out, foreign_on_the_wire=_foreign_on_the_wire(args))
-        if reached(report):
-            return report, out, result.returncode
-    pytest.skip(f"{ATTEMPTS} runs stopped safely before the fault on this shared machine: {_faults(report)}")
+
+    def attempt(i: int) -> tuple[dict, Path, int] | StallSeen:
+        out = tmp_path / f"run{i}"
+        report, rc = run_once(out, *args)
+        return (report, out, rc) if reached(report) else stalled_before_the_fault(report)
+
+    return retry_while_stalled(attempt, check="the reaction to the injected fault", attempts=ATTEMPTS)
 
 
 def kill_during_run(
@@ -91,8 +108,9 @@ def kill_during_run(
     """Run ``rtforce hil`` in real time and ``kill -9`` its child process whose command line has
     ``child``, ``after_s`` into the loop, until a run reaches the kill (``reached``):
     (report, folder, exit status, stderr)."""
-    for attempt in range(ATTEMPTS):
-        out = tmp_path / f"run{attempt}"
+
+    def attempt(i: int) -> tuple[dict, Path, int, str] | StallSeen:
+        out = tmp_path / f"run{i}"
         process = start_hil("--bus", BUS, "--duration", "6", "--config", str(config), "--report", str(out))
         victim = child_pid(process.pid, child)
         wait_for_loop(process)
@@ -101,9 +119,9 @@ def kill_during_run(
             os.kill(victim, signal.SIGKILL)
         rc, err = finish(process)
         report = check_record(out)
-        if reached(report):
-            return report, out, rc, err
-    pytest.skip(f"runs stopped safely before the kill on this shared machine: {_faults(report)}")
+        return (report, out, rc, err) if reached(report) else stalled_before_the_fault(report)
+
+    return retry_while_stalled(attempt, check=f"the reaction to the kill of {child}", attempts=ATTEMPTS)
 
 
 def _foreign_on_the_wire(args: tuple[str, ...]) -> bool:
@@ -221,8 +239,8 @@ def test_killed_controller_drive_watchdog_drops_to_0_volt(tmp_path, drive_under_
 # ------------------------------------------------------------------ signals
 @pytest.mark.parametrize("name, mode", [("SIGINT", "realtime"), ("SIGTERM", "lockstep")])
 def test_signal_to_hil_stops_every_process_safely_with_a_complete_record(tmp_path, name, mode):
-    for attempt in range(ATTEMPTS):
-        out = tmp_path / f"run{attempt}"
+    def attempt(i: int) -> tuple[Path, dict, set, int, float] | StallSeen:
+        out = tmp_path / f"run{i}"
         process = start_hil("--bus", BUS, "--mode", mode, "--duration", "30", "--report", str(out))
         wait_for_loop(process)
         time.sleep(1.0)
@@ -233,10 +251,13 @@ def test_signal_to_hil_stops_every_process_safely_with_a_complete_record(tmp_pat
         faults = {(f["source"], f["fault"]) for f in report["faults"]}
         if ("controller", "user_stop") in faults:
             assert rc == 128 + getattr(signal, name), err
-            break
+            return out, report, faults, rc, sent
         assert rc in (1, 128 + getattr(signal, name)), err  # a stall had stopped it first: safely
-    else:
-        pytest.skip(f"the runs had stopped safely before the signal on this shared machine: {faults}")
+        return stalled_before_the_fault(report)
+
+    out, report, faults, rc, sent = retry_while_stalled(
+        attempt, check=f"the stop on {name}", attempts=ATTEMPTS
+    )
     assert ("user", "interrupted") in faults
     assert report["plant"]["state"] == "stopped"
     assert not any(alive(pid) for pid in report["processes"].values() if pid and pid != os.getpid())
@@ -288,24 +309,36 @@ def test_force_reading_beyond_the_limit_safe_state_in_the_same_cycle(tmp_path):
     )  # fmt: skip
 
 
-def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
-    report, out, _ = run_until(
-        tmp_path,
-        lambda r: _faults(r)[:1] == ["sensor_fault"],
-        "--duration", "3", "--faults", "rx.stuck=0.9",
-    )  # fmt: skip
-    reason = report["faults"][0]["reason"]
-    assert "stuck" in reason
-    force = traces(out)["force"]
+def _frozen_from(force: np.ndarray) -> int:
+    """The first sample of the constant tail of ``force``."""
     onset = len(force) - 1
     while onset > 0 and force[onset - 1] == force[-1]:
         onset -= 1
-    stuck_cycles = Config().safety.stuck_cycles
+    return onset
+
+
+def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
     # the reading froze at ~10 N before the 10 -> 5 N step at sample 1000 (0.9 s of wall clock:
     # sample 900, or earlier by the deadlines stalls made the loop skip); from the step on the
     # law pushes (bang-bang, ~1 N a cycle), and stuck_cycles pushed readings later it stops
-    if onset >= 1000:
-        pytest.skip(f"stalls moved the freeze (sample {onset}) past the step on this shared machine")
+    def attempt(i: int) -> tuple[dict, Path, int] | StallSeen:
+        out = tmp_path / f"run{i}"
+        report, _ = run_once(out, "--duration", "3", "--faults", "rx.stuck=0.9")
+        if _faults(report)[:1] != ["sensor_fault"]:
+            return stalled_before_the_fault(report)
+        onset = _frozen_from(traces(out)["force"])
+        if onset >= 1000:
+            seen = seen_in_hil_report(report)
+            return StallSeen(f"froze at sample {onset}, past the step at 1000", seen.node, seen.gap_ms)
+        return report, out, onset
+
+    report, out, onset = retry_while_stalled(
+        attempt, check="the stuck reading found after the step", attempts=ATTEMPTS
+    )
+    reason = report["faults"][0]["reason"]
+    assert "stuck" in reason
+    force = traces(out)["force"]
+    stuck_cycles = Config().safety.stuck_cycles
     # readings after the step: stuck_cycles that count, plus those that do not (a frame lost or
     # late, or a command not yet latched, says nothing about the sensor)
     fresh = traces(out)["fresh"]
@@ -413,11 +446,17 @@ def test_frames_delayed_by_two_periods_make_the_controller_hold(tmp_path):
 
 
 def test_random_loss_of_5_percent_both_ways_for_30_seconds(tmp_path):
-    out = tmp_path / "run"
-    result = rtforce("hil", "--bus", BUS, "--duration", "30", "--report", str(out),
-                     "--faults", "drop=0.05,seed=1", timeout=300)  # fmt: skip
-    assert result.returncode in (0, 1) and "Traceback" not in result.stderr
-    report = check_record(out)
+
+    def attempt(i: int) -> dict | StallSeen:
+        out = tmp_path / f"run{i}"
+        result = rtforce("hil", "--bus", BUS, "--duration", "30", "--report", str(out),
+                         "--faults", "drop=0.05,seed=1", timeout=300)  # fmt: skip
+        assert result.returncode in (0, 1) and "Traceback" not in result.stderr
+        report = check_record(out)
+        # a stop the run itself puts down to a frozen host says nothing about the loss
+        return seen_in_hil_report(report) if report.get("host_stall") else report
+
+    report = retry_while_stalled(attempt, check="30 s of 5 % loss (band or a trip of its own)", attempts=2)
     faults = _faults(report)
     # the policy: hold the band, or stop safely (a named trip) when the link is worse than it
     assert not faults or faults[0] in STALL_TRIPS

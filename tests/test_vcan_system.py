@@ -13,6 +13,7 @@ import pytest
 
 from bus.codec import FrameReceiver
 from tests.hil_support import read_report, rtforce
+from tests.stall_support import STALL_TRIPS, StallSeen, retry_while_stalled, seen_in_hil_report
 from tests.vcan_support import VCAN_CHANNEL, requires_vcan
 
 pytestmark = [*requires_vcan, pytest.mark.slow]
@@ -116,17 +117,31 @@ def test_killing_the_controller_trips_the_drive_watchdog_to_0_volts(tmp_path):
 def test_realtime_hil_over_vcan_at_a_low_rate(tmp_path):
     config = tmp_path / "low.toml"
     config.write_text(LOW_RATE)
-    out = tmp_path / "rt"
-    result = rtforce(
-        "hil", "--bus", SPEC, "--duration", "4", "--report", str(out), "--config", str(config), timeout=900
-    )
-    report = read_report(out)
-    assert report["bus"] == SPEC and report["mode"] == "realtime"
-    assert len({pid for pid in report["processes"].values() if pid}) >= 3
-    assert report["cycles"] == report["samples"]
-    if result.returncode != 0:
-        stall_trips = ("force_timeout", "plant_watchdog", "comm_quality", "band_excursion", "sensor_fault")
-        assert report["faults"][0]["fault"] in stall_trips, result.stderr
-        pytest.skip(f"stopped safely under emulation: {report['faults'][0]['reason']}")
+
+    def attempt(i: int) -> dict | StallSeen:
+        out = tmp_path / f"rt{i}"
+        result = rtforce(
+            "hil",
+            "--bus",
+            SPEC,
+            "--duration",
+            "4",
+            "--report",
+            str(out),
+            "--config",
+            str(config),
+            timeout=900,
+        )
+        report = read_report(out)
+        assert report["bus"] == SPEC and report["mode"] == "realtime"
+        assert len({pid for pid in report["processes"].values() if pid}) >= 3
+        assert report["cycles"] == report["samples"]
+        if result.returncode != 0:  # the emulated VM stalls: it must have stopped safely
+            assert report["faults"][0]["fault"] in STALL_TRIPS, result.stderr
+            return seen_in_hil_report(report)
+        return report
+
+    # one attempt: a run costs a minute of process start-up in the emulated VM
+    report = retry_while_stalled(attempt, check="a whole real-time run over vcan", attempts=1)
     # functional only: timing under software emulation means nothing, so no tracking bound here
     assert report["tracked_samples"] == 400 and report["stable"]
