@@ -280,6 +280,7 @@ def test_screen_is_a_boolean_mask_usable_by_the_tuner():
 # --- the controller never imports cvxpy -----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_the_controller_side_never_imports_cvxpy():
     code = """
 import importlib, importlib.util, sys

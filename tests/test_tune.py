@@ -1,6 +1,7 @@
 """The offline tune reaches the paper's optimum (or better) under the same configuration."""
 
 import numpy as np
+import pytest
 
 from rtforce.config import Config
 from rtforce.simulate import swarm_fitness
@@ -10,6 +11,7 @@ from rtforce.tune import tune_offline
 PAPER_OPTIMUM = (0.01, 0.1, 9.263)
 
 
+@pytest.mark.slow
 def test_seed_1_is_no_worse_than_the_papers_optimum():
     """As `rtforce tune --offline` runs it: chained windows, particles screened by the gate."""
     from rtforce.stability import make_gate_screen
@@ -39,6 +41,7 @@ def test_a_screen_rejects_particles_with_the_penalty():
     assert np.all(np.concatenate(result.fitness)[rejected] == system.config.fitness.penalty)
 
 
+@pytest.mark.slow
 def test_cli_tune_offline_seed_1_with_the_gate_beats_the_papers_optimum(tmp_path):
     """The issue's contract: `rtforce tune --offline --seed 1` (gate on), 24 x 20, JSON keys."""
     import json
