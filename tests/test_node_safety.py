@@ -337,6 +337,21 @@ def run_lockstep(config, spec, gains, *, faults=None, plant_faults=None, duratio
     return report, node, plant
 
 
+def test_lockstep_in_this_process_is_the_simulation_sample_by_sample(wire):
+    """What test_hil checks across processes, in this one (plant on a thread, virtual bus): the
+    default configuration models the wire's resolution, so every force and command is equal."""
+    from rtforce.simulate import simulate
+    from rtforce.system import build_system
+
+    spec, _ = wire
+    config, gains = Config(), (0.01, 0.1, 9.263)
+    report, node, _ = run_lockstep(config, spec, gains, duration=0.3)
+    expected = simulate(build_system(config), gains, 0.3)["traces"]
+    assert report.fault == "none" and report.cycles == 300
+    np.testing.assert_array_equal(node.loop._force[:300], expected.force[0])
+    np.testing.assert_array_equal(node.loop._command[:300], expected.command[0])
+
+
 def test_lockstep_recovers_every_lost_frame_by_re_sending_the_same_command(wire):
     """Loss both ways: every command is applied exactly once, as without loss."""
     spec, _ = wire
