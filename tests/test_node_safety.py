@@ -374,7 +374,8 @@ _FAULT = st.sampled_from(
 _SENSOR = st.sampled_from(["", "rx.stuck=0.05", "rx.force={f}@0.1", "rx.force={f}@0.05+0.02"])
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# each example is a lockstep run (~0.25 s of CPU): 12 keep the fast tier fast; a new draw every run
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     gains=st.tuples(_GAIN, _GAIN, _GAIN),
     hybrid=st.booleans(),

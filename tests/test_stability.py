@@ -234,7 +234,8 @@ gains_in_box = st.tuples(
 )
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# a draw of the box every run; the slow tier sweeps 10,000 (tests/test_stability_sample.py)
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(gains_in_box)
 def test_no_false_accepts_in_the_pso_box(gate, gains):
     v = gate.check(*gains, cross_check=False)
@@ -245,7 +246,8 @@ def test_no_false_accepts_in_the_pso_box(gate, gains):
         assert v.reason.startswith(("modulus margin", "no certificate")), v.reason
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# each example also computes python-control's margins (~0.1 s): 20, a new draw every run
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(gains_in_box)
 def test_certified_margins_never_exceed_python_controls(gate, gains):
     v = gate.check(*gains, cross_check=True)
