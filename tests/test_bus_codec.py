@@ -604,6 +604,7 @@ def test_counter_of_reads_the_e2e_counter(codec: FrameCodec) -> None:
 # --- following a run with cantools ----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cantools_decode_reads_a_candump_log(tmp_path: Path, codec: FrameCodec) -> None:
     log_path = tmp_path / "run.log"
     writer = open_bus_log(log_path)

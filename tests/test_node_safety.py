@@ -35,6 +35,7 @@ from rtforce.core.config import Config
 from rtforce.protocol import Segment
 from rtforce.safety_monitor import FAULTS, Stopped
 from tests.safety_support import record
+from tests.stall_support import STALL_TRIPS, retry_while_stalled, seen_in_controller_run
 
 _channels = itertools.count()
 LIMIT = Config().drive.voltage_limit
@@ -337,6 +338,21 @@ def run_lockstep(config, spec, gains, *, faults=None, plant_faults=None, duratio
     return report, node, plant
 
 
+def test_lockstep_in_this_process_is_the_simulation_sample_by_sample(wire):
+    """What test_hil checks across processes, in this one (plant on a thread, virtual bus): the
+    default configuration models the wire's resolution, so every force and command is equal."""
+    from rtforce.simulate import simulate
+    from rtforce.system import build_system
+
+    spec, _ = wire
+    config, gains = Config(), (0.01, 0.1, 9.263)
+    report, node, _ = run_lockstep(config, spec, gains, duration=0.3)
+    expected = simulate(build_system(config), gains, 0.3)["traces"]
+    assert report.fault == "none" and report.cycles == 300
+    np.testing.assert_array_equal(node.loop._force[:300], expected.force[0])
+    np.testing.assert_array_equal(node.loop._command[:300], expected.command[0])
+
+
 def test_lockstep_recovers_every_lost_frame_by_re_sending_the_same_command(wire):
     """Loss both ways: every command is applied exactly once, as without loss."""
     spec, _ = wire
@@ -359,7 +375,8 @@ _FAULT = st.sampled_from(
 _SENSOR = st.sampled_from(["", "rx.stuck=0.05", "rx.force={f}@0.1", "rx.force={f}@0.05+0.02"])
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# each example is a lockstep run (~0.25 s of CPU): 12 keep the fast tier fast; a new draw every run
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     gains=st.tuples(_GAIN, _GAIN, _GAIN),
     hybrid=st.booleans(),
@@ -432,21 +449,27 @@ def test_the_real_time_loop_checks_its_phase_every_window(wire, monkeypatch):
 
     spec, _ = wire
     config = Config()
-    node = ControllerNode(
-        config, open_bus(spec), None, mode="realtime", gains=config.gains.initial, duration=1.5
-    )
-    _NODES.append(node)
-    rephase, windows = drivers.rephase, []
 
-    def counted(node, scheduler, leads, offset) -> None:
-        windows.append(len(leads))
-        rephase(node, scheduler, leads, offset)
+    def attempt(_: int):
+        node = ControllerNode(
+            config, open_bus(spec), None, mode="realtime", gains=config.gains.initial, duration=1.5
+        )
+        _NODES.append(node)
+        rephase, windows = drivers.rephase, []
 
-    monkeypatch.setattr(drivers, "rephase", counted)
-    with plant_on_thread(config, spec):
-        report = node.run()
-    if report.fault != "none":
-        pytest.skip(f"run stopped safely on this shared machine: {report.exit_reason}")
+        def counted(node, scheduler, leads, offset) -> None:
+            windows.append(len(leads))
+            rephase(node, scheduler, leads, offset)
+
+        monkeypatch.setattr(drivers, "rephase", counted)
+        with plant_on_thread(config, spec):
+            report = node.run()
+        if report.fault != "none":
+            assert report.fault in STALL_TRIPS, report.exit_reason
+            return seen_in_controller_run(report.fault, report.exit_reason, report.stalls, report.stopped_ns)
+        return node, report, windows
+
+    node, report, windows = retry_while_stalled(attempt, check="the phase checks of a whole run")
     assert windows and all(n == drivers.PHASE_WINDOW for n in windows)
     assert len(windows) <= report.cycles // drivers.PHASE_WINDOW
     assert report.frames["rephased"] == node.rephased <= len(windows)
