@@ -1,7 +1,7 @@
 """``rtforce check-gains``: the stability gate's verdict on one gain set or a CSV of them.
 
-    rtforce check-gains --gains M,K,B [--config FILE] [--json]
-    rtforce check-gains --csv FILE    [--config FILE] [--json]
+    rtforce check-gains --gains M,K,B [--k-env-range LO,HI] [--config FILE] [--json]
+    rtforce check-gains --csv FILE    [--k-env-range LO,HI] [--config FILE] [--json]
 
 Exit codes: single gains: 0 accepted, 1 rejected; batch (``--csv``): 0 once every row has a verdict,
 accepted or not (the verdicts are the output). Bad input (missing file, missing columns, a value
@@ -9,6 +9,10 @@ that is not a finite number > 0): one line on stderr, exit 2.
 
 The batch form reads the columns ``mass``, ``spring`` and ``damper`` (others are ignored; ``-``
 reads stdin) and writes one verdict per row to stdout: CSV by default, JSON lines with ``--json``.
+
+With ``--k-env-range LO,HI`` (N/rad), or per row with the CSV columns ``k_lo`` and ``k_hi``, the
+verdict is for every stiffness of the interval, which must lie in the envelope ``[model]
+k_env_range`` (docs/stability.md, section 11); the result names the interval (``k_lo``, ``k_hi``).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from rtforce.errors import UsageError
 __all__ = ["register"]
 
 GAIN_COLUMNS = ("mass", "spring", "damper")
+INTERVAL_COLUMNS = ("k_lo", "k_hi")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,6 +46,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     what.add_argument("--gains", metavar="M,K,B", help="impedance mass, spring, damper")
     what.add_argument("--csv", metavar="FILE", help="CSV with columns mass,spring,damper ('-' = stdin)")
     add_config_argument(parser)
+    parser.add_argument(
+        "--k-env-range",
+        metavar="LO,HI",
+        help="certify for every k_env in [LO, HI] N/rad (inside [model] k_env_range); "
+        "a CSV's k_lo,k_hi columns override it per row",
+    )
     parser.add_argument("--json", action="store_true", help="JSON (one object per line with --csv)")
     parser.add_argument(
         "--no-cross-check", action="store_true", help="skip python-control's margins (faster batches)"
@@ -50,18 +61,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
+    interval = _parse_range(args.k_env_range, config) if args.k_env_range is not None else None
     if args.gains is not None:
         gains = parse_gains(args.gains)
         rows = None
     else:
         gains = None
         rows = _read_rows(args.csv)  # all rows are validated before the first verdict is printed
+        rows = [_row_interval(row, interval, config, args.csv) for row in rows]
 
     from rtforce.stability.gate import StabilityGate
 
     gate = StabilityGate(config)
     cross_check = not args.no_cross_check
     if gains is not None:
+        if interval is not None:
+            return _single_interval(gate, gains, interval, args.json)
         verdict = gate.check(*gains, cross_check=cross_check)
         if args.json:
             sys.stdout.write(json.dumps(verdict.to_json(), indent=2, allow_nan=False) + "\n")
@@ -70,18 +85,79 @@ def _run(args: argparse.Namespace) -> int:
         return 0 if verdict.accepted else 1
 
     writer = None
-    for mass, spring, damper in rows:
-        payload = gate.check(mass, spring, damper, cross_check=cross_check).to_json()
+    for mass, spring, damper, row_interval in rows:
+        if row_interval is not None:
+            payload = gate.check_interval(mass, spring, damper, *row_interval).to_json()
+        else:
+            payload = gate.check(mass, spring, damper, cross_check=cross_check).to_json()
         if args.json:
             sys.stdout.write(json.dumps(payload, allow_nan=False) + "\n")
             continue
         if writer is None:
             writer = csv.DictWriter(sys.stdout, fieldnames=_csv_columns(payload), lineterminator="\n")
             writer.writeheader()
-        writer.writerow({key: "" if value is None else value for key, value in payload.items()})
+        writer.writerow({key: _csv_cell(value) for key, value in payload.items()})
     if writer is None and not args.json:
         sys.stdout.write(",".join(_csv_columns(None)) + "\n")
     return 0
+
+
+def _parse_range(text: str, config) -> tuple[float, float]:
+    """'LO,HI' -> an interval inside the envelope, or UsageError naming the problem."""
+    from rtforce.stability.interval_gate import check_interval_bounds, k_env_envelope
+
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise UsageError(f"--k-env-range: expected LO,HI as two numbers, got {text!r}") from None
+    if len(values) != 2:
+        raise UsageError(f"--k-env-range: expected LO,HI as two numbers, got {text!r}")
+    try:
+        return check_interval_bounds(values[0], values[1], k_env_envelope(config))
+    except UsageError as err:
+        raise UsageError(f"--k-env-range: {err}") from None
+
+
+def _row_interval(row, interval, config, name: str):
+    """(M, K, B, interval or None) for one CSV row: its own k_lo,k_hi if given, else ``interval``."""
+    gains, bounds, line = row[:3], row[3], row[4]
+    if bounds is None:
+        return (*gains, interval)
+    from rtforce.stability.interval_gate import check_interval_bounds, k_env_envelope
+
+    try:
+        return (*gains, check_interval_bounds(*bounds, k_env_envelope(config)))
+    except UsageError as err:
+        raise UsageError(f"--csv: {name} line {line}: {err}") from None
+
+
+def _single_interval(gate, gains, interval, as_json: bool) -> int:
+    verdict = gate.check_interval(*gains, *interval)
+    if as_json:
+        sys.stdout.write(json.dumps(verdict.to_json(), indent=2, allow_nan=False) + "\n")
+    else:
+        state = "ACCEPTED" if verdict.accepted else "REJECTED"
+        print(f"M={verdict.mass:g} K={verdict.spring:g} B={verdict.damper:g}: {state} ({verdict.reason})")
+        print(f"  {'k_env interval':20s} [{verdict.k_lo:g}, {verdict.k_hi:g}] N/rad")
+        print(
+            f"  {'spectral radius':20s} <= {verdict.spectral_radius:.7f} at the sampled k (rho {verdict.rho:.7f})"
+        )
+        if verdict.accepted:
+            print(
+                f"  {'||S||inf <=':20s} {verdict.gamma:.4f}  (modulus margin >= {verdict.modulus_margin:.4f})"
+            )
+            print(f"  {'Lyapunov matrices':20s} {len(verdict.pieces)} ({verdict.p_digest})")
+        print(f"  {'time':20s} {verdict.solve_ms:.1f} ms in solvers, {verdict.check_ms:.1f} ms in all")
+    return 0 if verdict.accepted else 1
+
+
+def _csv_cell(value: object) -> object:
+    if value is None:
+        return ""
+    if isinstance(value, list | tuple):
+        return json.dumps(value)  # an interval's pieces: [[k_a, k_b], ...]
+    return value
 
 
 def _csv_columns(payload: dict | None) -> list[str]:
@@ -91,7 +167,7 @@ def _csv_columns(payload: dict | None) -> list[str]:
     return list(GAIN_COLUMNS) + [key for key in keys if key not in GAIN_COLUMNS]
 
 
-def _read_rows(path: str) -> list[tuple[float, float, float]]:
+def _read_rows(path: str) -> list[tuple]:
     if path == "-":
         return list(_parse_csv(sys.stdin, "<stdin>"))
     try:
@@ -107,7 +183,8 @@ def _read_rows(path: str) -> list[tuple[float, float, float]]:
         raise UsageError(f"--csv: cannot read {path}: {err.strerror}") from None
 
 
-def _parse_csv(handle, name: str) -> Iterator[tuple[float, float, float]]:
+def _parse_csv(handle, name: str) -> Iterator[tuple]:
+    """(M, K, B, (k_lo, k_hi) or None, line) per row; k_lo,k_hi are optional columns, both or none."""
     try:
         reader = csv.DictReader(handle, skipinitialspace=True)
         header = [h.strip() for h in (reader.fieldnames or [])]
@@ -118,6 +195,9 @@ def _parse_csv(handle, name: str) -> Iterator[tuple[float, float, float]]:
                 f"--csv: {name}: needs columns mass,spring,damper; missing {','.join(missing)}; found {found}"
             )
         reader.fieldnames = header
+        with_interval = [c for c in INTERVAL_COLUMNS if c in header]
+        if len(with_interval) == 1:
+            raise UsageError(f"--csv: {name}: has column {with_interval[0]} but not the other of k_lo,k_hi")
         for line, row in enumerate(reader, start=2):
             values = []
             for column in GAIN_COLUMNS:
@@ -133,9 +213,19 @@ def _parse_csv(handle, name: str) -> Iterator[tuple[float, float, float]]:
                         f"--csv: {name} line {line}: {column} must be finite and > 0, got {text!r}"
                     )
                 values.append(value)
-            yield tuple(values)  # type: ignore[misc]
+            bounds = None
+            if with_interval:
+                bounds = tuple(_bound(row.get(c), c, name, line) for c in INTERVAL_COLUMNS)
+            yield (*values, bounds, line)
     except csv.Error as err:
         raise UsageError(f"--csv: {name}: malformed CSV: {err}") from None
+
+
+def _bound(text: str | None, column: str, name: str, line: int) -> float:
+    try:
+        return float((text or "").strip())
+    except ValueError:
+        raise UsageError(f"--csv: {name} line {line}: {column} is not a number: {text!r}") from None
 
 
 def _print_verdict(verdict, decay_rate: float) -> None:

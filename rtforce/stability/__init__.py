@@ -11,12 +11,15 @@ from typing import Any
 
 __all__ = [
     "ClosedLoop",
+    "IntervalVerdict",
     "StabilityGate",
     "Verdict",
     "balance",
     "certified_margins",
+    "certify_interval",
     "classical_margins",
     "closed_loop",
+    "k_env_envelope",
     "make_gate_screen",
 ]
 
@@ -29,6 +32,9 @@ _WHERE = {
     "StabilityGate": "gate",
     "Verdict": "gate",
     "make_gate_screen": "gate",
+    "certify_interval": "gate",
+    "IntervalVerdict": "interval_gate",
+    "k_env_envelope": "interval_gate",
 }
 
 

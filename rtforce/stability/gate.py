@@ -30,7 +30,7 @@ from rtforce.stability.certificates import CertificateProblem
 from rtforce.stability.margins import certified_margins, classical_margins
 from rtforce.stability.model import balance, closed_loop
 
-__all__ = ["VERDICT_KEYS", "StabilityGate", "Verdict", "make_gate_screen"]
+__all__ = ["VERDICT_KEYS", "StabilityGate", "Verdict", "certify_interval", "make_gate_screen"]
 
 # the keys of the CLI's verdict, in order; Verdict.to_json() has these and a few more
 VERDICT_KEYS = (
@@ -116,6 +116,7 @@ class StabilityGate:
         self.problem = CertificateProblem(
             lmi_margin=gate.lmi_margin, hinf_margin=_HINF_MARGIN, solvers=tuple(solvers)
         )
+        self._interval_gate = None
 
     def loop(self, mass: float, spring: float, damper: float, k_env: float | None = None):
         """The closed loop (:class:`~rtforce.stability.model.ClosedLoop`) of one gain set."""
@@ -151,6 +152,16 @@ class StabilityGate:
             solve_ms=sum(v.solve_ms for v in verdicts),
             check_ms=(time.perf_counter() - start) * 1e3,
         )
+
+    def check_interval(self, mass: float, spring: float, damper: float, k_lo: float, k_hi: float):
+        """The :class:`~rtforce.stability.interval_gate.IntervalVerdict` for (M, K, B) over every
+        k_env in [k_lo, k_hi] N/rad; UsageError when the interval is empty, not finite or outside
+        the envelope (``[model] k_env_range``)."""
+        if self._interval_gate is None:
+            from rtforce.stability.interval_gate import IntervalGate
+
+            self._interval_gate = IntervalGate(self, hinf_margin=_HINF_MARGIN)
+        return self._interval_gate.check(mass, spring, damper, k_lo, k_hi)
 
     def _check_one(self, gains, k_env: float, cross_check: bool) -> Verdict:
         loop = self.loop(*gains, k_env=k_env)
@@ -207,6 +218,21 @@ class StabilityGate:
 
 def _replace(verdict: Verdict, **changes) -> Verdict:
     return replace(verdict, **changes)
+
+
+def certify_interval(
+    gains: tuple[float, float, float],
+    k_lo: float,
+    k_hi: float,
+    config: Config,
+    *,
+    gate: StabilityGate | None = None,
+):
+    """The gate's :class:`~rtforce.stability.interval_gate.IntervalVerdict` for ``gains`` (M, K, B)
+    over every k_env in [k_lo, k_hi] N/rad. Pass ``gate`` (built for ``config``) to reuse its
+    compiled problems across calls; UsageError for an invalid interval."""
+    gate = StabilityGate(config) if gate is None else gate
+    return gate.check_interval(*gains, k_lo, k_hi)
 
 
 def make_gate_screen(config: Config) -> Callable[[np.ndarray], np.ndarray]:

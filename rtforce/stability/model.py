@@ -29,7 +29,16 @@ import scipy.linalg
 from firmware_model.plant import DiscretePlant
 from rtforce.laws import impedance_coefficients
 
-__all__ = ["STATE_NAMES", "BalancedLoop", "ClosedLoop", "balance", "closed_loop"]
+__all__ = [
+    "STATE_NAMES",
+    "AffineLoop",
+    "BalancedLoop",
+    "ClosedLoop",
+    "affine_loop",
+    "balance",
+    "closed_loop",
+    "in_basis",
+]
 
 STATE_NAMES = ("theta", "omega", "current", "x_ref", "v_ref", "integral", "applied_voltage")
 N_STATES = len(STATE_NAMES)
@@ -101,14 +110,58 @@ def closed_loop(
 
 
 @dataclass(frozen=True)
+class AffineLoop:
+    """The closed loop as a function of the stiffness: ``A(k) = a0 + k a1``, ``C(k) = k c1``.
+
+    The spring enters only through the force measurement ``F = k theta`` (the motor's model, eq. 8,
+    does not see it), so ``a0`` is the loop opened there, ``a1 = -b e_theta'`` and ``c1 = -e_theta'``;
+    ``b`` and ``d`` do not depend on k.
+    """
+
+    a0: np.ndarray
+    a1: np.ndarray
+    b: np.ndarray
+    c1: np.ndarray
+    d: float
+    ts: float
+
+    def at(self, k_env: float) -> ClosedLoop:
+        """The :class:`ClosedLoop` at one stiffness (N/rad)."""
+        c_open = -k_env * self.c1
+        return ClosedLoop(
+            a=self.a0 + k_env * self.a1,
+            b=self.b,
+            c=k_env * self.c1,
+            d=self.d,
+            a_open=self.a0,
+            c_open=c_open,
+            k_env=k_env,
+            ts=self.ts,
+        )
+
+
+def affine_loop(
+    plant: DiscretePlant, *, kp: float, ki: float, mass: float, spring: float, damper: float
+) -> AffineLoop:
+    """The 7-state closed loop of one gain set, affine in k_env (see :class:`AffineLoop`)."""
+    unit = closed_loop(plant, kp=kp, ki=ki, k_env=1.0, mass=mass, spring=spring, damper=damper)
+    return AffineLoop(a0=unit.a_open, a1=unit.a - unit.a_open, b=unit.b, c1=unit.c, d=unit.d, ts=unit.ts)
+
+
+@dataclass(frozen=True)
 class BalancedLoop:
-    """The same loop in a well-conditioned basis: x = t @ xt, at = t^-1 a t (real Schur form)."""
+    """The same loop in a well-conditioned basis: x = t @ xt, at = t^-1 a t (real Schur form).
+
+    ``t_inv`` is t's inverse, kept from its factors (diagonal scalings and an orthogonal matrix),
+    so that another loop can be written in the same basis without inverting t (:func:`in_basis`).
+    """
 
     a: np.ndarray
     b: np.ndarray
     c: np.ndarray
     d: float
     t: np.ndarray
+    t_inv: np.ndarray
 
     def spectral_radius(self) -> float:
         """From the quasi-triangular Schur form: the eigenvalues of its 1x1 and 2x2 diagonal blocks."""
@@ -144,4 +197,21 @@ def balance(loop: ClosedLoop) -> BalancedLoop:
         c=c * second,
         d=loop.d,
         t=(first[:, None] * z) * second[None, :],
+        t_inv=(z.T / first[None, :]) / second[:, None],
+    )
+
+
+def in_basis(loop: ClosedLoop, basis: BalancedLoop) -> BalancedLoop:
+    """``loop`` written in the basis of another loop's :func:`balance` (same t; not triangular).
+
+    Used for the interval certificate, whose one Lyapunov matrix must live in one basis for all
+    the stiffnesses it covers.
+    """
+    return BalancedLoop(
+        a=basis.t_inv @ loop.a @ basis.t,
+        b=basis.t_inv @ loop.b,
+        c=loop.c @ basis.t,
+        d=loop.d,
+        t=basis.t,
+        t_inv=basis.t_inv,
     )

@@ -1,0 +1,336 @@
+"""The gate over a stiffness interval: (M, K, B) certified for every k_env in [k_lo, k_hi].
+
+Accepted only if one solve returned a Lyapunov matrix P and a matrix Q common to both ends of the
+interval, both checked in float64 there, proving for every k in the interval that every mode decays
+faster than ``rho`` and that ``||S||_inf <= gamma <= 1 / min_modulus_margin`` (the same thresholds
+as the gate at one stiffness; docs/stability.md, section 11). A pre-filter rejects at once a
+candidate with spectral radius >= rho at one of a few stiffnesses across the interval (no
+certificate can exist then); it never accepts.
+
+The interval must lie in the product's envelope: ``[model] k_env_range`` when the configuration has
+it, else :data:`DEFAULT_K_ENV_RANGE`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from rtforce.config import Config
+from rtforce.errors import UsageError
+from rtforce.stability.interval import (
+    DirectIntervalProblem,
+    IntervalCertificate,
+    IntervalProblem,
+    matrix_digest,
+)
+from rtforce.stability.margins import certified_margins
+from rtforce.stability.model import AffineLoop, affine_loop, balance, in_basis
+
+if TYPE_CHECKING:
+    from rtforce.stability.gate import StabilityGate
+
+__all__ = [
+    "DEFAULT_K_ENV_RANGE",
+    "INTERVAL_VERDICT_KEYS",
+    "IntervalGate",
+    "IntervalVerdict",
+    "check_interval_bounds",
+    "k_env_envelope",
+]
+
+DEFAULT_K_ENV_RANGE = (200.0, 5000.0)  # N/rad: the stiffness the product promises to handle
+PREFILTER_POINTS = 17  # stiffnesses, geometrically spaced over the interval, whose eigenvalues are checked
+# A common P over a wide interval does not exist for lightly damped loops (their modes turn with k):
+# the interval is then halved, each piece with its own P, up to this many pieces
+MAX_PIECES = 8
+GRID_POINTS = 240  # frequencies of the sensitivity pre-filter, log-spaced from 0.01 rad/s to Nyquist
+
+INTERVAL_VERDICT_KEYS = (
+    "accepted",
+    "status",
+    "reason",
+    "k_lo",
+    "k_hi",
+    "spectral_radius",
+    "rho",
+    "gamma",
+    "modulus_margin",
+    "gain_margin",
+    "phase_margin_deg",
+    "solve_ms",
+    "p_digest",
+)
+
+# statuses, one word each for scripts: why a verdict is what it is
+CERTIFIED, UNSTABLE, TOO_SLOW, NO_CERTIFICATE, MARGIN, INVALID = (
+    "certified",
+    "unstable",
+    "too_slow",
+    "no_certificate",
+    "modulus_margin",
+    "invalid_gains",
+)
+
+
+@dataclass(frozen=True)
+class IntervalVerdict:
+    """The gate's answer for one gain set over ``[k_lo, k_hi]`` (N/rad).
+
+    ``gamma`` bounds ||S||_inf at every stiffness of the interval (inf when none was proved), the
+    margins follow from it as in :class:`~rtforce.stability.gate.Verdict`. ``spectral_radius`` is the
+    largest over the pre-filter's stiffnesses. ``pieces`` are the sub-intervals certified, each with
+    its own Lyapunov matrix (one piece: one P for the whole interval); ``p_digest`` names those
+    matrices (their float64 bytes stacked, each in the basis of its piece's loop at the piece's
+    geometric midpoint); empty unless accepted.
+    ``solve_ms`` is the time in the solver(s), ``check_ms`` the whole check.
+    """
+
+    accepted: bool
+    status: str
+    reason: str
+    k_lo: float
+    k_hi: float
+    mass: float
+    spring: float
+    damper: float
+    spectral_radius: float
+    rho: float
+    gamma: float
+    modulus_margin: float
+    gain_margin: float
+    phase_margin_deg: float
+    solve_ms: float
+    p_digest: str
+    solver: str = ""
+    pieces: tuple[tuple[float, float], ...] = ()
+    check_ms: float = math.nan
+
+    def to_json(self) -> dict:
+        """Strict-JSON-ready: the CLI's keys first; non-finite numbers become None."""
+        raw = asdict(self)
+        ordered = {key: raw.pop(key) for key in INTERVAL_VERDICT_KEYS} | raw
+        return {key: _finite_or_none(value) for key, value in ordered.items()}
+
+
+def _finite_or_none(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def k_env_envelope(config: Config) -> tuple[float, float]:
+    """The stiffness envelope (N/rad): ``[model] k_env_range`` if configured, else the default."""
+    model = getattr(config, "model", None)
+    bounds = getattr(model, "k_env_range", None)
+    if bounds is None:
+        return DEFAULT_K_ENV_RANGE
+    lo, hi = bounds
+    return float(lo), float(hi)
+
+
+def check_interval_bounds(k_lo: float, k_hi: float, envelope: tuple[float, float]) -> tuple[float, float]:
+    """(k_lo, k_hi) as floats, or UsageError naming the problem (non-finite, empty, outside ``envelope``)."""
+    try:
+        lo, hi = float(k_lo), float(k_hi)
+    except (TypeError, ValueError):
+        raise UsageError(f"k_env interval: expected two numbers, got {k_lo!r}, {k_hi!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise UsageError(f"k_env interval: LO and HI must be finite numbers, got {lo!r}, {hi!r}")
+    if not lo < hi:
+        raise UsageError(f"k_env interval: LO must be < HI, got {lo:g} >= {hi:g}")
+    env_lo, env_hi = envelope
+    if lo < env_lo or hi > env_hi:
+        raise UsageError(
+            f"k_env interval [{lo:g}, {hi:g}] is outside the envelope [{env_lo:g}, {env_hi:g}] N/rad "
+            "([model] k_env_range)"
+        )
+    return lo, hi
+
+
+class IntervalGate:
+    """Interval verdicts with one :class:`~rtforce.stability.gate.StabilityGate`'s model and thresholds.
+
+    The fast path hands the problem to Clarabel directly; when that is not decisive (and the gate's
+    solver is Clarabel), or when another solver is configured, the cvxpy problem with the gate's
+    solvers (and fallback) decides. Either answer is re-checked in float64 before it counts.
+    """
+
+    def __init__(self, gate: StabilityGate, *, hinf_margin: float) -> None:
+        self.gate = gate
+        self.envelope = k_env_envelope(gate.config)
+        margin = gate.config.gate.lmi_margin
+        self.direct = (
+            DirectIntervalProblem(lmi_margin=margin, hinf_margin=hinf_margin)
+            if gate.problem.solvers[0] == "CLARABEL"
+            else None
+        )
+        self._hinf_margin = hinf_margin
+        self._fallback: IntervalProblem | None = None
+
+    def _cvxpy_problem(self) -> IntervalProblem:
+        if self._fallback is None:  # compiled on first need: most verdicts never get here
+            self._fallback = IntervalProblem(
+                lmi_margin=self.gate.config.gate.lmi_margin,
+                hinf_margin=self._hinf_margin,
+                solvers=self.gate.problem.solvers,
+            )
+        return self._fallback
+
+    def check(
+        self,
+        mass: float,
+        spring: float,
+        damper: float,
+        k_lo: float,
+        k_hi: float,
+        *,
+        max_pieces: int = MAX_PIECES,
+    ) -> IntervalVerdict:
+        """The verdict for (M, K, B) over [k_lo, k_hi] N/rad; UsageError for an invalid interval.
+
+        ``max_pieces`` bounds the split of the interval (1: one common P for all of it)."""
+        start = time.perf_counter()
+        lo, hi = check_interval_bounds(k_lo, k_hi, self.envelope)
+        gains = (float(mass), float(spring), float(damper))
+        if not all(math.isfinite(g) and g > 0 for g in gains):
+            verdict = self._verdict(gains, lo, hi, INVALID, "gains must be finite and > 0", math.nan)
+            return replace(verdict, check_ms=_ms(start))
+        config = self.gate.config
+        loop = affine_loop(
+            self.gate.plant, kp=config.pi.kp, ki=config.pi.ki, mass=gains[0], spring=gains[1], damper=gains[2]
+        )
+        stiffnesses = np.geomspace(lo, hi, PREFILTER_POINTS)
+        radii = [np.max(np.abs(np.linalg.eigvals(loop.at(k).a))) for k in stiffnesses]
+        radius = float(max(radii))
+        rho = self.gate.rho
+        if not radius < rho:
+            worst = float(stiffnesses[int(np.argmax(radii))])
+            status = UNSTABLE if not radius < 1.0 else TOO_SLOW
+            reason = f"{status.replace('_', ' ')}: spectral radius {radius:.7f} >= rho {rho:.7f} at k_env {worst:g}"
+            return replace(self._verdict(gains, lo, hi, status, reason, radius), check_ms=_ms(start))
+        peak = self._sensitivity_peak(loop, (lo, hi))
+        if peak is not None:
+            k_env, value, omega = peak
+            reason = (
+                f"modulus margin {1.0 / value:.4f} < {1.0 / self.gate.max_gamma:.4f} at k_env {k_env:g} "
+                f"(|S| = {value:.4f} at {omega:.4g} rad/s)"
+            )
+            verdict = self._verdict(gains, lo, hi, MARGIN, reason, radius)
+            return replace(verdict, check_ms=_ms(start))
+        pieces, failed = self._certify_pieces(loop, lo, hi, max_pieces)
+        solve_ms = sum(c.solve_ms for _, _, c in pieces) + (failed[2].solve_ms if failed else 0.0)
+        if failed is not None:
+            verdict = self._refusal(gains, lo, hi, radius, failed, len(pieces) + 1)
+        else:
+            gamma = max(c.gamma for _, _, c in pieces)
+            reason = f"certified over k_env [{lo:g}, {hi:g}]"
+            if len(pieces) > 1:
+                reason += f" in {len(pieces)} pieces"
+            verdict = replace(
+                self._verdict(gains, lo, hi, CERTIFIED, reason, radius, gamma),
+                pieces=tuple((a, b) for a, b, _ in pieces),
+                p_digest=matrix_digest(np.vstack([c.p for _, _, c in pieces])),
+                solver="/".join(sorted({c.solver for _, _, c in pieces})),
+            )
+        return replace(verdict, solve_ms=solve_ms, check_ms=_ms(start))
+
+    def _sensitivity_peak(self, loop: AffineLoop, stiffnesses) -> tuple[float, float, float] | None:
+        """(k_env, |S|, omega) where |S| on a frequency grid already exceeds the allowed gamma, or None.
+
+        |S| on a grid is a lower bound on ||S||_inf, so a value above gamma_max proves that no
+        certificate can meet the modulus margin: a sound, cheap reason to refuse (never to accept).
+        """
+        if not math.isfinite(self.gate.max_gamma):
+            return None
+        grid = np.logspace(-2.0, math.log10(math.pi / loop.ts), GRID_POINTS)
+        z = np.exp(1j * grid * loop.ts)
+        for k_env in stiffnesses:
+            closed = loop.at(k_env)
+            shifted = z[:, None, None] * np.eye(len(closed.a)) - closed.a
+            response = np.abs(closed.c @ np.linalg.solve(shifted, closed.b[:, None]).squeeze(-1).T + closed.d)
+            index = int(np.argmax(response))
+            if response[index] > self.gate.max_gamma:
+                return float(k_env), float(response[index]), float(grid[index])
+        return None
+
+    def _certify_pieces(self, loop: AffineLoop, lo: float, hi: float, max_pieces: int):
+        """Certify [lo, hi], halving (geometrically) a piece whose common certificate fails.
+
+        Returns (the certified pieces, sorted, each (k_a, k_b, certificate); None) or
+        (what was certified so far; the (k_a, k_b, certificate) that failed with no piece left to
+        split it into). At most ``2 max_pieces - 1`` solves.
+        """
+        pending, done = [(lo, hi)], []
+        while pending:
+            a, b = pending.pop()
+            basis = balance(loop.at(math.sqrt(a * b)))  # one transform for both ends of the piece
+            ends = (in_basis(loop.at(a), basis), in_basis(loop.at(b), basis))
+            certificate = self._solve(ends, self.gate.rho)
+            if certificate.decay and certificate.gamma <= self.gate.max_gamma:
+                done.append((a, b, certificate))
+            elif len(done) + len(pending) + 2 <= max_pieces:
+                middle = math.sqrt(a * b)
+                pending += [(middle, b), (a, middle)]
+            else:
+                return sorted(done, key=lambda piece: piece[0]), (a, b, certificate)
+        return sorted(done, key=lambda piece: piece[0]), None
+
+    def _solve(self, ends, rho: float) -> IntervalCertificate:
+        if self.direct is not None:
+            first = self.direct.solve(ends, rho)
+            if first.decay or first.status == "infeasible":
+                return first
+            second = self._cvxpy_problem().solve(ends, rho)
+            detail = f"clarabel direct: {first.detail or first.status}; {second.detail}".rstrip("; ")
+            return replace(second, solve_ms=first.solve_ms + second.solve_ms, detail=detail)
+        return self._cvxpy_problem().solve(ends, rho)
+
+    def _refusal(self, gains, lo, hi, radius, failed, pieces: int) -> IntervalVerdict:
+        a, b, certificate = failed
+        where = f"on k_env [{a:.6g}, {b:.6g}]" + (
+            f" (of [{lo:g}, {hi:g}], {pieces} pieces)" if pieces > 1 else ""
+        )
+        if not certificate.decay:
+            detail = f": {certificate.detail}" if certificate.detail else ""
+            reason = (
+                f"no common certificate at rho {self.gate.rho:.7f} {where} ({certificate.status}{detail})"
+            )
+            return replace(
+                self._verdict(gains, lo, hi, NO_CERTIFICATE, reason, radius), solver=certificate.solver
+            )
+        reason = (
+            f"modulus margin {1.0 / certificate.gamma:.4f} < {1.0 / self.gate.max_gamma:.4f} "
+            f"(||S||inf <= {certificate.gamma:.4f}) {where}"
+        )
+        verdict = self._verdict(gains, lo, hi, MARGIN, reason, radius, certificate.gamma)
+        return replace(verdict, solver=certificate.solver)
+
+    def _verdict(self, gains, lo, hi, status, reason, radius, gamma=math.inf) -> IntervalVerdict:
+        modulus, gain, phase = certified_margins(gamma)
+        return IntervalVerdict(
+            accepted=status == CERTIFIED,
+            status=status,
+            reason=reason,
+            k_lo=lo,
+            k_hi=hi,
+            mass=gains[0],
+            spring=gains[1],
+            damper=gains[2],
+            spectral_radius=float(radius),
+            rho=self.gate.rho,
+            gamma=float(gamma),
+            modulus_margin=modulus,
+            gain_margin=gain,
+            phase_margin_deg=phase,
+            solve_ms=0.0,
+            p_digest="",
+        )
+
+
+def _ms(start: float) -> float:
+    return (time.perf_counter() - start) * 1e3
