@@ -141,7 +141,8 @@ def _single_interval(gate, gains, interval, as_json: bool) -> int:
         print(f"M={verdict.mass:g} K={verdict.spring:g} B={verdict.damper:g}: {state} ({verdict.reason})")
         print(f"  {'k_env interval':20s} [{verdict.k_lo:g}, {verdict.k_hi:g}] N/rad")
         print(
-            f"  {'spectral radius':20s} <= {verdict.spectral_radius:.7f} at the sampled k (rho {verdict.rho:.7f})"
+            f"  {'spectral radius':20s} <= {verdict.spectral_radius:.7f} at the sampled k "
+            f"(rho {verdict.rho:.7f})"
         )
         if verdict.accepted:
             print(

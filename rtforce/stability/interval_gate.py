@@ -211,7 +211,8 @@ class IntervalGate:
         if not radius < rho:
             worst = float(stiffnesses[int(np.argmax(radii))])
             status = UNSTABLE if not radius < 1.0 else TOO_SLOW
-            reason = f"{status.replace('_', ' ')}: spectral radius {radius:.7f} >= rho {rho:.7f} at k_env {worst:g}"
+            what = status.replace("_", " ")
+            reason = f"{what}: spectral radius {radius:.7f} >= rho {rho:.7f} at k_env {worst:g}"
             return replace(self._verdict(gains, lo, hi, status, reason, radius), check_ms=_ms(start))
         peak = self._sensitivity_peak(loop, (lo, hi))
         if peak is not None:
