@@ -250,8 +250,14 @@ class DirectIntervalProblem:
         return matrices[..., rows, cols] * scale
 
     def _congruence(self, x: np.ndarray) -> np.ndarray:
-        """X' E_i X for every basis matrix E_i: shape (n_sym, m, m) for X of shape (n, m)."""
-        return np.einsum("ka,ikl,lb->iab", x, self.basis, x)
+        """X' E_i X for every basis matrix E_i: shape (n_sym, m, m) for X of shape (n, m).
+
+        With E_i = e_r e_c' + e_c e_r' (e_r e_r' on the diagonal), X' E_i X = x_r x_c' + x_c x_r'
+        where x_r is row r of X."""
+        outer = x[self.rows][:, :, None] * x[self.cols][:, None, :]
+        both = outer + outer.transpose(0, 2, 1)
+        both[self.rows == self.cols] /= 2.0
+        return both
 
     def _data(self, ends: tuple[BalancedLoop, BalancedLoop], rho: float):
         n, n_sym = N_STATES, self.n_sym

@@ -67,14 +67,13 @@ INTERVAL_VERDICT_KEYS = (
 )
 
 # statuses, one word each for scripts: why a verdict is what it is
-CERTIFIED, UNSTABLE, TOO_SLOW, NO_CERTIFICATE, MARGIN, INVALID = (
-    "certified",
-    "unstable",
-    "too_slow",
-    "no_certificate",
-    "modulus_margin",
-    "invalid_gains",
-)
+CERTIFIED = "certified"
+UNSTABLE = "unstable"  # a spectral radius >= 1 at one of the pre-filter's stiffnesses
+TOO_SLOW = "too_slow"  # a spectral radius in [rho, 1) there
+MARGIN = "modulus_margin"  # |S| above gamma_max on the frequency grid at an end: a fact, not a bound
+NO_CERTIFICATE = "no_certificate"  # no common P and Q found (or none verified) on some piece
+MARGIN_NOT_CERTIFIED = "margin_not_certified"  # decay proved, the proved bound on ||S|| too high
+INVALID = "invalid_gains"
 
 
 @dataclass(frozen=True)
@@ -155,9 +154,11 @@ def check_interval_bounds(k_lo: float, k_hi: float, envelope: tuple[float, float
 class IntervalGate:
     """Interval verdicts with one :class:`~rtforce.stability.gate.StabilityGate`'s model and thresholds.
 
-    The fast path hands the problem to Clarabel directly; when that is not decisive (and the gate's
-    solver is Clarabel), or when another solver is configured, the cvxpy problem with the gate's
-    solvers (and fallback) decides. Either answer is re-checked in float64 before it counts.
+    With ``[gate] solver = "clarabel"`` each piece goes to Clarabel directly; a piece without a
+    verified answer (infeasible or indecisive) is halved, which both lowers the conservatism of one
+    common P and improves the conditioning, instead of a slow fallback solver. With another solver
+    configured, the cvxpy problem with the gate's solvers (and fallback) decides. Either answer is
+    re-checked in float64 before it counts.
     """
 
     def __init__(self, gate: StabilityGate, *, hinf_margin: float) -> None:
@@ -283,12 +284,7 @@ class IntervalGate:
 
     def _solve(self, ends, rho: float) -> IntervalCertificate:
         if self.direct is not None:
-            first = self.direct.solve(ends, rho)
-            if first.decay or first.status == "infeasible":
-                return first
-            second = self._cvxpy_problem().solve(ends, rho)
-            detail = f"clarabel direct: {first.detail or first.status}; {second.detail}".rstrip("; ")
-            return replace(second, solve_ms=first.solve_ms + second.solve_ms, detail=detail)
+            return self.direct.solve(ends, rho)
         return self._cvxpy_problem().solve(ends, rho)
 
     def _refusal(self, gains, lo, hi, radius, failed, pieces: int) -> IntervalVerdict:
@@ -308,7 +304,7 @@ class IntervalGate:
             f"modulus margin {1.0 / certificate.gamma:.4f} < {1.0 / self.gate.max_gamma:.4f} "
             f"(||S||inf <= {certificate.gamma:.4f}) {where}"
         )
-        verdict = self._verdict(gains, lo, hi, MARGIN, reason, radius, certificate.gamma)
+        verdict = self._verdict(gains, lo, hi, MARGIN_NOT_CERTIFIED, reason, radius, certificate.gamma)
         return replace(verdict, solver=certificate.solver)
 
     def _verdict(self, gains, lo, hi, status, reason, radius, gamma=math.inf) -> IntervalVerdict:
