@@ -1,7 +1,9 @@
 """Certified gains: the file that carries (M, K, B) from a tuning run to the gateway.
 
 ``rtforce certify`` writes it; ``rtforce gateway`` refuses gains that do not come in one. The file
-holds the gains, the stability gate's verdict, what they were certified for (the parts of the
+holds the gains, the stability gate's verdict, with ``--k-env-range`` the interval certificate
+(``certified_interval``: the gate's verdict for every k_env in [k_lo, k_hi]), what they were
+certified for (the parts of the
 configuration the gate's model depends on: rate, plant model, k_env and its schedule, PI gains, the
 gate's thresholds and solvers) and two SHA-256 hashes:
 
@@ -117,6 +119,11 @@ class CertifiedGains:
     certified_for_hash: str
     hash: str
     payload: dict[str, Any]
+    interval: tuple[float, float] | None = None  # (k_lo, k_hi) N/rad, when certified over one
+
+    def covers(self, k_env: float) -> bool:
+        """Whether the certified interval contains ``k_env`` (N/rad); False without an interval."""
+        return self.interval is not None and self.interval[0] <= k_env <= self.interval[1]
 
     def check_for(self, config: Config) -> None:
         """Raise UsageError unless this certificate holds for ``config``."""
@@ -173,16 +180,24 @@ def gains_from_file(path: str | Path) -> tuple[tuple[float, float, float], str]:
 
 
 def certify(
-    config: Config, gains: tuple[float, float, float], *, source: dict[str, Any] | None = None
+    config: Config,
+    gains: tuple[float, float, float],
+    *,
+    source: dict[str, Any] | None = None,
+    k_env_range: tuple[float, float] | None = None,
 ) -> tuple[bool, dict[str, Any]]:
     """Run the gate on ``gains`` for ``config``: (accepted, the certified gains file's payload).
 
-    The payload is only meant to be written when accepted; it is returned either way so that the
-    caller can show the verdict.
+    With ``k_env_range`` (k_lo, k_hi) N/rad the gains must also be certified for every stiffness
+    of that interval, and the payload carries that verdict as ``certified_interval`` (UsageError for
+    an interval outside the envelope). The payload is only meant to be written when accepted; it is
+    returned either way so that the caller can show the verdict.
     """
     from rtforce.stability.gate import StabilityGate
 
-    verdict = StabilityGate(config).check(*gains, cross_check=True).to_json()
+    gate = StabilityGate(config)
+    verdict = gate.check(*gains, cross_check=True).to_json()
+    accepted = bool(verdict["accepted"])
     body = {
         "format": FORMAT,
         "version": VERSION,
@@ -194,8 +209,12 @@ def certify(
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "rtforce_version": __version__,
     }
+    if k_env_range is not None:
+        interval = gate.check_interval(*gains, *k_env_range).to_json()
+        body["certified_interval"] = interval
+        accepted = accepted and bool(interval["accepted"])
     body["hash"] = _sha256(body)
-    return bool(verdict["accepted"]), body
+    return accepted, body
 
 
 def load_certified(path: str | Path) -> CertifiedGains:
@@ -235,8 +254,32 @@ def load_certified(path: str | Path) -> CertifiedGains:
     if said != gains:
         raise UsageError(f"gains {path}: the verdict is for {list(said)}, not for the gains {list(gains)}")
     return CertifiedGains(
-        path, gains, verdict, data["certified_for"], data["certified_for_hash"], data["hash"], data
+        path,
+        gains,
+        verdict,
+        data["certified_for"],
+        data["certified_for_hash"],
+        data["hash"],
+        data,
+        interval=_certified_interval(data.get("certified_interval"), gains, path),
     )
+
+
+def _certified_interval(
+    interval: Any, gains: tuple[float, float, float], path: Path
+) -> tuple[float, float] | None:
+    """(k_lo, k_hi) of an accepted interval verdict for ``gains``, None without one, else UsageError."""
+    if interval is None:
+        return None
+    if not isinstance(interval, dict) or interval.get("accepted") is not True:
+        reason = interval.get("reason") if isinstance(interval, dict) else None
+        raise UsageError(f"gains {path}: the interval certificate is not an accepted verdict ({reason})")
+    if tuple(interval.get(name) for name in GAIN_NAMES) != gains:
+        raise UsageError(f"gains {path}: the interval certificate is for other gains")
+    bounds = interval.get("k_lo"), interval.get("k_hi")
+    if not all(isinstance(b, int | float) and math.isfinite(b) for b in bounds) or not bounds[0] < bounds[1]:
+        raise UsageError(f"gains {path}: the interval certificate has no interval k_lo < k_hi")
+    return float(bounds[0]), float(bounds[1])
 
 
 def recheck(config: Config, gains: tuple[float, float, float]) -> dict[str, Any]:

@@ -61,7 +61,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    interval = _parse_range(args.k_env_range, config) if args.k_env_range is not None else None
+    interval = None
+    if args.k_env_range is not None:
+        from rtforce.stability.interval_gate import parse_k_env_range
+
+        interval = parse_k_env_range(args.k_env_range, config)
     if args.gains is not None:
         gains = parse_gains(args.gains)
         rows = None
@@ -100,23 +104,6 @@ def _run(args: argparse.Namespace) -> int:
     if writer is None and not args.json:
         sys.stdout.write(",".join(_csv_columns(None)) + "\n")
     return 0
-
-
-def _parse_range(text: str, config) -> tuple[float, float]:
-    """'LO,HI' -> an interval inside the envelope, or UsageError naming the problem."""
-    from rtforce.stability.interval_gate import check_interval_bounds, k_env_envelope
-
-    parts = text.split(",")
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        raise UsageError(f"--k-env-range: expected LO,HI as two numbers, got {text!r}") from None
-    if len(values) != 2:
-        raise UsageError(f"--k-env-range: expected LO,HI as two numbers, got {text!r}")
-    try:
-        return check_interval_bounds(values[0], values[1], k_env_envelope(config))
-    except UsageError as err:
-        raise UsageError(f"--k-env-range: {err}") from None
 
 
 def _row_interval(row, interval, config, name: str):

@@ -41,6 +41,7 @@ __all__ = [
     "IntervalVerdict",
     "check_interval_bounds",
     "k_env_envelope",
+    "parse_k_env_range",
 ]
 
 DEFAULT_K_ENV_RANGE = (200.0, 5000.0)  # N/rad: the stiffness the product promises to handle
@@ -149,6 +150,20 @@ def check_interval_bounds(k_lo: float, k_hi: float, envelope: tuple[float, float
             "([model] k_env_range)"
         )
     return lo, hi
+
+
+def parse_k_env_range(text: str, config: Config, option: str = "--k-env-range") -> tuple[float, float]:
+    """'LO,HI' (N/rad) -> an interval inside ``config``'s envelope, or UsageError naming ``option``."""
+    try:
+        values = [float(part) for part in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 2:
+        raise UsageError(f"{option}: expected LO,HI as two numbers, got {text!r}")
+    try:
+        return check_interval_bounds(values[0], values[1], k_env_envelope(config))
+    except UsageError as err:
+        raise UsageError(f"{option}: {err}") from None
 
 
 class IntervalGate:
