@@ -33,18 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from rtforce.config import Config
 from rtforce.stability import StabilityGate
 from rtforce.stability.interval_gate import k_env_envelope
-from tests.stability_reference import independent_loop, sweep_radius
-
-BOX = np.array([[0.01, 20.0], [0.01, 20.0], [1.0, 700.0]])
-
-
-def draw(n: int, seed: int, envelope: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """(gains (n, 3), intervals (n, 2)): uniform in the box, log-uniform sorted pairs in the envelope."""
-    rng = np.random.default_rng(seed)
-    gains = rng.uniform(BOX[:, 0], BOX[:, 1], size=(n, 3))
-    logs = rng.uniform(np.log(envelope[0]), np.log(envelope[1]), size=(n, 2))
-    intervals = np.sort(np.exp(logs), axis=1)
-    return gains, intervals
+from tests.stability_reference import draw_candidates, independent_loop, sweep_radius
 
 
 def run(gate: StabilityGate, gains: np.ndarray, intervals: np.ndarray, sweep: int) -> dict:
@@ -96,7 +85,7 @@ def main() -> None:
     if args.min_modulus_margin is not None:
         config = config.with_values("gate", min_modulus_margin=args.min_modulus_margin)
     gate = StabilityGate(config)
-    gains, intervals = draw(args.candidates, args.seed, k_env_envelope(config))
+    gains, intervals = draw_candidates(args.candidates, args.seed, k_env_envelope(config))
     gate.check_interval(*gains[0], *intervals[0])  # first use builds the problems; not timed below
     started, cpu = time.perf_counter(), time.process_time()
     result = run(gate, gains, intervals, args.sweep)

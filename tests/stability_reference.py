@@ -13,8 +13,9 @@ from __future__ import annotations
 import control
 import numpy as np
 
-__all__ = ["EQ8_THETA_PER_VOLT", "independent_loop", "sweep_radius"]
+__all__ = ["EQ8_THETA_PER_VOLT", "PSO_BOX", "draw_candidates", "independent_loop", "sweep_radius"]
 
+PSO_BOX = np.array([[0.01, 20.0], [0.01, 20.0], [1.0, 700.0]])  # (M, K, B) ranges of the PSO
 EQ8_THETA_PER_VOLT = ([31.4e-3], [3.944e-10, 8.6448e-6, 0.0433, 0.0])  # rad/V (eq. 8 divided by k_env)
 
 
@@ -39,3 +40,12 @@ def sweep_radius(loop: tuple[np.ndarray, np.ndarray], stiffnesses: np.ndarray) -
     """The spectral radius of the closed loop at each stiffness (N/rad)."""
     a, bc = loop
     return np.array([np.max(np.abs(np.linalg.eigvals(a + k * bc))) for k in np.ravel(stiffnesses)])
+
+
+def draw_candidates(n: int, seed: int, envelope: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(gains (n, 3), intervals (n, 2)): uniform in the PSO box; two log-uniform stiffnesses in
+    ``envelope`` (N/rad), sorted, per candidate."""
+    rng = np.random.default_rng(seed)
+    gains = rng.uniform(PSO_BOX[:, 0], PSO_BOX[:, 1], size=(n, 3))
+    logs = rng.uniform(np.log(envelope[0]), np.log(envelope[1]), size=(n, 2))
+    return gains, np.sort(np.exp(logs), axis=1)

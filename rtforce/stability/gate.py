@@ -153,15 +153,26 @@ class StabilityGate:
             check_ms=(time.perf_counter() - start) * 1e3,
         )
 
-    def check_interval(self, mass: float, spring: float, damper: float, k_lo: float, k_hi: float):
+    def check_interval(
+        self,
+        mass: float,
+        spring: float,
+        damper: float,
+        k_lo: float,
+        k_hi: float,
+        *,
+        max_pieces: int | None = None,
+    ):
         """The :class:`~rtforce.stability.interval_gate.IntervalVerdict` for (M, K, B) over every
         k_env in [k_lo, k_hi] N/rad; UsageError when the interval is empty, not finite or outside
-        the envelope (``[model] k_env_range``)."""
-        if self._interval_gate is None:
-            from rtforce.stability.interval_gate import IntervalGate
+        the envelope (``[model] k_env_range``). ``max_pieces`` bounds the split of the interval
+        (1: one Lyapunov matrix for all of it; default ``interval_gate.MAX_PIECES``)."""
+        from rtforce.stability.interval_gate import MAX_PIECES, IntervalGate
 
+        if self._interval_gate is None:
             self._interval_gate = IntervalGate(self, hinf_margin=_HINF_MARGIN)
-        return self._interval_gate.check(mass, spring, damper, k_lo, k_hi)
+        pieces = MAX_PIECES if max_pieces is None else max_pieces
+        return self._interval_gate.check(mass, spring, damper, k_lo, k_hi, max_pieces=pieces)
 
     def _check_one(self, gains, k_env: float, cross_check: bool) -> Verdict:
         loop = self.loop(*gains, k_env=k_env)
