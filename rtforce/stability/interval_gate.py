@@ -220,6 +220,9 @@ class IntervalGate:
         loop = affine_loop(
             self.gate.plant, kp=config.pi.kp, ki=config.pi.ki, mass=gains[0], spring=gains[1], damper=gains[2]
         )
+        if not np.all(np.isfinite(loop.a0)):  # e.g. M = 1e-300: no impedance filter at this rate
+            verdict = self._verdict(gains, lo, hi, INVALID, "gains give no finite impedance filter", math.nan)
+            return replace(verdict, check_ms=_ms(start))
         stiffnesses = np.geomspace(lo, hi, PREFILTER_POINTS)
         radii = [np.max(np.abs(np.linalg.eigvals(loop.at(k).a))) for k in stiffnesses]
         radius = float(max(radii))
@@ -316,8 +319,8 @@ class IntervalGate:
                 self._verdict(gains, lo, hi, NO_CERTIFICATE, reason, radius), solver=certificate.solver
             )
         reason = (
-            f"modulus margin {1.0 / certificate.gamma:.4f} < {1.0 / self.gate.max_gamma:.4f} "
-            f"(||S||inf <= {certificate.gamma:.4f}) {where}"
+            f"modulus margin not certified: proved >= {1.0 / certificate.gamma:.4f} only, "
+            f"{1.0 / self.gate.max_gamma:.4f} needed (||S||inf <= {certificate.gamma:.4f}) {where}"
         )
         verdict = self._verdict(gains, lo, hi, MARGIN_NOT_CERTIFIED, reason, radius, certificate.gamma)
         return replace(verdict, solver=certificate.solver)
