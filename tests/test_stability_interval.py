@@ -206,6 +206,12 @@ def test_an_invalid_interval_is_a_usage_error(gate, lo, hi, message):
         gate.check_interval(*WELL_DAMPED, lo, hi)
 
 
+def test_invalid_gains_are_a_refusal_not_an_exception(gate):
+    for gains in [(math.nan, 1.0, 1.0), (0.0, 1.0, 1.0), (1e-300, 1.0, 1.0)]:
+        verdict = gate.check_interval(*gains, 300.0, 400.0)
+        assert not verdict.accepted and verdict.status == "invalid_gains"
+
+
 def test_the_envelope_is_the_model_section_when_there_is_one():
     assert k_env_envelope(Config()) == tuple(
         getattr(getattr(Config(), "model", None), "k_env_range", DEFAULT_K_ENV_RANGE)
