@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from rtforce.config import Config
+from rtforce.core.config import Config
 from rtforce.stability import StabilityGate
 from rtforce.stability.interval_gate import k_env_envelope
 from tests.stability_reference import draw_candidates, independent_loop, sweep_radius

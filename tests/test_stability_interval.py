@@ -14,8 +14,8 @@ import pytest
 
 from rtforce.certify import certify, load_certified
 from rtforce.cli.main import main
-from rtforce.config import Config
-from rtforce.errors import UsageError
+from rtforce.core.config import Config
+from rtforce.core.errors import UsageError
 from rtforce.stability import StabilityGate, certify_interval, k_env_envelope
 from rtforce.stability.interval import DirectIntervalProblem, IntervalProblem
 from rtforce.stability.interval_gate import (
@@ -169,6 +169,7 @@ def test_a_lightly_damped_candidate_needs_pieces(gate):
     assert not single.accepted and single.status in ("no_certificate", "margin_not_certified")
 
 
+@pytest.mark.slow
 def test_no_false_accepts_over_a_hundred_random_candidates(gate):
     """The benchmark's goal on a compact sample (benchmarks/bench_interval_gate.py has the 1,000)."""
     gains, intervals = draw_candidates(100, seed=7, envelope=DEFAULT_K_ENV_RANGE)

@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rtforce.config import Config
-from rtforce.errors import UsageError
+from rtforce.core.config import Config
+from rtforce.core.errors import UsageError
 from rtforce.stability.interval import (
     DirectIntervalProblem,
     IntervalCertificate,
