@@ -1,26 +1,201 @@
-"""numba's ``njit`` for the laws, the drive and the simulator, cached on disk only on request.
+"""numba's ``njit`` for the laws, the drive and the simulator, with an on-disk cache keyed on their source.
 
-Caching is off by default: numba keys a cached function on its own source file only, so a caller
-cached before an edit of a law it calls would keep the old law (an upgrade that changes one module
-could do the same). ``RTFORCE_NUMBA_CACHE=1`` turns it on where the sources cannot change while
-the cache lives: the CI VM, whose cache is on the guest's tmpfs and whose processes would each
-compile for ~20 s under the emulated CPU (``NUMBA_CACHE_DIR`` says where the cache goes).
+numba's own cache keys a compiled function on its own file only: a caller cached before an edit of
+a helper it calls from another module keeps the old helper. Here every cached function is keyed on
+one digest of the source of all of :data:`JITTED_MODULES` and of the python, numpy and numba
+versions. The digest names the cache folder, so an edit of any of those modules compiles afresh
+into a new folder; the folders not used recently are pruned (:data:`KEPT_FOLDERS` are kept).
+
+The folder: ``$NUMBA_CACHE_DIR/rtforce/<digest>`` when ``NUMBA_CACHE_DIR`` is set, else
+``$XDG_CACHE_HOME/rtforce/numba/<digest>`` (``XDG_CACHE_HOME`` defaults to ``~/.cache``).
+``RTFORCE_NUMBA_CACHE=0`` turns the cache off. A folder that cannot be written, or an entry that
+cannot be read, means a compile, never an error. Processes that compile at once are safe: every
+file is written under a temporary name and renamed into place, and each signature has its own
+data file, so a race loses at most an index entry (that signature compiles again next time).
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib.util
 import os
+import platform
+import shutil
+import sys
+import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numba
+import numpy as np
+from numba.core.caching import (
+    CompileResultCacheImpl,
+    FunctionCache,
+    IndexDataCacheFile,
+    _CacheLocator,
+    _SourceFileBackedLocatorMixin,
+)
 
-__all__ = ["CACHE_ENV", "njit"]
+__all__ = ["CACHE_ENV", "JITTED_MODULES", "KEPT_FOLDERS", "cache_folder", "njit"]
 
 CACHE_ENV = "RTFORCE_NUMBA_CACHE"
-_CACHE = os.environ.get(CACHE_ENV, "") == "1"
+#: Every module that defines a function with :func:`njit`: their source is the cache's key.
+JITTED_MODULES: tuple[str, ...] = ("firmware_model.drive", "rtforce.laws", "rtforce.simulate")
+#: Digest folders kept when a new one is made (the most recently used; about 0.5 MB each).
+KEPT_FOLDERS = 8
+_OFF_VALUES = frozenset({"0", "false", "no", "off"})
 
 
 def njit(function: Callable[..., Any]) -> Callable[..., Any]:
-    """``numba.njit(function)``, with ``cache=True`` when ``RTFORCE_NUMBA_CACHE=1``."""
-    return numba.njit(cache=_CACHE)(function)
+    """``numba.njit(function)``, cached on disk under :func:`cache_folder` unless that is None.
+
+    ``function`` must be defined in one of :data:`JITTED_MODULES` (ValueError otherwise), so that
+    an edit of its module changes the cache's key.
+    """
+    if function.__module__ not in JITTED_MODULES:
+        raise ValueError(
+            f"{function.__module__}.{function.__qualname__}: a jitted function's module must be listed "
+            f"in {__name__}.JITTED_MODULES, which the compile cache is keyed on"
+        )
+    dispatcher = numba.njit(function)
+    folder = cache_folder()
+    if folder is not None:
+        try:
+            cache = _DigestFunctionCache(function, folder)
+        except RuntimeError:  # numba: "no locator available", the folder cannot be written
+            return dispatcher
+        dispatcher._cache = cache  # what Dispatcher.enable_caching does with numba's own cache
+    return dispatcher
+
+
+@functools.cache
+def cache_folder() -> Path | None:
+    """This process's cache folder (created, marked as used), or None: cache off or unusable."""
+    if os.environ.get(CACHE_ENV, "").strip().lower() in _OFF_VALUES:
+        return None
+    root, digest = _cache_root(), _source_digest()
+    if root is None or digest is None:
+        return None
+    folder = root / digest
+    try:
+        is_new = not folder.is_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        os.utime(folder)  # the pruning keeps the folders used last
+    except OSError:
+        return None
+    if is_new:
+        _prune(root, keep=folder)
+    return folder
+
+
+def _cache_root() -> Path | None:
+    numba_folder = os.environ.get("NUMBA_CACHE_DIR")
+    if numba_folder:
+        return Path(numba_folder) / "rtforce"
+    user_folder = os.environ.get("XDG_CACHE_HOME")
+    if not user_folder:
+        try:
+            user_folder = str(Path.home() / ".cache")
+        except RuntimeError:  # no home folder
+            return None
+    return Path(user_folder) / "rtforce" / "numba"
+
+
+def _source_digest() -> str | None:
+    """sha256 of the jitted modules' source and of the versions that compile it; None if unreadable."""
+    digest = hashlib.sha256()
+    for part in (sys.version, platform.machine(), numba.__version__, np.__version__):
+        digest.update(part.encode() + b"\0")
+    for name in JITTED_MODULES:
+        try:
+            spec = importlib.util.find_spec(name)
+            origin = spec.origin if spec is not None else None
+            source = Path(origin).read_bytes() if origin else None
+        except (ImportError, OSError):
+            source = None
+        if source is None:
+            return None
+        digest.update(name.encode() + b"\0" + source + b"\0")
+    return digest.hexdigest()[:32]
+
+
+def _prune(root: Path, keep: Path) -> None:
+    """Remove the digest folders beyond the KEPT_FOLDERS used last (a folder in use is re-made)."""
+    try:
+        folders = sorted(
+            (path for path in root.iterdir() if path.is_dir() and path != keep),
+            key=lambda path: path.stat().st_mtime,
+            reverse=True,
+        )
+    except OSError:
+        return
+    for stale in folders[KEPT_FOLDERS - 1 :]:
+        shutil.rmtree(stale, ignore_errors=True)
+
+
+class _DigestLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
+    """numba's locator for a source file, with its cache under the digest folder."""
+
+    folder: Path  # set by _cache_impl's subclass
+
+    def __init__(self, py_func: Callable[..., Any], py_file: str) -> None:
+        self._py_file = py_file
+        self._lineno = py_func.__code__.co_firstlineno
+        self._cache_path = str(self.folder / self.get_suitable_cache_subpath(py_file))
+
+    def get_cache_path(self) -> str:
+        return self._cache_path
+
+
+class _KeyedDataFile(IndexDataCacheFile):
+    """numba's index and data files, with a data file named by the signature's key.
+
+    numba numbers the data files in order: two processes that compile two signatures at once
+    would both write number 1, and the index could then name the other signature's code.
+    """
+
+    def save(self, key: Any, data: Any) -> None:
+        base = self._index_name.removesuffix(".nbi")
+        name = f"{base}.{hashlib.sha256(repr(key).encode()).hexdigest()[:16]}.nbc"
+        self._save_data(name, data)  # first: an index entry never names a file not written yet
+        overloads = self._load_index()
+        overloads[key] = name
+        self._save_index(overloads)
+
+
+class _DigestFunctionCache(FunctionCache):
+    """numba's function cache in the digest folder; a failure to read or write is a miss."""
+
+    def __init__(self, py_func: Callable[..., Any], folder: Path) -> None:
+        self._impl_class = _cache_impl(folder)
+        self._function_name = f"{py_func.__module__}.{py_func.__qualname__}"
+        super().__init__(py_func)
+        self._cache_file = _KeyedDataFile(
+            self._cache_path, self._impl.filename_base, self._impl.locator.get_source_stamp()
+        )
+
+    def load_overload(self, sig: Any, target_context: Any) -> Any:
+        try:
+            return super().load_overload(sig, target_context)
+        except Exception as err:  # an unreadable entry (truncated, foreign) is a miss: compile
+            warnings.warn(
+                f"numba cache: cannot load {self._function_name}: {err!r}", RuntimeWarning, stacklevel=2
+            )
+            return None
+
+    def save_overload(self, sig: Any, data: Any) -> None:
+        try:
+            super().save_overload(sig, data)
+        except OSError as err:
+            warnings.warn(
+                f"numba cache: cannot save {self._function_name}: {err!r}", RuntimeWarning, stacklevel=2
+            )
+
+
+@functools.cache
+def _cache_impl(folder: Path) -> type[CompileResultCacheImpl]:
+    """numba's cache implementation, whose only locator puts the files under ``folder``."""
+    locator = type("_FolderLocator", (_DigestLocator,), {"folder": folder})
+    return type("_FolderCacheImpl", (CompileResultCacheImpl,), {"_locator_classes": [locator]})

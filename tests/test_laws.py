@@ -108,17 +108,3 @@ def test_switch_back_from_bang_bang_is_bumpless():
     assert release.any()
     jumps = np.abs(command[:, 1:][release])
     assert np.max(jumps) <= SYSTEM.bang_bang_voltage + 1e-9
-
-
-@pytest.mark.parametrize("cache", ["1", ""])
-def test_the_compiled_laws_are_cached_on_disk_only_when_asked(tmp_path, cache):
-    """RTFORCE_NUMBA_CACHE=1 (the CI VM) writes numba's cache; by default nothing is written."""
-    import os
-    import subprocess
-    import sys
-
-    env = {**os.environ, "RTFORCE_NUMBA_CACHE": cache, "NUMBA_CACHE_DIR": str(tmp_path)}
-    code = "from firmware_model.drive import compile_now; compile_now()"
-    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
-    cached = list(tmp_path.rglob("*.nbi"))
-    assert bool(cached) == (cache == "1"), cached

@@ -59,9 +59,9 @@ FORWARDED_PREFIXES = ("RTFORCE_", "PYTHON")
 # QEMU 7.2's TCG crashes numpy's AVX2 (x86-64-v3) kernels: measured segfaults in np.unique (inside
 # cvxpy's canonicalization) and elsewhere, none with these disabled; numpy's baseline kernels remain
 GUEST_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
-# Each guest process would compile the laws for ~20 s under TCG: with the cache on (rtforce/jit.py)
-# the first compiles and the rest load in ~5 s. The cache is on the guest's tmpfs, gone with the VM.
-GUEST_NUMBA = {"RTFORCE_NUMBA_CACHE": "1", "NUMBA_CACHE_DIR": "/tmp/rtforce-numba-cache"}
+# Each guest process would compile the laws for ~20 s under TCG: with the compile cache (rtforce/jit.py)
+# the first compiles and the rest load in ~5 s. Its folder is on the guest's tmpfs, gone with the VM.
+GUEST_NUMBA = {"NUMBA_CACHE_DIR": "/tmp/rtforce-numba-cache"}
 NINEP = "trans=virtio,version=9p2000.L,msize=512000"
 XZ_MAGIC = b"\xfd7zXZ\x00"
 GZIP_MAGIC = b"\x1f\x8b\x08"
