@@ -2,9 +2,9 @@
 
 numba's own cache keys a compiled function on its own file only: a caller cached before an edit of
 a helper it calls from another module keeps the old helper. Here every cached function is keyed on
-one digest of the source of all of :data:`JITTED_MODULES` and of the python, numpy and numba
-versions. The digest names the cache folder, so an edit of any of those modules compiles afresh
-into a new folder; the folders not used recently are pruned (:data:`KEPT_FOLDERS` are kept).
+one digest of the source of all of :data:`JITTED_MODULES` and of the installed python, numpy,
+numba and llvmlite. The digest names the cache folder, so an edit of any of those modules compiles
+afresh into a new folder; the folders not used recently are pruned (:data:`KEPT_FOLDERS` are kept).
 
 The folder: ``$NUMBA_CACHE_DIR/rtforce/<digest>`` when ``NUMBA_CACHE_DIR`` is set, else
 ``$XDG_CACHE_HOME/rtforce/numba/<digest>`` (``XDG_CACHE_HOME`` defaults to ``~/.cache``).
@@ -12,6 +12,8 @@ The folder: ``$NUMBA_CACHE_DIR/rtforce/<digest>`` when ``NUMBA_CACHE_DIR`` is se
 cannot be read, means a compile, never an error. Processes that compile at once are safe: every
 file is written under a temporary name and renamed into place, and each signature has its own
 data file, so a race loses at most an index entry (that signature compiles again next time).
+
+numba itself is imported on the first :func:`njit`: :func:`cache_state` answers without it.
 """
 
 from __future__ import annotations
@@ -20,7 +22,6 @@ import functools
 import hashlib
 import importlib.util
 import os
-import platform
 import shutil
 import sys
 import warnings
@@ -28,23 +29,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numba
-import numpy as np
-from numba.core.caching import (
-    CompileResultCacheImpl,
-    FunctionCache,
-    IndexDataCacheFile,
-    _CacheLocator,
-    _SourceFileBackedLocatorMixin,
-)
-
-__all__ = ["CACHE_ENV", "JITTED_MODULES", "KEPT_FOLDERS", "cache_folder", "njit"]
+__all__ = ["CACHE_ENV", "JITTED_MODULES", "KEPT_FOLDERS", "cache_folder", "cache_state", "njit"]
 
 CACHE_ENV = "RTFORCE_NUMBA_CACHE"
 #: Every module that defines a function with :func:`njit`: their source is the cache's key.
 JITTED_MODULES: tuple[str, ...] = ("firmware_model.drive", "rtforce.laws", "rtforce.simulate")
 #: Digest folders kept when a new one is made (the most recently used; about 0.5 MB each).
 KEPT_FOLDERS = 8
+#: The installed packages whose build the compiled code depends on (beyond python itself).
+_COMPILER_PACKAGES = ("numba", "llvmlite", "numpy")
 _OFF_VALUES = frozenset({"0", "false", "no", "off"})
 
 
@@ -54,6 +47,8 @@ def njit(function: Callable[..., Any]) -> Callable[..., Any]:
     ``function`` must be defined in one of :data:`JITTED_MODULES` (ValueError otherwise), so that
     an edit of its module changes the cache's key.
     """
+    import numba
+
     if function.__module__ not in JITTED_MODULES:
         raise ValueError(
             f"{function.__module__}.{function.__qualname__}: a jitted function's module must be listed "
@@ -63,7 +58,7 @@ def njit(function: Callable[..., Any]) -> Callable[..., Any]:
     folder = cache_folder()
     if folder is not None:
         try:
-            cache = _DigestFunctionCache(function, folder)
+            cache = _numba_classes().function_cache(function, folder)
         except RuntimeError:  # numba: "no locator available", the folder cannot be written
             return dispatcher
         dispatcher._cache = cache  # what Dispatcher.enable_caching does with numba's own cache
@@ -73,12 +68,9 @@ def njit(function: Callable[..., Any]) -> Callable[..., Any]:
 @functools.cache
 def cache_folder() -> Path | None:
     """This process's cache folder (created, marked as used), or None: cache off or unusable."""
-    if os.environ.get(CACHE_ENV, "").strip().lower() in _OFF_VALUES:
+    folder = _cache_location()
+    if folder is None:
         return None
-    root, digest = _cache_root(), _source_digest()
-    if root is None or digest is None:
-        return None
-    folder = root / digest
     try:
         is_new = not folder.is_dir()
         folder.mkdir(parents=True, exist_ok=True)
@@ -86,8 +78,35 @@ def cache_folder() -> Path | None:
     except OSError:
         return None
     if is_new:
-        _prune(root, keep=folder)
+        _prune(folder.parent, keep=folder)
     return folder
+
+
+def cache_state() -> str:
+    """Whether the laws must compile: "compiled" (every one of :data:`JITTED_MODULES` has code in
+    the cache), "empty" (some must compile) or "off" (no cache: turned off, or no folder for it).
+
+    A cheap look at the folder: numba is not imported.
+    """
+    folder = _cache_location()
+    if folder is None:
+        return "off"
+    stems = {name.rpartition(".")[2] for name in JITTED_MODULES}
+    try:
+        compiled = all(any(folder.glob(f"*/{stem}.*.nbc")) for stem in stems)
+    except OSError:
+        compiled = False
+    return "compiled" if compiled else "empty"
+
+
+def _cache_location() -> Path | None:
+    """Where the cache folder is (not made), or None: turned off or nowhere to put it."""
+    if os.environ.get(CACHE_ENV, "").strip().lower() in _OFF_VALUES:
+        return None
+    root, digest = _cache_root(), _source_digest()
+    if root is None or digest is None:
+        return None
+    return root / digest
 
 
 def _cache_root() -> Path | None:
@@ -103,22 +122,32 @@ def _cache_root() -> Path | None:
     return Path(user_folder) / "rtforce" / "numba"
 
 
+@functools.cache
 def _source_digest() -> str | None:
-    """sha256 of the jitted modules' source and of the versions that compile it; None if unreadable."""
-    digest = hashlib.sha256()
-    for part in (sys.version, platform.machine(), numba.__version__, np.__version__):
-        digest.update(part.encode() + b"\0")
-    for name in JITTED_MODULES:
-        try:
-            spec = importlib.util.find_spec(name)
-            origin = spec.origin if spec is not None else None
-            source = Path(origin).read_bytes() if origin else None
-        except (ImportError, OSError):
-            source = None
-        if source is None:
-            return None
-        digest.update(name.encode() + b"\0" + source + b"\0")
+    """sha256 of the jitted modules' source and of the installs that compile them; None if unreadable.
+
+    An install is identified by its package file's path, size and modification time: a new
+    version (or a rebuild of the same one) is a new key, and numba is not imported to find it.
+    """
+    digest = hashlib.sha256(f"{sys.version}\0{sys.platform}\0".encode())
+    try:
+        for name in _COMPILER_PACKAGES:
+            origin = _origin(name)
+            stat = origin.stat()
+            digest.update(f"{name}\0{origin}\0{stat.st_size}\0{stat.st_mtime_ns}\0".encode())
+        for name in JITTED_MODULES:
+            digest.update(name.encode() + b"\0" + _origin(name).read_bytes() + b"\0")
+    except (ImportError, OSError):
+        return None
     return digest.hexdigest()[:32]
+
+
+def _origin(module_name: str) -> Path:
+    """The file a module would be loaded from, without importing it (its parents are imported)."""
+    spec = importlib.util.find_spec(module_name)
+    if spec is None or not spec.origin or not spec.has_location:
+        raise ImportError(f"no source file for {module_name}", name=module_name)
+    return Path(spec.origin)
 
 
 def _prune(root: Path, keep: Path) -> None:
@@ -135,67 +164,83 @@ def _prune(root: Path, keep: Path) -> None:
         shutil.rmtree(stale, ignore_errors=True)
 
 
-class _DigestLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
-    """numba's locator for a source file, with its cache under the digest folder."""
-
-    folder: Path  # set by _cache_impl's subclass
-
-    def __init__(self, py_func: Callable[..., Any], py_file: str) -> None:
-        self._py_file = py_file
-        self._lineno = py_func.__code__.co_firstlineno
-        self._cache_path = str(self.folder / self.get_suitable_cache_subpath(py_file))
-
-    def get_cache_path(self) -> str:
-        return self._cache_path
-
-
-class _KeyedDataFile(IndexDataCacheFile):
-    """numba's index and data files, with a data file named by the signature's key.
-
-    numba numbers the data files in order: two processes that compile two signatures at once
-    would both write number 1, and the index could then name the other signature's code.
-    """
-
-    def save(self, key: Any, data: Any) -> None:
-        base = self._index_name.removesuffix(".nbi")
-        name = f"{base}.{hashlib.sha256(repr(key).encode()).hexdigest()[:16]}.nbc"
-        self._save_data(name, data)  # first: an index entry never names a file not written yet
-        overloads = self._load_index()
-        overloads[key] = name
-        self._save_index(overloads)
-
-
-class _DigestFunctionCache(FunctionCache):
-    """numba's function cache in the digest folder; a failure to read or write is a miss."""
-
-    def __init__(self, py_func: Callable[..., Any], folder: Path) -> None:
-        self._impl_class = _cache_impl(folder)
-        self._function_name = f"{py_func.__module__}.{py_func.__qualname__}"
-        super().__init__(py_func)
-        self._cache_file = _KeyedDataFile(
-            self._cache_path, self._impl.filename_base, self._impl.locator.get_source_stamp()
-        )
-
-    def load_overload(self, sig: Any, target_context: Any) -> Any:
-        try:
-            return super().load_overload(sig, target_context)
-        except Exception as err:  # an unreadable entry (truncated, foreign) is a miss: compile
-            warnings.warn(
-                f"numba cache: cannot load {self._function_name}: {err!r}", RuntimeWarning, stacklevel=2
-            )
-            return None
-
-    def save_overload(self, sig: Any, data: Any) -> None:
-        try:
-            super().save_overload(sig, data)
-        except OSError as err:
-            warnings.warn(
-                f"numba cache: cannot save {self._function_name}: {err!r}", RuntimeWarning, stacklevel=2
-            )
-
-
 @functools.cache
-def _cache_impl(folder: Path) -> type[CompileResultCacheImpl]:
-    """numba's cache implementation, whose only locator puts the files under ``folder``."""
-    locator = type("_FolderLocator", (_DigestLocator,), {"folder": folder})
-    return type("_FolderCacheImpl", (CompileResultCacheImpl,), {"_locator_classes": [locator]})
+def _numba_classes() -> Any:
+    """numba's cache classes, adapted; defined on first use so that importing this module is light.
+
+    Returns a namespace with ``function_cache(py_func, folder)`` (the cache a dispatcher uses)
+    and ``KeyedDataFile`` (the index and data files).
+    """
+    import types
+
+    from numba.core.caching import (
+        CompileResultCacheImpl,
+        FunctionCache,
+        IndexDataCacheFile,
+        _CacheLocator,
+        _SourceFileBackedLocatorMixin,
+    )
+
+    class FolderLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
+        """numba's locator for a source file, with the cache under ``folder``."""
+
+        folder: Path  # set by cache_impl's subclass
+
+        def __init__(self, py_func: Callable[..., Any], py_file: str) -> None:
+            self._py_file = py_file
+            self._lineno = py_func.__code__.co_firstlineno
+            self._cache_path = str(self.folder / self.get_suitable_cache_subpath(py_file))
+
+        def get_cache_path(self) -> str:
+            return self._cache_path
+
+    @functools.cache
+    def cache_impl(folder: Path) -> type:
+        """numba's cache implementation whose only locator puts the files under ``folder``."""
+        locator = type("FolderLocator", (FolderLocator,), {"folder": folder})
+        return type("FolderCacheImpl", (CompileResultCacheImpl,), {"_locator_classes": [locator]})
+
+    class KeyedDataFile(IndexDataCacheFile):
+        """numba's index and data files, with a data file named by the signature's key.
+
+        numba numbers the data files in order: two processes that compile two signatures at once
+        would both write number 1, and the index could then name the other signature's code.
+        """
+
+        def save(self, key: Any, data: Any) -> None:
+            base = self._index_name.removesuffix(".nbi")
+            name = f"{base}.{hashlib.sha256(repr(key).encode()).hexdigest()[:16]}.nbc"
+            self._save_data(name, data)  # first: an index entry never names a file not written yet
+            overloads = self._load_index()
+            overloads[key] = name
+            self._save_index(overloads)
+
+    class FolderFunctionCache(FunctionCache):
+        """numba's function cache under ``folder``; a failure to read or write is a miss."""
+
+        def __init__(self, py_func: Callable[..., Any], folder: Path) -> None:
+            self._impl_class = cache_impl(folder)
+            self._function_name = f"{py_func.__module__}.{py_func.__qualname__}"
+            super().__init__(py_func)
+            self._cache_file = KeyedDataFile(
+                self._cache_path, self._impl.filename_base, self._impl.locator.get_source_stamp()
+            )
+
+        def load_overload(self, sig: Any, target_context: Any) -> Any:
+            try:
+                return super().load_overload(sig, target_context)
+            except Exception as err:  # an unreadable entry (truncated, foreign) is a miss: compile
+                warnings.warn(
+                    f"numba cache: cannot load {self._function_name}: {err!r}", RuntimeWarning, stacklevel=2
+                )
+                return None
+
+        def save_overload(self, sig: Any, data: Any) -> None:
+            try:
+                super().save_overload(sig, data)
+            except OSError as err:
+                warnings.warn(
+                    f"numba cache: cannot save {self._function_name}: {err!r}", RuntimeWarning, stacklevel=2
+                )
+
+    return types.SimpleNamespace(function_cache=FolderFunctionCache, KeyedDataFile=KeyedDataFile)

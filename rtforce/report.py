@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -93,24 +94,36 @@ def _row(name: str, gains: tuple[float, float, float], m: dict) -> str:
     )
 
 
-def write_reproduction(out_dir: str | Path = "docs", config: Config | None = None) -> Path:
-    """Run the reproduction and write ``out_dir/reproduction.md`` with figures under figures/."""
+def write_reproduction(
+    out_dir: str | Path = "docs",
+    config: Config | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Path:
+    """Run the reproduction and write ``out_dir/reproduction.md`` with figures under figures/.
+
+    ``progress(step)`` is told each step as it starts (the whole takes tens of seconds).
+    """
     config = config or Config()
+    say = progress or (lambda step: None)
     out = Path(out_dir)
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     system = build_system(config)
+    say("loading the stability gate (cvxpy)...")
     from rtforce.stability import StabilityGate
 
     gate = StabilityGate(config)
+    say("tuning (PSO, seed 1, gate on)...")
     result = tune_offline(system, seed=1, screen=gate.screen)
     paper_verdict = gate.check(*PAPER_OPTIMUM)
     found_verdict = gate.check(*result.best)
     paper_fitness = float(swarm_fitness(system, np.array([PAPER_OPTIMUM]))[0])
+    say("simulating the learning and learned periods, writing the figures...")
     plot_convergence(result.history, figures / "fig5_convergence.png", reference=paper_fitness)
     learning = _learning_period(config, result, figures)
     learned = _learned_period(config, result.best, figures)
     paper = _learned_period(config, PAPER_OPTIMUM, figures / "paper")
+    say(f"simulating {RANDOM_PARTICLES} random particles...")
     random = _random_particles(config)
     text = _markdown(
         config, result, paper_fitness, learning, learned, paper, random, (paper_verdict, found_verdict)

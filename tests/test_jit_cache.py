@@ -208,7 +208,7 @@ def _load_after_a_race(cache_file_class: type[IndexDataCacheFile], folder: Path)
 
 
 def test_two_signatures_saved_at_once_keep_their_own_data_files(tmp_path):
-    assert _load_after_a_race(jit._KeyedDataFile, tmp_path) == "first code"
+    assert _load_after_a_race(jit._numba_classes().KeyedDataFile, tmp_path) == "first code"
 
 
 def test_numba_numbered_data_files_can_give_one_signature_the_other_code(tmp_path):
@@ -226,6 +226,27 @@ def test_pruning_keeps_the_folders_used_last(tmp_path):
     jit._prune(tmp_path, keep=new)
     kept = sorted(path.name for path in tmp_path.iterdir())
     assert kept == sorted(["new", *(f.name for f in folders[-(jit.KEPT_FOLDERS - 1) :])])
+
+
+def test_the_cache_state_says_whether_every_jitted_module_is_compiled(tmp_path, monkeypatch):
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv(jit.CACHE_ENV, raising=False)
+    assert jit.cache_state() == "empty"
+    folder = tmp_path / "rtforce" / jit._source_digest() / "package_0123"
+    folder.mkdir(parents=True)
+    stems = [name.rpartition(".")[2] for name in jit.JITTED_MODULES]
+    for stem in stems[:-1]:
+        (folder / f"{stem}.function-1.py311.0123.nbc").write_bytes(b"")
+    assert jit.cache_state() == "empty"
+    (folder / f"{stems[-1]}.function-1.py311.0123.nbc").write_bytes(b"")
+    assert jit.cache_state() == "compiled"
+    monkeypatch.setenv(jit.CACHE_ENV, "0")
+    assert jit.cache_state() == "off"
+
+
+def test_importing_the_jit_module_does_not_import_numba():
+    code = f"import sys, {jit.__name__}; print('numba' in sys.modules)"
+    assert _run_python(code, _environment(Path("/nonexistent"))).strip() == "False"
 
 
 def _module_name(path: Path) -> str:

@@ -21,7 +21,7 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from rtforce.cli.common import add_config_argument, config_from_args, parse_gains
+from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, progress
 from rtforce.errors import UsageError
 
 __all__ = ["register"]
@@ -57,6 +57,7 @@ def _run(args: argparse.Namespace) -> int:
         gains = None
         rows = _read_rows(args.csv)  # all rows are validated before the first verdict is printed
 
+    progress("check-gains", "loading the stability gate (cvxpy)...")
     from rtforce.stability.gate import StabilityGate
 
     gate = StabilityGate(config)

@@ -5,11 +5,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rtforce.cli.common import add_config_argument, check_gains, config_from_args, duration, parse_gains
 from rtforce.config import Config
 from rtforce.errors import UsageError
-from rtforce.tune import Screen
+
+if TYPE_CHECKING:
+    from rtforce.tune import Screen
 
 __all__ = ["register"]
 

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from rtforce.cli.common import add_config_argument, check_output_folder, config_from_args
+from rtforce.cli.common import (
+    add_config_argument,
+    announce_compile,
+    check_output_folder,
+    config_from_args,
+    progress,
+)
 
 __all__ = ["register"]
 
@@ -17,11 +23,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rtforce.report import write_reproduction
-
     config = config_from_args(args)
     check_output_folder(args.out, "--out")
     check_output_folder(f"{args.out}/figures", "--out")
-    path = write_reproduction(args.out, config)
+    announce_compile("report")
+    from rtforce.report import write_reproduction
+
+    path = write_reproduction(args.out, config, progress=lambda step: progress("report", step))
     print(f"wrote {path}")
     return 0

@@ -6,6 +6,7 @@ import argparse
 
 from rtforce.cli.common import (
     add_config_argument,
+    announce_compile,
     check_gains,
     check_output_file,
     check_plot_file,
@@ -15,7 +16,6 @@ from rtforce.cli.common import (
     write_json,
 )
 from rtforce.errors import UsageError
-from rtforce.metrics import metrics_to_json
 
 __all__ = ["register"]
 
@@ -32,14 +32,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rtforce.simulate import simulate
-    from rtforce.system import build_system
-
     gains = parse_gains(args.gains)
     config = config_from_args(args)
     check_gains(gains, config)
     check_output_file(args.json, "--json")
     check_plot_file(args.plot)
+    announce_compile("simulate", quiet_when_compiled=True)
+    from rtforce.metrics import metrics_to_json
+    from rtforce.simulate import simulate
+    from rtforce.system import build_system
+
     system = build_system(config, hybrid=False if args.no_hybrid else None)
     result = simulate(system, gains, args.duration)
     metrics = metrics_to_json(result["metrics"])

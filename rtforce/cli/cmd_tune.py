@@ -4,17 +4,22 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from rtforce.cli.common import (
     add_config_argument,
+    announce_compile,
     check_output_file,
     check_plot_file,
     config_from_args,
+    progress,
     write_json,
 )
 from rtforce.config import Config
 from rtforce.errors import UsageError
-from rtforce.tune import Screen
+
+if TYPE_CHECKING:
+    from rtforce.tune import Screen
 
 __all__ = ["register"]
 
@@ -49,12 +54,13 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     check_output_file(args.json, "--json")
     check_plot_file(args.plot)
+    config = config_from_args(args)
+    screen = None if args.no_gate else _gate_screen(config)
+    announce_compile("tune")
     from rtforce.system import build_system
     from rtforce.tune import tune_offline
 
-    config = config_from_args(args)
     system = build_system(config)
-    screen = None if args.no_gate else _gate_screen(config)
     result = tune_offline(system, seed=args.seed, screen=screen, progress=_progress)
     payload = result.to_json()
     if args.json:
@@ -77,6 +83,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _gate_screen(config: Config) -> Screen:
+    progress("tune", "loading the stability gate (cvxpy)...")
     from rtforce.stability import make_gate_screen
 
     return make_gate_screen(config)

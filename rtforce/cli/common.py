@@ -16,6 +16,7 @@ from rtforce.errors import UsageError
 __all__ = [
     "MAX_DURATION_S",
     "add_config_argument",
+    "announce_compile",
     "check_gains",
     "check_output_file",
     "check_output_folder",
@@ -24,6 +25,7 @@ __all__ = [
     "duration",
     "parse_gains",
     "positive_float",
+    "progress",
     "write_json",
 ]
 
@@ -91,6 +93,28 @@ def check_output_folder(path: str, option: str) -> Path:
     if not os.access(folder, os.W_OK | os.X_OK):
         raise UsageError(f"{option}: {path} is not writable")
     return folder
+
+
+def progress(command: str, message: str) -> None:
+    """One line on stderr, at once: what a long command does before its first result."""
+    print(f"rtforce {command}: {message}", file=sys.stderr, flush=True)
+
+
+def announce_compile(command: str, *, quiet_when_compiled: bool = False) -> None:
+    """Say whether the control laws load from the compile cache or compile now (seconds).
+
+    Call it before the first import of the laws: it looks at the cache without importing numba.
+    """
+    from rtforce.jit import cache_state
+
+    state = cache_state()
+    if state == "compiled":
+        if not quiet_when_compiled:
+            progress(command, "loading the compiled control laws...")
+    elif state == "empty":
+        progress(command, "compiling the control laws (a few seconds; cached for the next runs)...")
+    else:
+        progress(command, "compiling the control laws (a few seconds; the compile cache is off)...")
 
 
 def add_config_argument(parser: argparse.ArgumentParser) -> None:
