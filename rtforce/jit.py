@@ -2,9 +2,10 @@
 
 numba's own cache keys a compiled function on its own file only: a caller cached before an edit of
 a helper it calls from another module keeps the old helper. Here every cached function is keyed on
-one digest of the source of all of :data:`JITTED_MODULES` and of the installed python, numpy,
-numba and llvmlite. The digest names the cache folder, so an edit of any of those modules compiles
-afresh into a new folder; the folders not used recently are pruned (:data:`KEPT_FOLDERS` are kept).
+one digest of the source of all of :data:`JITTED_MODULES` (and of this module) and of the installed
+python, numpy, numba and llvmlite. The digest names the cache folder, so an edit of any of those
+modules compiles afresh into a new folder; the folders not used recently are pruned
+(:data:`KEPT_FOLDERS` are kept).
 
 The folder: ``$NUMBA_CACHE_DIR/rtforce/<digest>`` when ``NUMBA_CACHE_DIR`` is set, else
 ``$XDG_CACHE_HOME/rtforce/numba/<digest>`` (``XDG_CACHE_HOME`` defaults to ``~/.cache``).
@@ -135,7 +136,7 @@ def _source_digest() -> str | None:
             origin = _origin(name)
             stat = origin.stat()
             digest.update(f"{name}\0{origin}\0{stat.st_size}\0{stat.st_mtime_ns}\0".encode())
-        for name in JITTED_MODULES:
+        for name in (__name__, *JITTED_MODULES):  # this module too: how the functions compile
             digest.update(name.encode() + b"\0" + _origin(name).read_bytes() + b"\0")
     except (ImportError, OSError):
         return None
