@@ -25,7 +25,7 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from rtforce.cli.common import add_config_argument, config_from_args, parse_gains
+from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, progress
 from rtforce.core.errors import UsageError
 
 __all__ = ["register"]
@@ -74,6 +74,7 @@ def _run(args: argparse.Namespace) -> int:
         rows = _read_rows(args.csv)  # all rows are validated before the first verdict is printed
         rows = [_row_interval(row, interval, config, args.csv) for row in rows]
 
+    progress("check-gains", "loading the stability gate (cvxpy)...")
     from rtforce.stability.gate import StabilityGate
 
     gate = StabilityGate(config)

@@ -15,12 +15,14 @@ from rtforce.core.node_io import check_output_file
 __all__ = [
     "MAX_DURATION_S",
     "add_config_argument",
+    "announce_compile",
     "check_gains",
     "check_plot_file",
     "config_from_args",
     "duration",
     "parse_gains",
     "positive_float",
+    "progress",
 ]
 
 #: Longest run a command accepts (s): a run's samples are held in memory (about 40 bytes each).
@@ -54,6 +56,28 @@ def check_gains(gains: tuple[float, float, float], config: Config, option: str =
 
 def check_plot_file(path: str | None, option: str = "--plot") -> None:
     check_output_file(path, option, _PLOT_SUFFIXES)
+
+
+def progress(command: str, message: str) -> None:
+    """One line on stderr, at once: what a long command does before its first result."""
+    print(f"rtforce {command}: {message}", file=sys.stderr, flush=True)
+
+
+def announce_compile(command: str, *, quiet_when_compiled: bool = False) -> None:
+    """Say whether the control laws load from the compile cache or compile now (seconds).
+
+    Call it before the first import of the laws: it looks at the cache without importing numba.
+    """
+    from rtforce.core.jit import cache_state
+
+    state = cache_state()
+    if state == "compiled":
+        if not quiet_when_compiled:
+            progress(command, "loading the compiled control laws...")
+    elif state == "empty":
+        progress(command, "compiling the control laws (a few seconds; cached for the next runs)...")
+    else:
+        progress(command, "compiling the control laws (a few seconds; the compile cache is off)...")
 
 
 def add_config_argument(parser: argparse.ArgumentParser) -> None:
