@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 from rtforce.core.config import Config, load_config
 from rtforce.core.errors import UsageError
