@@ -5,10 +5,13 @@ The control loop receives a :class:`can.BusABC` and never learns which bus it is
 Spec strings (``INTERFACE:CHANNEL``)::
 
     socketcan:vcan0             SocketCAN (vcan0, can0, ...)
-    remote:ws://127.0.0.1:PORT  python-can-remote hub (see bus.hub); loopback hosts only
+    local:/RUN/DIR  local:NAME  the private local bus (bus.local): Unix-domain sockets in a
+                                0700 run directory, peers of another uid refused
+    remote:ws://127.0.0.1:PORT/TOKEN
+                                python-can-remote hub (see bus.hub); loopback hosts only
     virtual:NAME                python-can's in-process virtual bus
-    auto                        socketcan:vcan0 when /sys/class/net/vcan0 exists; the hub
-                                alternative needs resolve_auto() (the hub must be shared)
+    auto                        socketcan:vcan0 when /sys/class/net/vcan0 exists; else a
+                                private local bus, which resolve_auto() creates for a run
     INTERFACE:CHANNEL           any other python-can interface, except udp_multicast
 """
 
@@ -33,12 +36,14 @@ from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
 from bus.errors import BusSpecError, BusUnavailableError
 
 if TYPE_CHECKING:
-    from bus.hub import Hub
+    from bus.local import PrivateBus
 
 __all__ = [
     "AUTO",
     "DEFAULT_CONNECT_TIMEOUT_S",
+    "LOCAL",
     "BusSpec",
+    "log_channel_name",
     "open_bus",
     "parse_bus_spec",
     "resolve_auto",
@@ -47,6 +52,9 @@ __all__ = [
 ]
 
 AUTO: Final = "auto"
+LOCAL: Final = "local"
+#: The name python-can knows the local bus by (entry point ``can.interface``).
+LOCAL_ENTRY_POINT: Final = "rtforce_local"
 DEFAULT_VCAN: Final = "vcan0"
 #: Bound on the WebSocket handshake and the hub's bus response.
 DEFAULT_CONNECT_TIMEOUT_S: Final = 2.0
@@ -60,12 +68,12 @@ _WEBSOCKET_PROTOCOLS: Final = ["can.binary+json.v1", "can.json.v1"]
 _REFUSED_INTERFACES: Final = {
     "udp_multicast": (
         "the udp_multicast interface is refused: it sends every frame as IP multicast, "
-        "which leaves this machine. For two processes use a python-can-remote hub "
-        "(bus.hub.Hub, spec remote:ws://127.0.0.1:PORT) or socketcan:vcan0"
+        "which leaves this machine. For two processes use the private local bus "
+        "(bus.local.PrivateBus, spec local:/RUN/DIR) or socketcan:vcan0"
     ),
 }
 
-_EXAMPLES: Final = "virtual:rtforce, socketcan:vcan0, remote:ws://127.0.0.1:54701"
+_EXAMPLES: Final = "virtual:rtforce, socketcan:vcan0, local:/run/user/1000/rtforce-bus-x"
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,7 +89,7 @@ class BusSpec:
 
 def valid_interfaces() -> list[str]:
     """Interface names a spec may use (python-can's, less the refused ones, plus auto)."""
-    return [*sorted(set(can.VALID_INTERFACES) - set(_REFUSED_INTERFACES)), AUTO]
+    return [*sorted(set(can.VALID_INTERFACES) - set(_REFUSED_INTERFACES) | {LOCAL}), AUTO]
 
 
 def vcan_available(name: str = DEFAULT_VCAN) -> bool:
@@ -103,6 +111,8 @@ def parse_bus_spec(spec: str) -> BusSpec:
         raise BusSpecError(f"bus spec {spec!r} is not INTERFACE:CHANNEL (e.g. {_EXAMPLES})")
     if interface in _REFUSED_INTERFACES:
         raise BusSpecError(_REFUSED_INTERFACES[interface])
+    if interface in (LOCAL, LOCAL_ENTRY_POINT):
+        return BusSpec(LOCAL, _local_channel(channel, spec))
     if interface not in can.VALID_INTERFACES:
         raise BusSpecError(
             f"unknown interface {interface!r} in bus spec {spec!r}; valid: {', '.join(valid_interfaces())}"
@@ -112,6 +122,25 @@ def parse_bus_spec(spec: str) -> BusSpec:
     elif interface == "socketcan" and not _NETDEV_NAME.fullmatch(channel):
         raise BusSpecError(f"bus spec {spec!r}: {channel!r} is not a network interface name")
     return BusSpec(interface, channel)
+
+
+_LOCAL_NAME: Final = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+
+
+def _local_channel(channel: str, spec: str) -> str:
+    if os.path.isabs(channel) or _LOCAL_NAME.fullmatch(channel):
+        return channel
+    raise BusSpecError(
+        f"bus spec {spec!r}: a local bus channel is an absolute run directory or a NAME "
+        "of letters, digits and '._-'"
+    )
+
+
+def log_channel_name(spec: str | BusSpec) -> str:
+    """The channel name a bus log writes for frames of ``spec``: the SocketCAN interface,
+    else ``can0`` (a run directory or a hub URL, which may hold its token, is not logged)."""
+    bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
+    return bus_spec.channel if bus_spec.interface == "socketcan" else "can0"
 
 
 def _is_loopback(host: str) -> bool:
@@ -157,6 +186,10 @@ def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
     if bus_spec.interface == "remote":
         return open_remote_bus(bus_spec.channel, **kwargs)
     try:
+        if bus_spec.interface == LOCAL:
+            from bus.local import LocalBus
+
+            return LocalBus(bus_spec.channel, **kwargs)
         return can.Bus(interface=bus_spec.interface, channel=bus_spec.channel, **kwargs)
     except (can.CanError, OSError, ImportError) as exc:
         raise BusUnavailableError(f"cannot open {bus_spec}: {exc}{_hint(bus_spec)}") from exc
@@ -176,25 +209,26 @@ def _auto_spec_without_hub() -> BusSpec:
     if vcan_available():
         return BusSpec("socketcan", DEFAULT_VCAN)
     raise BusUnavailableError(
-        f"bus spec 'auto': no {DEFAULT_VCAN} on this machine, and a python-can-remote hub "
-        "must be shared by both processes: call bus.transport.resolve_auto() once and "
-        "give its spec to each process"
+        f"bus spec 'auto': no {DEFAULT_VCAN} on this machine, and the private local bus "
+        "needs a run directory shared by every process: call bus.transport.resolve_auto() "
+        "once and give its spec to each process"
     )
 
 
-def resolve_auto(fifo_priority: int | None = None) -> tuple[str, Hub | None]:
-    """Spec for the ``auto`` transport: ``socketcan:vcan0`` when it exists, else a hub
-    (started with SCHED_FIFO ``fifo_priority`` when given and allowed).
+def resolve_auto() -> tuple[str, PrivateBus | None]:
+    """Spec for the ``auto`` transport: ``socketcan:vcan0`` when it exists, else a
+    private local bus in a fresh 0700 run directory.
 
-    Returns ``(spec, hub)``: ``hub`` is None for SocketCAN, else a started
-    :class:`bus.hub.Hub` that the caller owns and must stop (it is a context manager).
+    Returns ``(spec, private)``: ``private`` is None for SocketCAN, else a started
+    :class:`bus.local.PrivateBus` that the caller owns and must stop (it is a context
+    manager), which removes the run directory.
     """
     if vcan_available():
         return f"socketcan:{DEFAULT_VCAN}", None
-    from bus.hub import Hub
+    from bus.local import PrivateBus
 
-    hub = Hub(fifo_priority=fifo_priority).start()
-    return hub.spec, hub
+    private = PrivateBus().start()
+    return private.spec, private
 
 
 def open_remote_bus(

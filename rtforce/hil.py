@@ -1,6 +1,7 @@
-"""``rtforce hil``: hub (when needed), plant emulator, controller and supervisor, then a report.
+"""``rtforce hil``: bus, plant emulator, controller and supervisor, then a report.
 
-Processes: the python-can-remote hub (unless SocketCAN is used), the plant emulator
+The bus: vcan0, else a private local bus (a 0700 run directory this creates and removes),
+or with ``--bus hub`` a python-can-remote hub process. Processes: the hub (if asked), the plant emulator
 (``python -m firmware_model``), the controller (a spawned process with its own interpreter and
 GIL) and this one, which supervises (PSO, stability gate), logs the bus and writes the report.
 Each child runs in its own session, so a terminal's Ctrl-C reaches only this process, which
@@ -31,7 +32,7 @@ import numpy as np
 
 from bus.errors import BusError
 from bus.logging import open_bus_log
-from bus.transport import parse_bus_spec, resolve_auto
+from bus.transport import log_channel_name, parse_bus_spec, resolve_auto
 from rtforce.config import Config, render_config
 from rtforce.errors import UsageError
 from rtforce.laws import MODE_NAMES
@@ -169,28 +170,33 @@ def controller_main(
 
 @contextlib.contextmanager
 def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[tuple[str, int | None]]:
-    """The bus spec to give every node, and the pid of the hub this started (if any)."""
+    """The bus spec to give every node, and the pid of the hub this started (if any).
+
+    ``auto``: vcan0 when present, else a private local bus whose run directory this
+    creates and removes; ``hub``: a python-can-remote hub with a per-run token (opt-in).
+    """
     if spec not in ("auto", "hub"):
         parse_bus_spec(spec)
         if spec.startswith("virtual:"):
-            raise UsageError("--bus virtual:... is in-process only; hil needs auto, remote: or socketcan:")
+            raise UsageError(
+                "--bus virtual:... is in-process only; hil needs auto, hub, local:, remote: or socketcan:"
+            )
         yield spec, None
         return
-    if spec == "hub":
-        from bus.hub import Hub
-
-        hub = Hub(fifo_priority=hub_priority).start()
-        resolved = hub.spec
-    else:
-        resolved, hub = resolve_auto(fifo_priority=hub_priority)
-    if hub is None:
-        yield resolved, None
+    if spec == "auto":
+        resolved, private = resolve_auto()
+        if private is None:
+            yield resolved, None
+            return
+        progress(f"private local bus in {private.path}")
+        with private:
+            yield resolved, None
         return
-    progress(f"python-can-remote hub on 127.0.0.1:{hub.port} (pid {hub.pid})")
-    try:
-        yield resolved, hub.pid
-    finally:
-        hub.stop()
+    from bus.hub import Hub
+
+    with Hub(fifo_priority=hub_priority) as hub:
+        progress(f"python-can-remote hub on 127.0.0.1:{hub.port} (pid {hub.pid})")
+        yield hub.spec, hub.pid
 
 
 class _PlantWatch(can.Listener):
@@ -235,7 +241,7 @@ def _bus_log(spec: str, path: Path) -> Iterator[_PlantWatch]:
     from bus.transport import open_bus
 
     bus = open_bus(spec)
-    writer = open_bus_log(path, channel=parse_bus_spec(spec).channel.rsplit("/", 1)[-1] or "can0")
+    writer = open_bus_log(path, channel=log_channel_name(spec))
     watch = _PlantWatch()
     notifier = can.Notifier(bus, [writer, watch], timeout=0.1)
     try:

@@ -17,7 +17,10 @@ __all__ = ["register"]
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("hil", help="hardware-in-the-loop run over CAN, optionally tuning online")
     parser.add_argument(
-        "--bus", default="auto", metavar="auto|SPEC", help="auto = vcan0 if present, else a local hub"
+        "--bus",
+        default="auto",
+        metavar="auto|hub|SPEC",
+        help="auto = vcan0 if present, else a private local bus; hub = a python-can-remote hub (opt-in)",
     )
     parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument(
