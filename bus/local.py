@@ -11,8 +11,9 @@ group or other permission bits, and every connection, made or accepted, is check
 with ``SO_PEERCRED``: a peer of another uid is closed before any frame is read from it
 or sent to it.
 
-A peer that does not read loses frames (counted in :attr:`LocalBus.dropped`) instead
-of blocking the sender, as a SocketCAN reader whose receive buffer overflows.
+A peer that does not read loses frames once about 2,700 wait for it (counted in
+:attr:`LocalBus.dropped`) instead of blocking the sender, as a SocketCAN reader whose
+receive buffer overflows.
 
 Python::
 
@@ -70,6 +71,9 @@ _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = (1 << bit for bit in range(6))
 _MAX_PACKET: Final = _HEADER.size + 64
 _SEND_FLAGS: Final = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _PEERCRED: Final = struct.Struct("3i")  # pid, uid, gid
+#: Bytes queued towards one peer (the kernel doubles it): about 2,700 frames, over a
+#: second of a 1 kHz loop, before a peer that does not read loses any.
+_SEND_BUFFER: Final = 1 << 20
 
 
 def _base_directory() -> Path:
@@ -230,6 +234,7 @@ class LocalBus(can.BusABC):
         self._peers: dict[int, socket.socket] = {}
         self._ready: list[int] = []
         self._epoll = select.epoll()
+        self._listener_poll = select.poll()
         self._path = self._directory / f"{os.getpid()}-{secrets.token_hex(4)}{SOCKET_SUFFIX}"
         if len(os.fsencode(self._path)) > _SUN_PATH_MAX:
             raise can.CanInitializationError(
@@ -258,6 +263,7 @@ class LocalBus(can.BusABC):
             listener.listen(_LISTEN_BACKLOG)
             listener.setblocking(False)
             self._epoll.register(listener.fileno(), select.EPOLLIN)
+            self._listener_poll.register(listener.fileno(), select.POLLIN)
             for entry in os.scandir(self._directory):
                 if entry.name.endswith(SOCKET_SUFFIX) and entry.path != os.fspath(self._path):
                     self._connect(Path(entry.path))
@@ -289,10 +295,16 @@ class LocalBus(can.BusABC):
             sock.close()
             return
         sock.setblocking(False)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SEND_BUFFER)
         self._peers[sock.fileno()] = sock
         self._epoll.register(sock.fileno(), select.EPOLLIN)
 
     def _accept_pending(self) -> None:
+        # a poll of the listener alone costs a few times less than a refused accept()
+        if self._listener_poll.poll(0):
+            self._accept_all()
+
+    def _accept_all(self) -> None:
         while True:
             try:
                 sock, _ = self._listener.accept()
@@ -351,7 +363,7 @@ class LocalBus(can.BusABC):
             fd = self._ready[-1]
             if fd == self._listener.fileno():
                 self._ready.pop()
-                self._accept_pending()
+                self._accept_all()
                 continue
             sock = self._peers.get(fd)
             if sock is None:

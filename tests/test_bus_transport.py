@@ -20,6 +20,7 @@ from bus import transport
 from bus.codec import FrameCodec, FrameReceiver
 from bus.errors import BusError, BusSpecError, BusUnavailableError
 from bus.hub import Hub
+from bus.local import LocalBus, PrivateBus
 from bus.logging import open_bus_log
 from bus.transport import BusSpec, open_bus, parse_bus_spec, resolve_auto, vcan_available
 from tests.vcan_support import VCAN_CHANNEL, requires_vcan
@@ -51,6 +52,9 @@ def frame(arbitration_id: int = 0x110, data: bytes = bytes(range(1, 9))) -> can.
         ("  Virtual:x ", BusSpec("virtual", "x")),
         ("auto", BusSpec("auto", "")),
         ("slcan:/dev/ttyUSB0", BusSpec("slcan", "/dev/ttyUSB0")),
+        ("local:/run/user/1000/rtforce-bus-x", BusSpec("local", "/run/user/1000/rtforce-bus-x")),
+        ("local:bench-1", BusSpec("local", "bench-1")),
+        ("rtforce_local:/tmp/r", BusSpec("local", "/tmp/r")),
     ],
 )
 def test_parse_good_specs(spec: str, expected: BusSpec) -> None:
@@ -58,7 +62,7 @@ def test_parse_good_specs(spec: str, expected: BusSpec) -> None:
 
 
 def test_spec_round_trips_through_str() -> None:
-    for text in ("virtual:a", "socketcan:vcan0", "remote:ws://127.0.0.1:5/", "auto"):
+    for text in ("virtual:a", "socketcan:vcan0", "remote:ws://127.0.0.1:5/", "local:/r/d", "auto"):
         assert str(parse_bus_spec(text)) == text
 
 
@@ -66,7 +70,7 @@ def test_unknown_interface_names_the_valid_ones() -> None:
     with pytest.raises(BusSpecError, match="unknown interface 'carrier_pigeon'") as caught:
         parse_bus_spec("carrier_pigeon:coop1")
     message = str(caught.value)
-    for valid in ("socketcan", "remote", "virtual", "auto"):
+    for valid in ("socketcan", "remote", "virtual", "local", "auto"):
         assert valid in message
     assert "udp_multicast" not in message.split("valid:")[1]
     assert isinstance(caught.value, ValueError) and isinstance(caught.value, BusError)
@@ -109,6 +113,8 @@ def test_non_loopback_remote_hosts_are_refused(spec: str) -> None:
         "remote:http://127.0.0.1:80",  # not a WebSocket URL
         "remote:ws://127.0.0.1:notaport",
         "socketcan:vcan0; rm -rf /",
+        "local:relative/dir",
+        "local:../up",
     ],
 )
 def test_malformed_specs_are_refused(spec: str) -> None:
@@ -241,6 +247,13 @@ class BackToBackContract:
         started = time.monotonic()
         assert buses[1].recv(0.1) is None
         assert time.monotonic() - started < 0.1 + FAST_S
+
+
+class TestLocalBackToBack(BackToBackContract):
+    @pytest.fixture
+    def bus_spec(self) -> Iterator[str]:
+        with PrivateBus() as private:
+            yield private.spec
 
 
 class TestVirtualBackToBack(BackToBackContract):
@@ -383,18 +396,32 @@ def test_resolve_auto_picks_vcan_when_present(monkeypatch: pytest.MonkeyPatch) -
     assert resolve_auto() == ("socketcan:vcan0", None)
 
 
-def test_resolve_auto_starts_a_hub_otherwise(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_resolve_auto_creates_a_private_local_bus_otherwise(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(transport, "vcan_available", lambda name="vcan0": False)
-    spec, started = resolve_auto()
-    assert started is not None
-    with started:
-        assert spec == started.spec
+    spec, private = resolve_auto()
+    assert private is not None
+    with private:
+        run_dir = private.path
+        assert spec == f"local:{run_dir}" and (run_dir.stat().st_mode & 0o777) == 0o700
         first, second = open_bus(spec), open_bus(spec)
+        assert isinstance(first, LocalBus)
         first.send(frame())
         assert second.recv(RECV_TIMEOUT_S) is not None
         first.shutdown()
         second.shutdown()
-    assert not started.running
+    assert not run_dir.exists()
+
+
+@pytest.mark.parametrize(
+    ("spec", "channel"),
+    [
+        ("socketcan:vcan0", "vcan0"),
+        ("local:/tmp/rtforce-bus-x", "can0"),
+        ("remote:ws://127.0.0.1:9/secret-token", "can0"),
+    ],
+)
+def test_log_channel_name_never_holds_a_path_or_a_token(spec: str, channel: str) -> None:
+    assert transport.log_channel_name(spec) == channel
 
 
 # --- logs -----------------------------------------------------------------------------------

@@ -1,0 +1,383 @@
+"""bus.local: the private local bus (broadcast, joining and leaving, who is refused) and
+python-can's tools on it through the ``rtforce_local`` entry point."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import stat
+import subprocess
+import sys
+import textwrap
+import time
+import tomllib
+from collections.abc import Iterator
+from importlib.metadata import entry_points
+from pathlib import Path
+
+import can
+import pytest
+
+from bus.errors import BusUnavailableError
+from bus.local import SOCKET_SUFFIX, LocalBus, PrivateBus, check_private_directory, local_channel_path
+from bus.transport import open_bus, parse_bus_spec
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+RECV_TIMEOUT_S = 3.0
+ENTRY_POINT = "rtforce_local"
+SETPRIV = shutil.which("setpriv")
+AS_NOBODY = [SETPRIV or "setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups"]
+SYSTEM_PYTHON = "/usr/bin/python3" if os.path.exists("/usr/bin/python3") else sys.executable
+
+
+def frame(arbitration_id: int = 0x110, data: bytes = b"\x01\x02") -> can.Message:
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+
+
+def fields(msg: can.Message) -> tuple:
+    """What a frame carries on a CAN bus (not where or when it was received)."""
+    return (
+        msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
+        msg.is_fd, msg.bitrate_switch, msg.error_state_indicator, msg.dlc, bytes(msg.data),
+    )  # fmt: skip
+
+
+@pytest.fixture
+def run_dir() -> Iterator[Path]:
+    with PrivateBus() as private:
+        yield private.path
+
+
+@pytest.fixture
+def nodes(run_dir: Path) -> Iterator[list[LocalBus]]:
+    opened = [LocalBus(str(run_dir)) for _ in range(3)]
+    try:
+        yield opened
+    finally:
+        for node in opened:
+            node.shutdown()
+
+
+def sockets_in(directory: Path) -> list[str]:
+    return sorted(name for name in os.listdir(directory) if name.endswith(SOCKET_SUFFIX))
+
+
+# --- broadcast ------------------------------------------------------------------------------
+
+
+def test_every_frame_reaches_every_other_node_and_not_the_sender(nodes: list[LocalBus]) -> None:
+    for sender_index, sender in enumerate(nodes):
+        sender.send(frame(0x100 + sender_index))
+        for index, node in enumerate(nodes):
+            got = node.recv(RECV_TIMEOUT_S if index != sender_index else 0.05)
+            if index == sender_index:
+                assert got is None
+            else:
+                assert got is not None and got.arbitration_id == 0x100 + sender_index and got.is_rx
+
+
+def test_frame_fields_survive(nodes: list[LocalBus]) -> None:
+    sent = [
+        can.Message(arbitration_id=0x1ABCDE, data=b"\xff" * 8, is_extended_id=True),
+        can.Message(arbitration_id=0x123, data=bytes(range(64)), is_fd=True, bitrate_switch=True),
+        can.Message(arbitration_id=0x7FF, is_remote_frame=True, dlc=3, is_extended_id=False),
+        can.Message(arbitration_id=0x10, data=b"", is_extended_id=False),
+    ]
+    for msg in sent:
+        nodes[0].send(msg)
+        got = nodes[1].recv(RECV_TIMEOUT_S)
+        assert got is not None and fields(got) == fields(msg)
+
+
+def test_receive_own_messages_echoes_to_the_sender(run_dir: Path) -> None:
+    with LocalBus(str(run_dir), receive_own_messages=True) as node, LocalBus(str(run_dir)) as other:
+        node.send(frame(0x321))
+        own = node.recv(RECV_TIMEOUT_S)
+        assert own is not None and own.arbitration_id == 0x321 and not own.is_rx
+        assert other.recv(RECV_TIMEOUT_S) is not None
+
+
+def test_burst_is_received_in_order_by_every_node(nodes: list[LocalBus]) -> None:
+    for index in range(300):
+        nodes[0].send(frame(0x110, index.to_bytes(2, "little")))
+    for node in nodes[1:]:
+        received = [int.from_bytes(node.recv(RECV_TIMEOUT_S).data, "little") for _ in range(300)]
+        assert received == list(range(300))
+    assert nodes[0].dropped == 0
+
+
+def test_a_reader_that_stalls_loses_frames_but_never_blocks_the_sender(nodes: list[LocalBus]) -> None:
+    started = time.monotonic()
+    for _ in range(20_000):
+        nodes[0].send(frame())
+    assert time.monotonic() - started < 10.0
+    assert nodes[0].dropped > 0  # both readers are far behind: counted, not waited for
+    assert nodes[1].recv(RECV_TIMEOUT_S) is not None
+
+
+# --- joining and leaving ----------------------------------------------------------------------
+
+
+def test_a_late_node_hears_and_is_heard_by_a_node_that_only_sends(run_dir: Path) -> None:
+    with LocalBus(str(run_dir)) as sender_only, LocalBus(str(run_dir)) as late:
+        sender_only.send(frame(0x200))  # never called recv(): accepts the newcomer on send
+        got = late.recv(RECV_TIMEOUT_S)
+        assert got is not None and got.arbitration_id == 0x200
+        late.send(frame(0x201))
+        back = sender_only.recv(RECV_TIMEOUT_S)
+        assert back is not None and back.arbitration_id == 0x201
+
+
+def test_shutdown_removes_the_socket_and_the_others_forget_the_node(run_dir: Path) -> None:
+    first, second = LocalBus(str(run_dir)), LocalBus(str(run_dir))
+    assert len(sockets_in(run_dir)) == 2 and first.peer_count == 1
+    second.shutdown()
+    assert len(sockets_in(run_dir)) == 1
+    first.send(frame())  # finds the closed connection
+    first.recv(0.05)
+    assert first.peer_count == 0
+    first.shutdown()
+    assert sockets_in(run_dir) == []
+
+
+def test_a_killed_node_leaves_a_stale_socket_that_the_next_node_clears(run_dir: Path) -> None:
+    child = subprocess.Popen(
+        [sys.executable, "-c", f"from bus.local import LocalBus; b = LocalBus({str(run_dir)!r}); "
+         "print('joined', flush=True); import time; time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+    )  # fmt: skip
+    try:
+        assert child.stdout is not None and child.stdout.readline().strip() == "joined"
+    finally:
+        child.kill()
+        child.wait(10)
+    assert len(sockets_in(run_dir)) == 1
+    with LocalBus(str(run_dir)) as node:
+        assert node.peer_count == 0
+        assert len(sockets_in(run_dir)) == 1  # its own
+
+
+def test_fileno_is_readable_when_a_frame_waits(nodes: list[LocalBus]) -> None:
+    import select
+
+    assert nodes[1].recv(0) is None  # accepts the nodes that joined after it
+    assert select.select([nodes[1]], [], [], 0)[0] == []
+    nodes[0].send(frame())
+    assert select.select([nodes[1]], [], [], RECV_TIMEOUT_S)[0] == [nodes[1]]
+
+
+# --- the directory ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", [0o750, 0o705, 0o777, 0o711])
+def test_a_directory_others_can_enter_is_refused(run_dir: Path, mode: int) -> None:
+    os.chmod(run_dir, mode)
+    with pytest.raises(can.CanInitializationError, match=f"mode {mode:o}"):
+        LocalBus(str(run_dir))
+    with pytest.raises(BusUnavailableError, match="needs 700"):
+        open_bus(f"local:{run_dir}")
+
+
+def test_a_directory_of_another_uid_is_refused(run_dir: Path) -> None:
+    if os.geteuid() != 0:
+        pytest.skip("only root can give a directory to another uid")
+    os.chown(run_dir, 65534, 65534)
+    with pytest.raises(can.CanInitializationError, match="belongs to uid 65534"):
+        check_private_directory(run_dir)
+
+
+def test_a_link_or_a_missing_directory_is_refused(run_dir: Path, tmp_path: Path) -> None:
+    link = tmp_path / "link"
+    link.symlink_to(run_dir)
+    with pytest.raises(can.CanInitializationError, match="link"):
+        LocalBus(str(link))
+    with pytest.raises(can.CanInitializationError, match="No such file"):
+        LocalBus(str(run_dir / "absent"))
+
+
+def test_a_named_channel_is_created_private(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    path = local_channel_path("bench-1")
+    assert path == tmp_path / f"rtforce-{os.geteuid()}" / "bench-1"
+    assert stat.S_IMODE(path.stat().st_mode) == 0o700
+    with open_bus("local:bench-1") as first, open_bus("local:bench-1") as second:
+        first.send(frame())
+        assert second.recv(RECV_TIMEOUT_S) is not None
+
+
+def test_private_bus_removes_its_directory() -> None:
+    with PrivateBus() as private:
+        path = private.path
+        assert stat.S_IMODE(path.stat().st_mode) == 0o700 and path.stat().st_uid == os.geteuid()
+        assert parse_bus_spec(private.spec).channel == str(path)
+        LocalBus(str(path))  # left open: the directory still goes
+    assert not path.exists()
+
+
+# --- another uid --------------------------------------------------------------------------------
+
+requires_setpriv = pytest.mark.skipif(
+    SETPRIV is None or os.geteuid() != 0, reason="needs setpriv (util-linux) and root to switch uid"
+)
+
+CONNECT_AS_OTHER_UID = textwrap.dedent("""
+    import socket, struct, sys
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        sock.connect(sys.argv[1])
+    except PermissionError:
+        print("EACCES"); sys.exit(0)
+    sock.settimeout(5)
+    try:
+        sock.send(struct.pack("<IBB", 0x100, 0, 2) + b"\\x0c\\x00")  # a 12 V command, say
+        print("closed" if sock.recv(128) == b"" else "received")
+    except (BrokenPipeError, ConnectionResetError):
+        print("closed")
+""")
+
+
+@requires_setpriv
+def test_another_uid_cannot_even_reach_the_sockets(nodes: list[LocalBus], run_dir: Path) -> None:
+    target = run_dir / sockets_in(run_dir)[0]
+    result = subprocess.run(
+        [*AS_NOBODY, SYSTEM_PYTHON, "-c", CONNECT_AS_OTHER_UID, str(target)],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert result.stdout.strip() == "EACCES", result.stderr
+
+
+@requires_setpriv
+def test_a_connection_from_another_uid_is_refused_by_its_credentials(run_dir: Path) -> None:
+    """The directory and socket opened on purpose: SO_PEERCRED alone must refuse the peer."""
+    with LocalBus(str(run_dir)) as node, LocalBus(str(run_dir)) as other:
+        os.chmod(run_dir, 0o711)
+        target = run_dir / sockets_in(run_dir)[0]
+        os.chmod(target, 0o666)
+        with subprocess.Popen(
+            [*AS_NOBODY, SYSTEM_PYTHON, "-c", CONNECT_AS_OTHER_UID, str(target)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        ) as intruder:  # fmt: skip
+            deadline = time.monotonic() + 10
+            received = []
+            while intruder.poll() is None and time.monotonic() < deadline:
+                for bus in (node, other):
+                    if (msg := bus.recv(0.05)) is not None:
+                        received.append(msg)
+            out, err = intruder.communicate(timeout=10)
+        assert out.strip() == "closed", err
+        assert received == []
+        assert node.refused + other.refused == 1
+        node.send(frame(0x300))  # the two nodes of this uid still talk
+        assert other.recv(RECV_TIMEOUT_S) is not None
+
+
+LISTEN_AS_OTHER_UID = textwrap.dedent("""
+    import socket, sys, time
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    sock.bind(sys.argv[1]); sock.listen(4)
+    print("listening", flush=True)
+    conn, _ = sock.accept()
+    conn.settimeout(5)
+    try:
+        print("got a frame" if conn.recv(128) else "closed", flush=True)
+    except (ConnectionResetError, TimeoutError):
+        print("closed", flush=True)
+""")
+
+
+@requires_setpriv
+def test_a_listener_of_another_uid_is_not_joined(run_dir: Path) -> None:
+    os.chmod(run_dir, 0o777)
+    planted = run_dir / f"0-intruder{SOCKET_SUFFIX}"
+    with subprocess.Popen(
+        [*AS_NOBODY, SYSTEM_PYTHON, "-c", LISTEN_AS_OTHER_UID, str(planted)],
+        stdout=subprocess.PIPE, text=True,
+    ) as intruder:  # fmt: skip
+        assert intruder.stdout is not None and intruder.stdout.readline().strip() == "listening"
+        os.chmod(run_dir, 0o700)
+        with LocalBus(str(run_dir)) as node:
+            assert node.refused == 1 and node.peer_count == 0
+            node.send(frame())
+        out, _ = intruder.communicate(timeout=10)
+    assert out.strip() == "closed"
+
+
+# --- python-can's entry point and tools ---------------------------------------------------------
+
+
+def _registered() -> bool:
+    return any(point.name == ENTRY_POINT for point in entry_points(group="can.interface"))
+
+
+@pytest.mark.skipif(
+    not _registered(),
+    reason=f"entry point can.interface:{ENTRY_POINT} not installed in this environment "
+    "(reinstall rtforce: pip install -e .)",
+)
+def test_can_bus_finds_the_local_bus_by_its_entry_point(run_dir: Path) -> None:
+    assert ENTRY_POINT in can.interfaces.BACKENDS
+    with can.Bus(interface=ENTRY_POINT, channel=str(run_dir)) as first, LocalBus(str(run_dir)) as second:
+        assert isinstance(first, LocalBus)
+        first.send(frame(0x150))
+        got = second.recv(RECV_TIMEOUT_S)
+        assert got is not None and got.arbitration_id == 0x150
+
+
+@pytest.fixture
+def tool_env(tmp_path: Path) -> dict[str, str]:
+    """Environment in which python-can finds ``rtforce_local``: the installed entry point,
+    or else the one pyproject.toml declares, as a dist-info of its own on PYTHONPATH."""
+    path = [str(REPO_ROOT)]
+    if not _registered():
+        declared = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())
+        points = declared["project"]["entry-points"]["can.interface"]
+        dist_info = tmp_path / "site" / "rtforce_bus_probe-0.dist-info"
+        dist_info.mkdir(parents=True)
+        (dist_info / "METADATA").write_text("Metadata-Version: 2.1\nName: rtforce-bus-probe\nVersion: 0\n")
+        lines = "".join(f"{name} = {target}\n" for name, target in points.items())
+        (dist_info / "entry_points.txt").write_text(f"[can.interface]\n{lines}")
+        path.append(str(dist_info.parent))
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+
+
+def _wait_for_sockets(directory: Path, count: int, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while len(sockets_in(directory)) < count:
+        assert time.monotonic() < deadline, f"no {count} nodes in {directory} after {timeout} s"
+        time.sleep(0.05)
+
+
+def test_can_logger_records_and_can_player_replays(
+    run_dir: Path, tmp_path: Path, tool_env: dict[str, str]
+) -> None:
+    log = tmp_path / "x.log"
+    sent = [frame(0x100 + index, bytes([index, 0xAA])) for index in range(20)]
+    with subprocess.Popen(
+        [sys.executable, "-m", "can.logger", "-i", ENTRY_POINT, "-c", str(run_dir), "-f", str(log)],
+        env=tool_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    ) as logger:  # fmt: skip
+        _wait_for_sockets(run_dir, 1)
+        with LocalBus(str(run_dir)) as node:
+            for msg in sent:
+                node.send(msg)
+            time.sleep(0.5)
+        logger.send_signal(signal.SIGINT)
+        _, err = logger.communicate(timeout=30)
+    assert logger.returncode == 0, err
+    logged = list(can.LogReader(str(log)))
+    assert [(m.arbitration_id, bytes(m.data)) for m in logged] == [
+        (m.arbitration_id, bytes(m.data)) for m in sent
+    ]
+
+    with LocalBus(str(run_dir)) as listener:
+        replay = subprocess.run(
+            [sys.executable, "-m", "can.player", "-i", ENTRY_POINT, "-c", str(run_dir),
+             "--ignore-timestamps", str(log)],
+            env=tool_env, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert replay.returncode == 0, replay.stderr
+        replayed = []
+        while (msg := listener.recv(0.5)) is not None:
+            replayed.append((msg.arbitration_id, bytes(msg.data)))
+    assert replayed == [(m.arbitration_id, bytes(m.data)) for m in sent]
