@@ -12,7 +12,11 @@ Lockstep: the controller sends, waits for the plant's answer, sends again: cycle
 Latency: the controller sends at 1 kHz; each frame carries ``CLOCK_MONOTONIC`` at send
 (ns), read again on arrival (one clock for every process): p50/p99 of both directions.
 
-    PYTHONPATH=$PWD python benchmarks/bench_local_bus.py [--seconds 2] [--pin CPU] [--json out.json]
+    PYTHONPATH=$PWD python benchmarks/bench_local_bus.py [--seconds 2] [--repeat 3] [--pin CPU]
+        [--fifo PRIO] [--json out.json]
+
+``--fifo`` (root, or CAP_SYS_NICE) runs every process SCHED_FIFO, as rtforce's real-time
+mode does: figures then depend much less on the other load of the machine.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -49,8 +54,9 @@ DESIGNS = ("mesh", "broker", "zmq", "hub")
 # --- the broker design: one relay process ------------------------------------------------------
 
 
-def run_broker(path: str, ready: Any) -> None:
-    """Relay every packet from one client to all the others until the listener is removed."""
+def run_broker(path: str, ready: Any, schedule: Schedule) -> None:
+    """Relay every packet from one client to all the others until the last one leaves."""
+    schedule.apply()
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     listener.bind(path)
     listener.listen(16)
@@ -77,7 +83,7 @@ def run_broker(path: str, ready: Any) -> None:
                 continue
             for other_fd, other in clients.items():
                 if other_fd != fd:
-                    with contextlib.suppress(BlockingIOError):
+                    with contextlib.suppress(OSError):  # full, or that client has gone
                         other.send(packet, socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL)
 
 
@@ -106,7 +112,8 @@ class BrokerNode(can.BusABC):
 # --- the zmq design: XPUB/XSUB proxy -----------------------------------------------------------
 
 
-def run_zmq_proxy(directory: str, ready: Any) -> None:
+def run_zmq_proxy(directory: str, ready: Any, schedule: Schedule) -> None:
+    schedule.apply()  # before zmq starts its I/O thread, which inherits it
     import zmq
 
     context = zmq.Context()
@@ -169,9 +176,18 @@ def open_node(design: str, where: str) -> can.BusABC:
     return open_bus(where)  # mesh: local:DIR; hub: remote:ws://...
 
 
-def _pin(cpu: int | None) -> None:
-    if cpu is not None:
-        os.sched_setaffinity(0, {cpu})
+@dataclass(frozen=True)
+class Schedule:
+    """Where and how every process of a measurement runs: one CPU, SCHED_FIFO."""
+
+    cpu: int | None = None
+    fifo: int | None = None
+
+    def apply(self) -> None:
+        if self.cpu is not None:
+            os.sched_setaffinity(0, {self.cpu})
+        if self.fifo is not None:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo))
 
 
 def _stamped(arbitration_id: int) -> can.Message:
@@ -184,9 +200,9 @@ def _latency_ns(msg: can.Message) -> int:
     return time.monotonic_ns() - _STAMP.unpack_from(msg.data)[0]
 
 
-def plant_main(design: str, where: str, cpu: int | None, ready: Any, results: Connection) -> None:
+def plant_main(design: str, where: str, schedule: Schedule, ready: Any, results: Connection) -> None:
     """Answer every command with a frame of its own; one-way latencies of the commands."""
-    _pin(cpu)
+    schedule.apply()
     node = open_node(design, where)
     ready.set()
     latencies = []
@@ -198,8 +214,8 @@ def plant_main(design: str, where: str, cpu: int | None, ready: Any, results: Co
     node.shutdown()
 
 
-def logger_main(design: str, where: str, cpu: int | None, ready: Any, results: Connection) -> None:
-    _pin(cpu)
+def logger_main(design: str, where: str, schedule: Schedule, ready: Any, results: Connection) -> None:
+    schedule.apply()
     node = open_node(design, where)
     ready.set()
     count = 0
@@ -239,7 +255,7 @@ def paced(node: can.BusABC, seconds: float) -> list[int]:
 
 
 @contextlib.contextmanager
-def design_fixture(design: str, directory: str) -> Iterator[str]:
+def design_fixture(design: str, directory: str, schedule: Schedule) -> Iterator[str]:
     """Start what ``design`` needs (relay, proxy, hub); yield where nodes connect."""
     context = multiprocessing.get_context("spawn")
     if design == "mesh":
@@ -248,7 +264,7 @@ def design_fixture(design: str, directory: str) -> Iterator[str]:
         ready = context.Event()
         target: Callable[..., None] = run_broker if design == "broker" else run_zmq_proxy
         where = os.path.join(directory, "broker.sock") if design == "broker" else directory
-        process = context.Process(target=target, args=(where, ready), daemon=True)
+        process = context.Process(target=target, args=(where, ready, schedule), daemon=True)
         process.start()
         ready.wait(30)
         try:
@@ -259,26 +275,25 @@ def design_fixture(design: str, directory: str) -> Iterator[str]:
     else:
         from bus.hub import Hub
 
-        with Hub() as hub:
+        with Hub(fifo_priority=schedule.fifo) as hub:
             yield hub.spec
 
 
-def measure(design: str, seconds: float, cpu: int | None) -> dict[str, float]:
+def measure(design: str, seconds: float, schedule: Schedule) -> dict[str, float]:
     """Both measurements for one design, each with a fresh plant and logger."""
     context = multiprocessing.get_context("spawn")
     result: dict[str, float] = {}
     for phase in ("lockstep", "paced"):
         with tempfile.TemporaryDirectory(prefix="rtf-bench-") as directory:
             os.chmod(directory, 0o700)
-            with design_fixture(design, directory) as where:
+            with design_fixture(design, directory, schedule) as where:
                 peers = []
                 for main in (logger_main, plant_main):
                     ready, (mine, theirs) = context.Event(), context.Pipe()
-                    process = context.Process(target=main, args=(design, where, cpu, ready, theirs))
+                    process = context.Process(target=main, args=(design, where, schedule, ready, theirs))
                     process.start()
                     ready.wait(30)
                     peers.append((process, mine))
-                _pin(cpu)
                 node = open_node(design, where)
                 time.sleep(0.2)
                 if phase == "lockstep":
@@ -314,15 +329,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="per measurement (s)")
     parser.add_argument("--pin", type=int, metavar="CPU", help="pin every process to this CPU")
+    parser.add_argument(
+        "--fifo", type=int, metavar="PRIO", help="run every process SCHED_FIFO at PRIO (needs the right)"
+    )
     parser.add_argument("--designs", default=",".join(DESIGNS), help="comma-separated subset")
     parser.add_argument("--repeat", type=int, default=1, help="rounds over the designs; medians")
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
+    schedule = Schedule(args.pin, args.fifo)
+    schedule.apply()
     designs = [design for design in args.designs.split(",") if _available(design)]
     rounds: dict[str, list[dict[str, float]]] = {design: [] for design in designs}
     for _ in range(args.repeat):  # interleaved, so that a change of load hits every design
         for design in designs:
-            rounds[design].append(measure(design, args.seconds, args.pin))
+            rounds[design].append(measure(design, args.seconds, schedule))
             print(f"{design}: {rounds[design][-1]}", file=sys.stderr, flush=True)
     figures = {
         design: {key: float(np.median([row[key] for row in rows])) for key in rows[0]}
@@ -338,10 +358,21 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(
         f"medians of {args.repeat} round(s); loadavg {os.getloadavg()[0]:.1f} "
-        f"on {os.cpu_count()} CPUs; pinned to {args.pin}"
+        f"on {os.cpu_count()} CPUs; pinned to {args.pin}; SCHED_FIFO {args.fifo}"
     )
     if args.json:
-        args.json.write_text(json.dumps({"figures": figures, "rounds": rounds, "pin": args.pin}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "figures": figures,
+                    "rounds": rounds,
+                    "pin": args.pin,
+                    "fifo": args.fifo,
+                    "repeat": args.repeat,
+                },
+                indent=2,
+            )
+        )
     return 0
 
 

@@ -343,6 +343,16 @@ class LocalBus(can.BusABC):
             echo.is_rx = False
             self._own.append(echo)
 
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Next frame, or None after ``timeout`` seconds (python-can's contract).
+
+        Without filters it reads the socket directly: python-can's generic loop and its
+        debug log cost more than the read itself.
+        """
+        if self.filters is not None:
+            return super().recv(timeout)
+        return self._recv_internal(timeout)[0]
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
@@ -369,15 +379,16 @@ class LocalBus(can.BusABC):
             if sock is None:
                 self._ready.pop()
                 continue
+            # one frame per readiness: the level-triggered poll reports a socket again while
+            # frames wait, which costs less than a refused recv() once it is empty
+            self._ready.pop()
             try:
                 packet = sock.recv(_MAX_PACKET)
             except BlockingIOError:
-                self._ready.pop()
                 continue
             except OSError:
                 packet = b""
             if len(packet) < _HEADER.size:
-                self._ready.pop()
                 self._drop_peer(fd)  # end of file: that node has gone
                 continue
             return decode_frame(packet, self.channel)

@@ -381,3 +381,13 @@ def test_can_logger_records_and_can_player_replays(
         while (msg := listener.recv(0.5)) is not None:
             replayed.append((msg.arbitration_id, bytes(msg.data)))
     assert replayed == [(m.arbitration_id, bytes(m.data)) for m in sent]
+
+
+def test_filters_apply_on_the_local_bus(run_dir: Path) -> None:
+    filters = [{"can_id": 0x110, "can_mask": 0x7FF, "extended": False}]
+    with LocalBus(str(run_dir)) as sender, LocalBus(str(run_dir), can_filters=filters) as node:
+        sender.send(frame(0x100))
+        sender.send(frame(0x110))
+        got = node.recv(RECV_TIMEOUT_S)
+        assert got is not None and got.arbitration_id == 0x110
+        assert node.recv(0.05) is None
