@@ -1,24 +1,35 @@
 """python-can-remote hub: one virtual CAN bus shared over WebSocket on the loopback.
 
-Without SocketCAN, two processes share a bus through this hub. It runs in its own OS
-process so that neither the controller nor the plant pays for it with its GIL::
+An opt-in alternative to the private local bus (bus.local), for tools that speak
+python-can-remote. It runs in its own OS process so that neither the controller nor the
+plant pays for it with its GIL::
 
-    python -m bus.hub --port 0        # prints the bound port on stdout, serves until
-                                      # SIGTERM or SIGINT, then exits with status 0
+    python -m bus.hub --port 0        # prints ws://127.0.0.1:PORT/TOKEN on stdout, serves
+                                      # until SIGTERM or SIGINT, then exits with status 0
 
 or, from Python, ``with Hub() as hub: open_bus(hub.spec)``.
-Clients connect with ``open_bus("remote:ws://127.0.0.1:PORT")``. Every client gets its
-own python-can virtual bus on the hub's channel, so frames sent by one client reach all
-the others (not the sender itself, unless it asks with ``receive_own_messages=True``).
+Clients connect with ``open_bus("remote:ws://127.0.0.1:PORT/TOKEN")``. Every client gets
+its own python-can virtual bus on the hub's channel, so frames sent by one client reach
+all the others (not the sender itself, unless it asks with ``receive_own_messages=True``).
+
+Unlike python-can-remote's own server, the hub serves no file (its trace page let any
+path be read), refuses a WebSocket whose ``Origin`` is not the hub's own (a web page in a
+browser), and refuses a client whose URL path is not the run's token. The token keeps out
+what cannot read the process table; a process of the same machine that can read the
+nodes' command lines can read it too: the private local bus, which checks the peer's
+uid, is the one to use against other local users.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import hmac
 import ipaddress
 import logging
 import os
+import re
+import secrets
 import select
 import signal
 import subprocess
@@ -30,18 +41,22 @@ from collections.abc import Callable
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Final, Self
+from urllib.parse import urlsplit
 
 from can_remote import RemoteServer
+from can_remote.server import ClientRequestHandler
 
 from bus.errors import BusSpecError, BusUnavailableError
 
-__all__ = ["DEFAULT_HUB_CHANNEL", "DEFAULT_HUB_HOST", "Hub", "main", "serve"]
+__all__ = ["DEFAULT_HUB_CHANNEL", "DEFAULT_HUB_HOST", "Hub", "main", "new_token", "serve"]
 
 DEFAULT_HUB_HOST: Final = "127.0.0.1"
 DEFAULT_HUB_CHANNEL: Final = "rtforce"
 HUB_START_TIMEOUT_S: Final = 15.0
 HUB_STOP_TIMEOUT_S: Final = 5.0
 _POLL_S: Final = 0.2
+_TOKEN: Final = re.compile(r"[A-Za-z0-9_\-]{16,128}")
+_LOOPBACK_NAMES: Final = frozenset({"localhost", "127.0.0.1", "::1"})
 
 _log = logging.getLogger(__name__)
 
@@ -55,20 +70,75 @@ def _require_loopback(host: str) -> None:
         raise BusSpecError(f"the hub serves loopback addresses only (127.0.0.0/8, ::1), not {host!r}")
 
 
+def new_token() -> str:
+    """A fresh per-run hub token (URL-safe, 192 bits)."""
+    return secrets.token_urlsafe(24)
+
+
+class _GuardedHandler(ClientRequestHandler):
+    """python-can-remote's client handler that serves no file and lets a WebSocket in
+    only with the run's token as its path and no foreign Origin."""
+
+    server: _GuardedServer
+
+    def do_GET(self) -> None:
+        if self.headers.get("Upgrade", "").lower() != "websocket":
+            self.send_error(404, "this hub serves no files")
+            return
+        refusal = self._refusal()
+        if refusal is not None:
+            _log.warning("refused a client from %s: %s", self.address_string(), refusal)
+            self.send_error(403, refusal)
+            return
+        self.start_websocket()
+
+    def _refusal(self) -> str | None:
+        origin = self.headers.get("Origin")
+        if origin is not None and not self.server.is_own_origin(origin):
+            return f"origin {origin!r} is not this hub's"
+        token = urlsplit(self.path).path.strip("/")
+        if not hmac.compare_digest(token.encode(), self.server.token.encode()):
+            return "no valid token in the URL path"
+        return None
+
+
+class _GuardedServer(RemoteServer):
+    """python-can-remote's server with :class:`_GuardedHandler` and a token."""
+
+    def __init__(self, host: str, port: int, token: str, **config: object) -> None:
+        super().__init__(host, port, **config)
+        self.RequestHandlerClass = _GuardedHandler
+        self.token = token
+
+    def is_own_origin(self, origin: str) -> bool:
+        """True for an Origin naming this hub itself (a loopback name and its port)."""
+        parts = urlsplit(origin)
+        try:
+            port = parts.port
+        except ValueError:
+            return False
+        names = _LOOPBACK_NAMES | {self.server_address[0]}
+        return parts.scheme in ("http", "https") and parts.hostname in names and port == self.server_port
+
+
 def serve(
     host: str = DEFAULT_HUB_HOST,
     port: int = 0,
     channel: str = DEFAULT_HUB_CHANNEL,
     *,
+    token: str,
     stop: threading.Event,
     on_ready: Callable[[int], None] | None = None,
 ) -> None:
-    """Serve a virtual bus on ``host:port`` until ``stop`` is set.
+    """Serve a virtual bus on ``host:port`` to clients that give ``token``, until
+    ``stop`` is set.
 
     ``on_ready``, when callable, receives the bound port once clients can connect.
     """
     _require_loopback(host)
-    server = RemoteServer(host, port, interface="virtual", channel=channel)
+    if not _TOKEN.fullmatch(token):
+        raise BusSpecError("a hub token is 16 to 128 characters of letters, digits, '_' and '-'")
+    server = _GuardedServer(host, port, token, interface="virtual", channel=channel)
     server.handle_error = _client_gone  # a killed client: one line, not socketserver's traceback
     thread = threading.Thread(target=server.serve_forever, args=(_POLL_S,), daemon=True)
     thread.start()
@@ -83,8 +153,9 @@ def serve(
         thread.join(HUB_STOP_TIMEOUT_S)
 
 
-def _announce_port(port: int) -> None:
-    print(port, flush=True)
+def _url(host: str, port: int, token: str) -> str:
+    netloc = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    return f"ws://{netloc}/{token}"
 
 
 def _client_gone(_request: object, client_address: tuple) -> None:
@@ -110,6 +181,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, default=0, help="TCP port, 0 picks a free one")
     parser.add_argument("--channel", default=DEFAULT_HUB_CHANNEL, help="virtual bus channel")
     parser.add_argument("--exit-with-parent", action="store_true", help="stop when the parent process ends")
+    parser.add_argument(
+        "--token-stdin",
+        action="store_true",
+        help="read the clients' token from the first line of stdin (else a fresh one is made)",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="log connections")
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -128,8 +204,13 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, request_stop)
     if args.exit_with_parent:
         _watch_parent(stop)
+    token = sys.stdin.readline().strip() if args.token_stdin else new_token()
+
+    def announce(port: int) -> None:
+        print(_url(args.host, port, token), flush=True)
+
     try:
-        serve(args.host, args.port, args.channel, stop=stop, on_ready=_announce_port)
+        serve(args.host, args.port, args.channel, token=token, stop=stop, on_ready=announce)
     except (BusSpecError, OSError) as exc:
         print(f"bus.hub: {exc}", file=sys.stderr)
         return 2
@@ -172,6 +253,7 @@ class Hub:
         self._start_timeout = start_timeout
         self._process: subprocess.Popen[str] | None = None
         self._port: int | None = None
+        self._token = new_token()
 
     @property
     def port(self) -> int:
@@ -181,8 +263,8 @@ class Hub:
 
     @property
     def url(self) -> str:
-        host = f"[{self._host}]" if ":" in self._host else self._host
-        return f"ws://{host}:{self.port}/"
+        """Where clients connect, the run's token as the path."""
+        return _url(self._host, self.port, self._token)
 
     @property
     def spec(self) -> str:
@@ -204,7 +286,7 @@ class Hub:
         self._process = subprocess.Popen(
             self._command(),
             stdout=subprocess.PIPE,
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.PIPE,  # the token: a command line is readable by every local user
             text=True,
             env=self._child_env(),
             # its own session: a terminal's Ctrl-C reaches the owner, which stops the hub last,
@@ -213,6 +295,9 @@ class Hub:
             preexec_fn=self._preexec if self._fifo_priority else None,
         )
         try:
+            assert self._process.stdin is not None
+            self._process.stdin.write(self._token + "\n")
+            self._process.stdin.close()
             self._port = self._read_port(self._process)
         except BaseException:
             self.stop()
@@ -226,6 +311,7 @@ class Hub:
             "--port", str(self._requested_port),
             "--channel", self._channel,
             "--exit-with-parent",
+            "--token-stdin",
         ]  # fmt: skip
 
     def _preexec(self) -> None:
@@ -251,9 +337,12 @@ class Hub:
                 if not line:
                     break
                 try:
-                    return int(line.strip())
-                except ValueError as exc:
-                    raise BusUnavailableError(f"hub printed {line.strip()!r}, not a port") from exc
+                    port = urlsplit(line.strip()).port
+                except ValueError:
+                    port = None
+                if port is None:
+                    raise BusUnavailableError(f"hub printed {line.strip()!r}, not its URL")
+                return port
             if process.poll() is not None:
                 break
         code = process.poll()
@@ -292,8 +381,8 @@ class Hub:
     ) -> None:
         self.stop()
 
-    def __repr__(self) -> str:
-        where = self.url if self._port is not None else "not running"
+    def __repr__(self) -> str:  # without the token
+        where = f"{self._host}:{self._port}" if self._port is not None else "not running"
         return f"Hub({where}, pid={self.pid})"
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -11,7 +12,9 @@ import textwrap
 import time
 import uuid
 from collections.abc import Iterator
+from http.client import HTTPConnection
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import can
 import pytest
@@ -296,8 +299,83 @@ def test_auto_opens_vcan0_when_present() -> None:
 
 def test_hub_reports_where_it_listens(hub: Hub) -> None:
     assert hub.running and hub.pid != os.getpid()
-    assert hub.url == f"ws://127.0.0.1:{hub.port}/"
+    prefix = f"ws://127.0.0.1:{hub.port}/"
+    assert hub.url.startswith(prefix) and len(hub.url) > len(prefix) + 16  # the token
     assert parse_bus_spec(hub.spec) == BusSpec("remote", hub.url)
+    assert hub.url.rsplit("/", 1)[1] not in repr(hub)
+
+
+def _http_get(port: int, path: str, headers: dict[str, str] | None = None) -> tuple[int, bytes]:
+    """One GET with ``path`` sent as it is (no normalisation, like curl --path-as-is)."""
+    conn = HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        conn.request("GET", path, headers=headers or {})
+        response = conn.getresponse()
+        return response.status, response.read()
+    finally:
+        conn.close()
+
+
+def _websocket_status(url: str, headers: dict[str, str] | None = None) -> int:
+    """HTTP status of a WebSocket upgrade to ``url`` (101 when the hub lets it in)."""
+    parts = urlsplit(url)
+    conn = HTTPConnection(parts.netloc, timeout=5)
+    try:
+        transport._upgrade(conn, parts.path, ["can.binary+json.v1"], headers)
+    except transport._HandshakeError as refused:
+        return int(str(refused).split()[2])
+    finally:
+        conn.close()
+    return 101
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/../../../../../../../../etc/passwd",
+        "/%2e%2e/%2e%2e/%2e%2e/%2e%2e/etc/passwd",
+        "/index.html",
+        "/",
+        f"/../../../../..{REPO_ROOT}/pyproject.toml",
+    ],
+)
+def test_hub_serves_no_file(hub: Hub, path: str) -> None:
+    status, body = _http_get(hub.port, path)
+    assert status == 404
+    assert b"root:" not in body and b"[project]" not in body
+
+
+@pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
+def test_hub_path_traversal_with_curl_gets_no_file(hub: Hub) -> None:
+    result = subprocess.run(
+        ["curl", "-s", "--path-as-is", "-o", "-", "-w", "%{http_code}",
+         f"http://127.0.0.1:{hub.port}/../../../../../../../../etc/passwd"],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert result.stdout.endswith("404") and "root:" not in result.stdout
+
+
+def test_hub_refuses_a_client_without_the_token(hub: Hub) -> None:
+    token = hub.url.rsplit("/", 1)[1]
+    base = f"ws://127.0.0.1:{hub.port}"
+    assert _websocket_status(f"{base}/") == 403
+    assert _websocket_status(f"{base}/{token[:-1]}x") == 403
+    assert _websocket_status(f"{base}/rtforce") == 403
+    with pytest.raises(BusUnavailableError, match="403"):
+        open_bus(f"remote:{base}/")
+    assert _websocket_status(hub.url) == 101  # negative control: the token lets it in
+
+
+@pytest.mark.parametrize(
+    "origin", ["http://evil.example", "null", "http://127.0.0.1:1", "https://localhost.evil.example"]
+)
+def test_hub_refuses_a_foreign_origin(hub: Hub, origin: str) -> None:
+    assert _websocket_status(hub.url, {"Origin": origin}) == 403
+
+
+def test_hub_lets_its_own_origin_in(hub: Hub) -> None:
+    for name in ("127.0.0.1", "localhost"):
+        assert _websocket_status(hub.url, {"Origin": f"http://{name}:{hub.port}"}) == 101
 
 
 CHILD_ECHO = textwrap.dedent("""
@@ -358,16 +436,20 @@ def test_bus_to_a_stopped_hub_raises_can_errors() -> None:
     assert time.monotonic() - started < FAST_S
 
 
-def test_hub_command_line_prints_the_port() -> None:
+def test_hub_command_line_prints_its_url_with_a_token() -> None:
     with subprocess.Popen(
         [sys.executable, "-m", "bus.hub", "--port", "0"],
-        stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
+        stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True, cwd=REPO_ROOT,
     ) as process:  # fmt: skip
         try:
             assert process.stdout is not None
-            port = int(process.stdout.readline())
-            client = open_bus(f"remote:ws://127.0.0.1:{port}")
+            url = process.stdout.readline().strip()
+            parts = urlsplit(url)
+            assert parts.hostname == "127.0.0.1" and len(parts.path) > 16
+            client = open_bus(f"remote:{url}")
             client.shutdown()
+            with pytest.raises(BusUnavailableError, match="403"):
+                open_bus(f"remote:ws://127.0.0.1:{parts.port}/")
         finally:
             process.terminate()
         assert process.wait(10) == 0
