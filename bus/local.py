@@ -187,7 +187,7 @@ def encode_frame(msg: can.Message) -> bytes:
     return _HEADER.pack(msg.arbitration_id, flags, msg.dlc) + bytes(msg.data)
 
 
-def decode_frame(packet: bytes, channel: str) -> can.Message:
+def decode_frame(packet: bytes, channel: str | None = None) -> can.Message:
     """The message carried by ``packet`` (see :func:`encode_frame`), stamped now."""
     arbitration_id, flags, dlc = _HEADER.unpack_from(packet)
     return can.Message(
@@ -338,8 +338,7 @@ class LocalBus(can.BusABC):
             except OSError:
                 self._drop_peer(fd)  # that node closed or died
         if self._receive_own:
-            own = encode_frame(msg)
-            echo = decode_frame(own, self.channel)
+            echo = decode_frame(packet)
             echo.is_rx = False
             self._own.append(echo)
 
@@ -391,7 +390,9 @@ class LocalBus(can.BusABC):
             if len(packet) < _HEADER.size:
                 self._drop_peer(fd)  # end of file: that node has gone
                 continue
-            return decode_frame(packet, self.channel)
+            # no channel on the frame: a log then names the bus by its own channel, not by
+            # the run directory's path (which may hold blanks, and means nothing later)
+            return decode_frame(packet)
         return None
 
     def fileno(self) -> int:

@@ -195,7 +195,7 @@ def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[tuple
     from bus.hub import Hub
 
     with Hub(fifo_priority=hub_priority) as hub:
-        progress(f"python-can-remote hub on 127.0.0.1:{hub.port} (pid {hub.pid})")
+        progress(f"python-can-remote hub on {hub.url} (pid {hub.pid})")  # the token: for the user's tools
         yield hub.spec, hub.pid
 
 

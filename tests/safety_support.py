@@ -65,13 +65,13 @@ def wait_for_loop(process: subprocess.Popen, timeout: float = 120.0) -> None:
     from bus.transport import open_bus
 
     deadline = time.monotonic() + timeout
-    port = None
+    url = None
     for line in process.stderr:
         if "python-can-remote hub on" in line:
-            port = int(line.split("127.0.0.1:")[1].split()[0])
+            url = line.split("hub on ")[1].split()[0]  # ws://127.0.0.1:PORT/TOKEN
             break
-    assert port is not None, "rtforce hil started no hub"
-    bus = open_bus(f"remote:ws://127.0.0.1:{port}/")
+    assert url is not None, "rtforce hil started no hub"
+    bus = open_bus(f"remote:{url}")
     try:
         status = FrameReceiver(["ControllerStatus"])
         while time.monotonic() < deadline:
