@@ -39,6 +39,7 @@ import socket
 import stat
 import struct
 import tempfile
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -232,6 +233,7 @@ class LocalBus(can.BusABC):
         self._receive_own = receive_own_messages
         self._own: deque[can.Message] = deque()
         self._peers: dict[int, socket.socket] = {}
+        self._peers_lock = threading.Lock()
         self._ready: list[int] = []
         self._epoll = select.epoll()
         self._listener_poll = select.poll()
@@ -272,7 +274,10 @@ class LocalBus(can.BusABC):
             os.close(lock)
 
     def _connect(self, path: Path) -> None:
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET | socket.SOCK_CLOEXEC)
+        # non-blocking: a node whose accept queue is full is skipped, not waited for
+        sock = socket.socket(
+            socket.AF_UNIX, socket.SOCK_SEQPACKET | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK
+        )
         try:
             sock.connect(os.fspath(path))
         except ConnectionRefusedError:
@@ -296,8 +301,9 @@ class LocalBus(can.BusABC):
             return
         sock.setblocking(False)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SEND_BUFFER)
-        self._peers[sock.fileno()] = sock
-        self._epoll.register(sock.fileno(), select.EPOLLIN)
+        with self._peers_lock:
+            self._peers[sock.fileno()] = sock
+            self._epoll.register(sock.fileno(), select.EPOLLIN)
 
     def _accept_pending(self) -> None:
         # a poll of the listener alone costs a few times less than a refused accept()
@@ -310,13 +316,16 @@ class LocalBus(can.BusABC):
                 sock, _ = self._listener.accept()
             except (BlockingIOError, InterruptedError):
                 return
+            except OSError:
+                return  # the listener was closed by shutdown() in another thread
             self._add_peer(sock, "connection")
 
     def _drop_peer(self, fd: int) -> None:
-        sock = self._peers.pop(fd, None)
-        if sock is not None:
-            self._epoll.unregister(fd)
-            sock.close()
+        with self._peers_lock:  # send() may run in another thread than recv() (python-can allows it)
+            sock = self._peers.pop(fd, None)
+            if sock is not None:
+                self._epoll.unregister(fd)
+                sock.close()
 
     # --- frames ---------------------------------------------------------------------------
 

@@ -391,3 +391,28 @@ def test_filters_apply_on_the_local_bus(run_dir: Path) -> None:
         got = node.recv(RECV_TIMEOUT_S)
         assert got is not None and got.arbitration_id == 0x110
         assert node.recv(0.05) is None
+
+
+def test_send_in_one_thread_while_a_notifier_receives_in_another(run_dir: Path) -> None:
+    with LocalBus(str(run_dir)) as node:
+        heard = can.BufferedReader()
+        notifier = can.Notifier(node, [heard], timeout=0.05)
+        try:
+            joiners = []
+            for index in range(5):  # nodes join while the notifier's thread polls
+                joiners.append(LocalBus(str(run_dir)))
+                node.send(frame(0x400 + index))
+            for index, joiner in enumerate(joiners):
+                joiner.send(frame(0x500 + index))
+            for index, joiner in enumerate(joiners):
+                got = []
+                while (msg := joiner.recv(0.3)) is not None:
+                    got.append(msg.arbitration_id)
+                from_node = [arbitration_id for arbitration_id in got if arbitration_id < 0x500]
+                assert from_node == list(range(0x400 + index, 0x405))  # all sent after it joined
+            received = sorted(heard.get_message(RECV_TIMEOUT_S).arbitration_id for _ in joiners)
+            assert received == list(range(0x500, 0x505))
+        finally:
+            notifier.stop()
+            for joiner in joiners:
+                joiner.shutdown()
