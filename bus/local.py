@@ -233,7 +233,10 @@ class LocalBus(can.BusABC):
         self._receive_own = receive_own_messages
         self._own: deque[can.Message] = deque()
         self._peers: dict[int, socket.socket] = {}
-        self._peers_lock = threading.Lock()
+        # held while the peer table changes, from accept() to the new entry: send() and a
+        # Notifier's recv() may run in two threads, and a frame sent right after a node
+        # joined must find it in the table
+        self._peers_lock = threading.RLock()
         self._ready: list[int] = []
         self._epoll = select.epoll()
         self._listener_poll = select.poll()
@@ -311,17 +314,18 @@ class LocalBus(can.BusABC):
             self._accept_all()
 
     def _accept_all(self) -> None:
-        while True:
-            try:
-                sock, _ = self._listener.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                return  # the listener was closed by shutdown() in another thread
-            self._add_peer(sock, "connection")
+        with self._peers_lock:
+            while True:
+                try:
+                    sock, _ = self._listener.accept()
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:
+                    return  # the listener was closed by shutdown() in another thread
+                self._add_peer(sock, "connection")
 
     def _drop_peer(self, fd: int) -> None:
-        with self._peers_lock:  # send() may run in another thread than recv() (python-can allows it)
+        with self._peers_lock:
             sock = self._peers.pop(fd, None)
             if sock is not None:
                 self._epoll.unregister(fd)
@@ -337,9 +341,11 @@ class LocalBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send ``msg`` to every other node; never blocks (``timeout`` is not needed)."""
-        self._accept_pending()
         packet = encode_frame(msg)
-        for fd, sock in list(self._peers.items()):
+        with self._peers_lock:
+            self._accept_pending()
+            peers = list(self._peers.items())
+        for fd, sock in peers:
             try:
                 sock.send(packet, _SEND_FLAGS)
             except BlockingIOError:
