@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import queue
+import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -13,7 +15,9 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
+from http.client import HTTPConnection
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import can
 import pytest
@@ -22,6 +26,7 @@ from bus import transport
 from bus.codec import FrameCodec, FrameReceiver
 from bus.errors import BusError, BusSpecError, BusUnavailableError
 from bus.hub import Hub, serve
+from bus.local import LocalBus, PrivateBus
 from bus.logging import open_bus_log
 from bus.transport import BusSpec, open_bus, parse_bus_spec, resolve_auto, vcan_available
 from tests.vcan_support import VCAN_CHANNEL, requires_vcan
@@ -53,6 +58,9 @@ def frame(arbitration_id: int = 0x110, data: bytes = bytes(range(1, 9))) -> can.
         ("  Virtual:x ", BusSpec("virtual", "x")),
         ("auto", BusSpec("auto", "")),
         ("slcan:/dev/ttyUSB0", BusSpec("slcan", "/dev/ttyUSB0")),
+        ("local:/run/user/1000/rtforce-bus-x", BusSpec("local", "/run/user/1000/rtforce-bus-x")),
+        ("local:bench-1", BusSpec("local", "bench-1")),
+        ("rtforce_local:/tmp/r", BusSpec("local", "/tmp/r")),
     ],
 )
 def test_parse_good_specs(spec: str, expected: BusSpec) -> None:
@@ -60,7 +68,7 @@ def test_parse_good_specs(spec: str, expected: BusSpec) -> None:
 
 
 def test_spec_round_trips_through_str() -> None:
-    for text in ("virtual:a", "socketcan:vcan0", "remote:ws://127.0.0.1:5/", "auto"):
+    for text in ("virtual:a", "socketcan:vcan0", "remote:ws://127.0.0.1:5/", "local:/r/d", "auto"):
         assert str(parse_bus_spec(text)) == text
 
 
@@ -68,7 +76,7 @@ def test_unknown_interface_names_the_valid_ones() -> None:
     with pytest.raises(BusSpecError, match="unknown interface 'carrier_pigeon'") as caught:
         parse_bus_spec("carrier_pigeon:coop1")
     message = str(caught.value)
-    for valid in ("socketcan", "remote", "virtual", "auto"):
+    for valid in ("socketcan", "remote", "virtual", "local", "auto"):
         assert valid in message
     assert "udp_multicast" not in message.split("valid:")[1]
     assert isinstance(caught.value, ValueError) and isinstance(caught.value, BusError)
@@ -111,6 +119,8 @@ def test_non_loopback_remote_hosts_are_refused(spec: str) -> None:
         "remote:http://127.0.0.1:80",  # not a WebSocket URL
         "remote:ws://127.0.0.1:notaport",
         "socketcan:vcan0; rm -rf /",
+        "local:relative/dir",
+        "local:../up",
     ],
 )
 def test_malformed_specs_are_refused(spec: str) -> None:
@@ -246,6 +256,13 @@ class BackToBackContract:
         assert time.monotonic() - started < 0.1 + FAST_S
 
 
+class TestLocalBackToBack(BackToBackContract):
+    @pytest.fixture
+    def bus_spec(self) -> Iterator[str]:
+        with PrivateBus() as private:
+            yield private.spec
+
+
 class TestVirtualBackToBack(BackToBackContract):
     @pytest.fixture
     def bus_spec(self) -> str:
@@ -268,11 +285,12 @@ class TestRemoteHubBackToBack(BackToBackContract):
 @pytest.fixture(scope="module")
 def hub_in_this_process() -> Iterator[str]:
     """The hub's server (``bus.hub.serve``) on a thread here: its wire without starting a process."""
-    stop, ready = threading.Event(), queue.Queue()
-    server = threading.Thread(target=serve, kwargs={"stop": stop, "on_ready": ready.put}, daemon=True)
+    stop, ready, token = threading.Event(), queue.Queue(), secrets.token_urlsafe(24)
+    kwargs = {"token": token, "stop": stop, "on_ready": ready.put}
+    server = threading.Thread(target=serve, kwargs=kwargs, daemon=True)
     server.start()
     try:
-        yield f"remote:ws://127.0.0.1:{ready.get(timeout=10)}/"
+        yield f"remote:ws://127.0.0.1:{ready.get(timeout=10)}/{token}"
     finally:
         stop.set()
         server.join(10)
@@ -307,8 +325,83 @@ def test_auto_opens_vcan0_when_present() -> None:
 @pytest.mark.slow
 def test_hub_reports_where_it_listens(hub: Hub) -> None:
     assert hub.running and hub.pid != os.getpid()
-    assert hub.url == f"ws://127.0.0.1:{hub.port}/"
+    prefix = f"ws://127.0.0.1:{hub.port}/"
+    assert hub.url.startswith(prefix) and len(hub.url) > len(prefix) + 16  # the token
     assert parse_bus_spec(hub.spec) == BusSpec("remote", hub.url)
+    assert hub.url.rsplit("/", 1)[1] not in repr(hub)
+
+
+def _http_get(port: int, path: str, headers: dict[str, str] | None = None) -> tuple[int, bytes]:
+    """One GET with ``path`` sent as it is (no normalisation, like curl --path-as-is)."""
+    conn = HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        conn.request("GET", path, headers=headers or {})
+        response = conn.getresponse()
+        return response.status, response.read()
+    finally:
+        conn.close()
+
+
+def _websocket_status(url: str, headers: dict[str, str] | None = None) -> int:
+    """HTTP status of a WebSocket upgrade to ``url`` (101 when the hub lets it in)."""
+    parts = urlsplit(url)
+    conn = HTTPConnection(parts.netloc, timeout=5)
+    try:
+        transport._upgrade(conn, parts.path, ["can.binary+json.v1"], headers)
+    except transport._HandshakeError as refused:
+        return int(str(refused).split()[2])
+    finally:
+        conn.close()
+    return 101
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/../../../../../../../../etc/passwd",
+        "/%2e%2e/%2e%2e/%2e%2e/%2e%2e/etc/passwd",
+        "/index.html",
+        "/",
+        f"/../../../../..{REPO_ROOT}/pyproject.toml",
+    ],
+)
+def test_hub_serves_no_file(hub: Hub, path: str) -> None:
+    status, body = _http_get(hub.port, path)
+    assert status == 404
+    assert b"root:" not in body and b"[project]" not in body
+
+
+@pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
+def test_hub_path_traversal_with_curl_gets_no_file(hub: Hub) -> None:
+    result = subprocess.run(
+        ["curl", "-s", "--path-as-is", "-o", "-", "-w", "%{http_code}",
+         f"http://127.0.0.1:{hub.port}/../../../../../../../../etc/passwd"],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert result.stdout.endswith("404") and "root:" not in result.stdout
+
+
+def test_hub_refuses_a_client_without_the_token(hub: Hub) -> None:
+    token = hub.url.rsplit("/", 1)[1]
+    base = f"ws://127.0.0.1:{hub.port}"
+    assert _websocket_status(f"{base}/") == 403
+    assert _websocket_status(f"{base}/{token[:-1]}x") == 403
+    assert _websocket_status(f"{base}/rtforce") == 403
+    with pytest.raises(BusUnavailableError, match="403"):
+        open_bus(f"remote:{base}/")
+    assert _websocket_status(hub.url) == 101  # negative control: the token lets it in
+
+
+@pytest.mark.parametrize(
+    "origin", ["http://evil.example", "null", "http://127.0.0.1:1", "https://localhost.evil.example"]
+)
+def test_hub_refuses_a_foreign_origin(hub: Hub, origin: str) -> None:
+    assert _websocket_status(hub.url, {"Origin": origin}) == 403
+
+
+def test_hub_lets_its_own_origin_in(hub: Hub) -> None:
+    for name in ("127.0.0.1", "localhost"):
+        assert _websocket_status(hub.url, {"Origin": f"http://{name}:{hub.port}"}) == 101
 
 
 CHILD_ECHO = textwrap.dedent("""
@@ -373,16 +466,20 @@ def test_bus_to_a_stopped_hub_raises_can_errors() -> None:
 
 
 @pytest.mark.slow
-def test_hub_command_line_prints_the_port() -> None:
+def test_hub_command_line_prints_its_url_with_a_token() -> None:
     with subprocess.Popen(
         [sys.executable, "-m", "bus.hub", "--port", "0"],
-        stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
+        stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True, cwd=REPO_ROOT,
     ) as process:  # fmt: skip
         try:
             assert process.stdout is not None
-            port = int(process.stdout.readline())
-            client = open_bus(f"remote:ws://127.0.0.1:{port}")
+            url = process.stdout.readline().strip()
+            parts = urlsplit(url)
+            assert parts.hostname == "127.0.0.1" and len(parts.path) > 16
+            client = open_bus(f"remote:{url}")
             client.shutdown()
+            with pytest.raises(BusUnavailableError, match="403"):
+                open_bus(f"remote:ws://127.0.0.1:{parts.port}/")
         finally:
             process.terminate()
         assert process.wait(10) == 0
@@ -412,19 +509,32 @@ def test_resolve_auto_picks_vcan_when_present(monkeypatch: pytest.MonkeyPatch) -
     assert resolve_auto() == ("socketcan:vcan0", None)
 
 
-@pytest.mark.slow
-def test_resolve_auto_starts_a_hub_otherwise(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_resolve_auto_creates_a_private_local_bus_otherwise(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(transport, "vcan_available", lambda name="vcan0": False)
-    spec, started = resolve_auto()
-    assert started is not None
-    with started:
-        assert spec == started.spec
+    spec, private = resolve_auto()
+    assert private is not None
+    with private:
+        run_dir = private.path
+        assert spec == f"local:{run_dir}" and (run_dir.stat().st_mode & 0o777) == 0o700
         first, second = open_bus(spec), open_bus(spec)
+        assert isinstance(first, LocalBus)
         first.send(frame())
         assert second.recv(RECV_TIMEOUT_S) is not None
         first.shutdown()
         second.shutdown()
-    assert not started.running
+    assert not run_dir.exists()
+
+
+@pytest.mark.parametrize(
+    ("spec", "channel"),
+    [
+        ("socketcan:vcan0", "vcan0"),
+        ("local:/tmp/rtforce-bus-x", "can0"),
+        ("remote:ws://127.0.0.1:9/secret-token", "can0"),
+    ],
+)
+def test_log_channel_name_never_holds_a_path_or_a_token(spec: str, channel: str) -> None:
+    assert transport.log_channel_name(spec) == channel
 
 
 # --- logs -----------------------------------------------------------------------------------

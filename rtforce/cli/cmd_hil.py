@@ -23,8 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--bus",
         default="auto",
         metavar="auto|hub|SPEC",
-        help="auto = vcan0 if present, else a local hub; hub = always a local python-can-remote hub; "
-        "SPEC = socketcan:vcan0, remote:ws://127.0.0.1:PORT, ... (default: auto)",
+        help="auto = vcan0 if present, else a private local bus; hub = a python-can-remote hub (opt-in); "
+        "SPEC = socketcan:vcan0, local:DIR, remote:ws://127.0.0.1:PORT/TOKEN, ... (default: auto)",
     )
     parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument(
