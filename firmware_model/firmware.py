@@ -1,4 +1,4 @@
-"""Drive firmware around the physics: command latch, limits, watchdog, force sensor.
+"""Drive firmware around the physics: command latch, limits, watchdog, arming, force sensor.
 
 Pure logic, no I/O: the node (``firmware_model.node``) feeds it decoded commands and ticks it
 at the drive's sample rate; the offline simulator uses the same arithmetic (``drive_voltage``,
@@ -6,6 +6,10 @@ at the drive's sample rate; the offline simulator uses the same arithmetic (``dr
 
 One tick ends the interval [k, k+1]: the physics advances under the voltage applied over it,
 then the newest valid command is latched for the next interval, then sample k+1 is measured.
+
+The drive protects itself, as a servo drive does, whoever sends the commands: it follows the
+controller's ControllerStatus (its voltage ceiling when it arms, 0 V latched while it is not
+running) and has its own force limit (docs/safety.md, "The drive protects itself").
 """
 
 from __future__ import annotations
@@ -28,6 +32,23 @@ class DriveState(enum.IntEnum):
     RUNNING = 1
     WATCHDOG_FAULT = 2
     STOPPED = 3
+    DISARMED = 4  # the controller reported a state other than running: 0 V until it arms again
+    FORCE_FAULT = 5  # the drive's own force limit: 0 V until the controller arms again
+
+
+_ZERO_VOLT_STATES = (
+    DriveState.WATCHDOG_FAULT,
+    DriveState.STOPPED,
+    DriveState.DISARMED,
+    DriveState.FORCE_FAULT,
+)
+_REFUSAL_REASONS = {
+    DriveState.WATCHDOG_FAULT: "watchdog_fault",
+    DriveState.STOPPED: "stopped",
+    DriveState.DISARMED: "disarmed",
+    DriveState.FORCE_FAULT: "force_fault",
+}
+ARMED_STATUS = "running"  # the ControllerStatus state that arms the drive
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +68,13 @@ class DriveFirmware:
     ``"zero"``, 0 V for that interval (in this plant 0 V holds the force where it is, as the
     controller's own blind cycle does), or ``"hold"``, the last command again (a zero-order
     hold: fine for a smooth command, but a lost bang-bang reversal then keeps pushing).
+
+    Arming (:meth:`controller_status`): a ControllerStatus ``running`` after any other state (or
+    the first one) arms the drive with the ceiling it declares, so commands are clipped to
+    min(``voltage_limit``, ceiling); any other state latches 0 V (``DISARMED``) until the next
+    arm, and a command that arrives meanwhile is refused and counted. Before the first status
+    the drive applies commands within its own rating. ``force_limit`` (N, ``inf``: none): a
+    force beyond it cuts to 0 V at that tick (``FORCE_FAULT``), latched until the next arm.
     """
 
     def __init__(
@@ -64,6 +92,7 @@ class DriveFirmware:
         position_resolution: float = 0.0,
         force_noise_std: float = 0.0,
         seed: int = 0,
+        force_limit: float = float("inf"),
     ) -> None:
         self._ad, self._bd = plant.ad, plant.bd
         self._k_env = k_env
@@ -85,6 +114,56 @@ class DriveFirmware:
         self._ticks_without_command = 0
         self.last_command_sample = -1  # sample whose interval the last valid command started
         self.watchdog_trip_sample = -1  # sample from which the watchdog forced 0 V
+        self._force_limit = force_limit
+        self._ceiling = voltage_limit  # V: the rating, lowered by the controller's declared ceiling
+        self._armed = False
+        self.refused: dict[str, int] = {}  # valid commands not applied, by the drive state that refused them
+        self.disarm_sample = -1  # sample at which the last non-running ControllerStatus arrived
+        self.force_trip_sample = -1  # sample whose force passed force_limit
+        self.zero_sample = -1  # first tick that applied 0 V after the last latch
+
+    @property
+    def voltage_ceiling(self) -> float:
+        """The limit commands are clipped to now (V)."""
+        return self._ceiling
+
+    def controller_status(self, state: str, voltage_ceiling: float) -> None:
+        """A valid ControllerStatus arrived: arm with its ceiling (V), or latch 0 V."""
+        if self.state == DriveState.STOPPED:
+            return
+        if state != ARMED_STATUS:
+            self._armed = False
+            if self.state != DriveState.WATCHDOG_FAULT:
+                self._latch_zero(DriveState.DISARMED)
+                self.disarm_sample = self.sample
+            return
+        if self._armed:  # a heartbeat of the armed controller: the ceiling only goes down
+            self._ceiling = min(self._ceiling, voltage_ceiling)
+            return
+        self._armed = True
+        self._ceiling = min(self._limit, voltage_ceiling)
+        if self.state in (DriveState.DISARMED, DriveState.FORCE_FAULT):
+            self.state = DriveState.INIT
+            self._ticks_without_command = 0
+
+    def protection_report(self) -> dict:
+        """The drive's own protection: ceiling, arming, force limit, refused commands, and the
+        periods from the latch's cause (status or force sample) to the first 0 V tick."""
+
+        def periods(cause: int) -> int | None:
+            return self.zero_sample - cause if cause >= 0 and self.zero_sample >= cause else None
+
+        return {
+            "voltage_ceiling": self._ceiling,
+            "armed": self._armed,
+            "force_limit": self._force_limit if np.isfinite(self._force_limit) else None,
+            "refused": dict(self.refused),
+            "disarm_sample": self.disarm_sample,
+            "force_trip_sample": self.force_trip_sample,
+            "zero_sample": self.zero_sample,
+            "periods_to_zero_after_disarm": periods(self.disarm_sample),
+            "periods_to_zero_after_force_limit": periods(self.force_trip_sample),
+        }
 
     @property
     def watchdog_tripped(self) -> bool:
@@ -133,6 +212,9 @@ class DriveFirmware:
         """
         plant_step(self._ad, self._bd, self.x, self.applied)
         self.sample += 1
+        if abs(self.k_env_now() * self.x[0]) > self._force_limit and self.state not in _ZERO_VOLT_STATES:
+            self._latch_zero(DriveState.FORCE_FAULT)
+            self.force_trip_sample = self.sample
         self._latch(excused)
         return self.measure()
 
@@ -140,9 +222,20 @@ class DriveFirmware:
         self.applied = 0.0
         self.state = DriveState.STOPPED
 
+    def _latch_zero(self, state: DriveState) -> None:
+        """Enter a 0 V state; the next tick applies 0 V (``zero_sample``)."""
+        self.state = state
+        self.zero_sample = -1
+
     def _latch(self, excused: bool) -> None:
-        if self.state in (DriveState.WATCHDOG_FAULT, DriveState.STOPPED):
+        if self.state in _ZERO_VOLT_STATES:
+            if self.zero_sample < 0:
+                self.zero_sample = self.sample
             self.applied = 0.0
+            if self._pending is not None:
+                reason = _REFUSAL_REASONS[self.state]
+                self.refused[reason] = self.refused.get(reason, 0) + 1
+                self._pending = None
             return
         if self._pending is None:
             self._ticks_without_command += 0 if excused else 1
@@ -151,14 +244,14 @@ class DriveFirmware:
                 self.applied = 0.0
                 self.watchdog_trip_sample = self.sample
             elif self._zero_when_missing and self.state == DriveState.RUNNING:
-                self.applied = drive_voltage(0.0, self.applied, self._limit, self._slew)
+                self.applied = drive_voltage(0.0, self.applied, self._ceiling, self._slew)
             return
         voltage, counter = self._pending
         self._pending = None
         self._ticks_without_command = 0
         self.state = DriveState.RUNNING
         self.applied = drive_voltage(
-            quantize(voltage, self._command_res), self.applied, self._limit, self._slew
+            quantize(voltage, self._command_res), self.applied, self._ceiling, self._slew
         )
         self._latched_counter = counter
         self.last_command_sample = self.sample

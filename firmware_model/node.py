@@ -37,7 +37,10 @@ _STATE_NAMES = {
     DriveState.RUNNING: "running",
     DriveState.WATCHDOG_FAULT: "watchdog_fault",
     DriveState.STOPPED: "stopped",
+    DriveState.DISARMED: "disarmed",
+    DriveState.FORCE_FAULT: "force_fault",
 }
+_FAULT_CODES = {DriveState.WATCHDOG_FAULT: "command_timeout", DriveState.FORCE_FAULT: "force_limit"}
 
 
 @dataclass
@@ -52,6 +55,7 @@ class PlantReport:
     # (StallLog: [end_ns, gap_ms]): a stall of the emulator's host, not of the bus
     overruns: int = 0
     stalls: list[list[float]] = field(default_factory=list)
+    protection: dict = field(default_factory=dict)  # DriveFirmware.protection_report()
 
 
 def build_firmware(config: Config) -> DriveFirmware:
@@ -70,6 +74,7 @@ def build_firmware(config: Config) -> DriveFirmware:
         position_resolution=config.sensor.position_resolution,
         force_noise_std=config.sensor.force_noise_std,
         seed=config.sensor.seed,
+        force_limit=config.firmware.force_limit,
     )
 
 
@@ -81,7 +86,7 @@ class PlantNode:
         self.bus = bus
         self.mode = mode
         self.codec = codec or FrameCodec()
-        # the controller's status and telemetry are accepted (checked, counted) but not acted on
+        # the controller's status arms or disarms the drive; its telemetry is checked and counted
         self.rx = FrameReceiver(
             ["VoltageCommand", "ControllerStatus", "ControllerTelemetry"], codec=self.codec
         )
@@ -95,6 +100,7 @@ class PlantNode:
         self._heartbeat_every = max(1, round(config.loop.rate_hz / config.firmware.heartbeat_hz))
         self.overruns = 0
         self.stalls = StallLog(threshold_ns=3 * round(config.loop.ts * _NS))
+        self._reported_state = self.firmware.state
 
     def _publish(self, measurement: Measurement) -> None:
         signals = {
@@ -105,7 +111,8 @@ class PlantNode:
         }
         self.bus.send(self.codec.encode("ForceMeasurement", signals))
         self.sent += 1
-        if self.firmware.sample % self._heartbeat_every == 0:
+        # a change of state is told at once, not at the next heartbeat
+        if self.firmware.sample % self._heartbeat_every == 0 or self.firmware.state != self._reported_state:
             self._publish_status()
 
     def _publish_status(self) -> None:
@@ -114,14 +121,21 @@ class PlantNode:
             "state": _STATE_NAMES[fw.state],
             "watchdog_tripped": int(fw.watchdog_tripped),
             "applied_voltage": fw.applied,
-            "fault_code": "command_timeout" if fw.watchdog_tripped else "none",
+            "fault_code": _FAULT_CODES.get(fw.state, "none"),
         }
+        self._reported_state = fw.state
         self.bus.send(self.codec.encode("PlantStatus", status))
         self.sent += 1
 
     def _accept(self, msg: can.Message) -> bool:
         frame = self.rx.accept(msg)
-        if frame is None or frame.name != "VoltageCommand":
+        if frame is None:
+            return False
+        if frame.name == "ControllerStatus":
+            self.firmware.controller_status(
+                str(frame.signals["state"]), float(frame.signals["voltage_ceiling"])
+            )
+        if frame.name != "VoltageCommand":
             return False
         self.firmware.command(float(frame.signals["voltage_cmd"]), int(frame.counter))
         self._last_command_data = bytes(msg.data)
@@ -201,6 +215,7 @@ class PlantNode:
             self.republished,
             self.overruns,
             self.stalls.to_list(),
+            self.firmware.protection_report(),
         )
 
     def _handle_signal(self, signum: int, _frame: object) -> None:

@@ -23,7 +23,7 @@ from rtforce.core.config import Config
 from rtforce.core.runtime import LoopStatistics
 from rtforce.laws import MODE_NAMES, MODE_SAFE
 
-__all__ = ["ControllerIO", "voltage_command_step"]
+__all__ = ["ControllerIO", "declared_voltage_ceiling", "voltage_command_step"]
 
 _NS = 1_000_000_000
 _SAFE_REPEATS = 3
@@ -47,6 +47,14 @@ def voltage_command_step() -> float:
     return signal_facts("VoltageCommand", "voltage_cmd").scale
 
 
+def declared_voltage_ceiling(voltage_limit: float) -> float:
+    """The ceiling the heartbeat declares to the drive (V): ``voltage_limit`` rounded up to the
+    ControllerStatus signal's step (never below a command we send), within its range."""
+    facts = signal_facts("ControllerStatus", "voltage_ceiling")
+    steps = math.ceil(voltage_limit / facts.scale - 1e-9)
+    return min(max(steps * facts.scale, facts.minimum), facts.maximum)
+
+
 class ControllerIO:
     """One controller's bus: the stash of received frames, the command out, the counts."""
 
@@ -55,6 +63,7 @@ class ControllerIO:
         self.codec = codec
         self.stats = stats  # round trips are recorded into it
         self._voltage_limit = config.drive.voltage_limit
+        self._voltage_ceiling = declared_voltage_ceiling(config.drive.voltage_limit)
         self.rx = FrameReceiver(_RECEIVED, codec=codec)
         self.backlog_rx = FrameReceiver(_RECEIVED, codec=codec)  # frames queued before the start
         # frames received between two cycles, with their arrival times (preallocated: no tuple,
@@ -171,7 +180,12 @@ class ControllerIO:
 
     def send_status(self, state: str, fault: str, cycle: int, telemetry: dict[str, Any]) -> None:
         """The heartbeat (ControllerStatus) and the telemetry frame."""
-        status = {"state": state, "fault_code": _STATUS_FAULT[fault], "cycle_count": cycle % 2**32}
+        status = {
+            "state": state,
+            "fault_code": _STATUS_FAULT[fault],
+            "cycle_count": cycle % 2**32,
+            "voltage_ceiling": self._voltage_ceiling,
+        }
         self.bus.send(self.codec.encode("ControllerStatus", status))
         self.bus.send(self.codec.encode("ControllerTelemetry", telemetry))
         self.sent += 2

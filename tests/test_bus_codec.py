@@ -33,7 +33,12 @@ from bus.logging import open_bus_log
 SAMPLES: dict[str, dict[str, object]] = {
     "VoltageCommand": {"voltage_cmd": 12.345, "controller_mode": "bang_bang_up"},
     "ForceMeasurement": {"force": -123.4567, "position": 1.234567, "applied_command_counter": 9},
-    "ControllerStatus": {"state": "running", "fault_code": "none", "cycle_count": 123456789},
+    "ControllerStatus": {
+        "state": "running",
+        "fault_code": "none",
+        "cycle_count": 123456789,
+        "voltage_ceiling": 12.0,
+    },
     "PlantStatus": {
         "state": "watchdog_fault",
         "watchdog_tripped": 1,
@@ -108,7 +113,9 @@ def test_dbc_enumerations(shared_codec: FrameCodec) -> None:
     assert choices("VoltageCommand", "controller_mode") == modes
     assert choices("ControllerTelemetry", "controller_mode") == modes
     assert choices("ControllerStatus", "state") == ["init", "running", "safe", "fault", "stopped"]
-    assert choices("PlantStatus", "state") == ["init", "running", "watchdog_fault", "stopped"]
+    assert choices("PlantStatus", "state") == [
+        "init", "running", "watchdog_fault", "stopped", "disarmed", "force_fault",
+    ]  # fmt: skip
     faults = choices("ControllerStatus", "fault_code")
     assert faults[:6] == [
         "none", "force_timeout", "bad_frames", "sensor_fault", "comm_quality", "user_stop",
@@ -320,7 +327,7 @@ def test_fast_decode_equals_cantools_on_random_payloads(
 def test_values_the_fast_path_declines_still_encode_like_cantools(codec: FrameCodec) -> None:
     message = codec.message("ControllerStatus")
     running = message.get_signal_by_name("state").choices[1]  # a NamedSignalValue
-    signals = {"state": running, "fault_code": "none", "cycle_count": 7}
+    signals = {"state": running, "fault_code": "none", "cycle_count": 7, "voltage_ceiling": 12.0}
     ours = codec.encode("ControllerStatus", signals, counter=3)
     full = {**signals, "counter": 3, "crc": 0}
     assert bytes(ours.data) == bytes(apply_profile2_crc(message.encode(full), message))
@@ -336,7 +343,13 @@ def test_numpy_values(codec: FrameCodec) -> None:
     assert decoded.signals["controller_mode"] == "bang_bang_up"
     with pytest.raises(FrameEncodeError, match='signal "cycle_count": cannot encode a uint32'):
         codec.encode(
-            "ControllerStatus", {"state": "running", "fault_code": "none", "cycle_count": numpy.uint32(7)}
+            "ControllerStatus",
+            {
+                "state": "running",
+                "fault_code": "none",
+                "cycle_count": numpy.uint32(7),
+                "voltage_ceiling": 12.0,
+            },
         )
 
 

@@ -17,7 +17,12 @@ from bus.codec import DEFAULT_DBC, FrameCodec
 SAMPLES: dict[str, dict[str, object]] = {
     "VoltageCommand": {"voltage_cmd": -7.25, "controller_mode": "bang_bang_down"},
     "ForceMeasurement": {"force": 12.3456, "position": -0.654321, "applied_command_counter": 3},
-    "ControllerStatus": {"state": "running", "fault_code": "none", "cycle_count": 987654},
+    "ControllerStatus": {
+        "state": "running",
+        "fault_code": "none",
+        "cycle_count": 987654,
+        "voltage_ceiling": 12.0,
+    },
     "PlantStatus": {"state": "running", "watchdog_tripped": 0, "applied_voltage": 1.5, "fault_code": "none"},
 }
 

@@ -249,7 +249,12 @@ def test_every_corrupted_byte_is_caught_by_the_crc(pair, name):
             "applied_voltage": 1.0,
             "fault_code": "none",
         },
-        "ControllerStatus": {"state": "running", "fault_code": "none", "cycle_count": 7},
+        "ControllerStatus": {
+            "state": "running",
+            "fault_code": "none",
+            "cycle_count": 7,
+            "voltage_ceiling": 12.0,
+        },
     }
     bus = wrap("rx.corrupt=0.3,seed=11")
     send_all(sender, [codec.encode(name, samples[name]) for _ in range(2000)])

@@ -27,7 +27,9 @@ def test_signal_facts_are_the_dbc_signal(database: cantools.database.can.Databas
 
 
 def test_value_names_are_the_value_table_in_raw_order() -> None:
-    assert value_names("PlantStatus", "state") == ("init", "running", "watchdog_fault", "stopped")
+    assert value_names("PlantStatus", "state") == (
+        "init", "running", "watchdog_fault", "stopped", "disarmed", "force_fault",
+    )  # fmt: skip
 
 
 def test_unknown_names_are_refused() -> None:

@@ -350,7 +350,7 @@ def test_monitor_counts_frames_and_keeps_the_last_heartbeat():
     codec = FrameCodec()
     monitor = BusMonitor(codec)
     for i in range(3):
-        status = {"state": "running", "fault_code": "none", "cycle_count": 100 * i}
+        status = {"state": "running", "fault_code": "none", "cycle_count": 100 * i, "voltage_ceiling": 12.0}
         monitor.on_message_received(codec.encode("ControllerStatus", status))
     monitor.on_message_received(
         codec.encode("VoltageCommand", {"voltage_cmd": 0.0, "controller_mode": "safe"})

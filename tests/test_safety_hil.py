@@ -151,8 +151,8 @@ def test_force_frames_lost_controller_goes_safe_within_force_timeout_periods(tmp
     wire = bus_frames(out / "bus.log")
     status = [s for _, n, s in wire if n == "ControllerStatus"][-1]
     assert str(status["state"]) == "safe" and str(status["fault_code"]) == "force_timeout"
-    plant = report["plant"]["watchdog"]
-    assert plant["tripped"] and plant["periods_to_zero"] >= 3
+    # the drive heard the safe status: 0 V latched at its next tick (not its watchdog)
+    assert report["plant"]["protection"]["periods_to_zero_after_disarm"] <= 2
     record(
         "force frames lost (controller receives nothing)",
         reaction=(
@@ -161,7 +161,7 @@ def test_force_frames_lost_controller_goes_safe_within_force_timeout_periods(tmp
         ),
         bus=BUS, mode="realtime", inject="--faults rx.cut=1.0", detection="force_timeout",
         first_zero_volt_cycles=1, safe_state_cycles=blind + 1, limit_periods=3,
-        drive_latched_periods=plant["periods_to_zero"],
+        drive_latched_periods=report["plant"]["protection"]["periods_to_zero_after_disarm"],
     )  # fmt: skip
 
 

@@ -284,6 +284,11 @@ class FirmwareConfig:
     heartbeat_hz: float = _spec(10.0, _range(0.1, 1000.0), "PlantStatus frame rate (Hz)")
     priority: int = _spec(75, _range(1, 99), "SCHED_FIFO priority of the emulator in real time")
     hub_priority: int = _spec(85, _range(1, 99), "SCHED_FIFO priority of the local hub (it never spins)")
+    force_limit: float = _spec(
+        120.0,
+        _range(1.0, 1e4),
+        "the drive's own limit: |force| above this (N) -> 0 V, latched until the controller arms again",
+    )
 
 
 @dataclass(frozen=True)
