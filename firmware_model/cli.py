@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--faults", metavar="SPEC", help="inject bus faults, e.g. tx.drop=0.05,seed=1 (docs/safety.md)"
     )
+    parser.add_argument(
+        "--parent-pid", type=int, metavar="PID", help="stop (0 V, final status) when this parent process ends"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -30,6 +33,10 @@ def run(args: argparse.Namespace) -> int:
     from rtforce.core.config import load_config
     from rtforce.core.node_io import check_output_file, node_payload, open_node_bus, write_json
 
+    if args.parent_pid is not None:
+        from rtforce.core.lifeline import die_with_parent
+
+        die_with_parent(args.parent_pid)
     config = load_config(args.config)
     if args.report_json:
         check_output_file(args.report_json, "--report-json")

@@ -8,8 +8,9 @@ by ``spec`` and talks over ``link`` with typed messages (:mod:`rtforce.protocol`
 - the gateway spawns it with ``handshake=True``: it reports :class:`RealtimeSetup`, compiles the
   law on a private in-process bus while the service finishes its checks, waits for :class:`Go`
   (a :class:`Stop` or a signal instead: :class:`NotStarted`), then opens the real bus, says
-  :class:`Ready` and runs; :class:`Refused` when it will not run. With ``parent_pid`` it gets
-  SIGTERM when the service dies (PR_SET_PDEATHSIG), and stops into the safe state instead of
+  :class:`Ready` and runs; :class:`Refused` when it will not run.
+- with ``parent_pid`` (the gateway, ``rtforce hil``) it gets SIGTERM when that parent dies
+  (:func:`rtforce.core.lifeline.die_with_parent`), and stops into the safe state instead of
   driving on unsupervised.
 - ``rtforce control`` calls it in its own process with no link; it returns the report.
 
@@ -19,7 +20,6 @@ first cycle (user_stop); none is lost while the process starts.
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
 import sys
@@ -27,10 +27,10 @@ from typing import Any
 
 from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
+from rtforce.core.lifeline import die_with_parent
 
 __all__ = ["controller_main", "rt_config_of", "rt_problems"]
 
-_PR_SET_PDEATHSIG = 1
 _GO_POLL_S = 0.1
 
 
@@ -78,16 +78,6 @@ class _EarlySignals:
         self.node = node
         if self.pending:
             node.request_stop(self.pending[0])
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != parent_pid:  # the parent died before the call
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _open_bus(spec: str, dbc: str | None, faults: str | None) -> tuple[Any, Any]:
@@ -173,7 +163,7 @@ def controller_main(
         os.setpgrp()
     signals = _EarlySignals()
     if parent_pid is not None:
-        _die_with_parent(parent_pid)
+        die_with_parent(parent_pid)
     if ready is not None:
         ready.set()
     if handshake and not _probe_and_wait_for_go(config, link, gains, dbc, signals):

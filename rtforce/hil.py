@@ -8,12 +8,17 @@ Each child runs in its own session, so a terminal's Ctrl-C reaches only this pro
 then stops the others in order: controller (safe state), plant, logger, hub, and writes the
 report. Fault injection (``HilOptions.faults``, ``plant_faults``: bus.faults SPEC strings)
 wraps the controller's or the plant's bus; docs/safety.md lists the reactions.
+
+Nothing is held back for the end: traces.csv grows as the controller hands its samples over,
+bus.log is flushed as it goes, and report.json says ``"partial": true`` with what is known until
+the final report replaces it (:mod:`rtforce.run_record`); the children stop with this process
+(:mod:`rtforce.core.lifeline`), so a SIGKILL leaves the record up to a second before it and no
+node on the bus.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import json
 import multiprocessing
 import os
@@ -33,10 +38,10 @@ from bus.transport import log_channel_name, parse_bus_spec, resolve_auto
 from rtforce.controller_process import controller_main
 from rtforce.core.config import Config, render_config
 from rtforce.core.errors import UsageError
-from rtforce.laws import MODE_NAMES
 from rtforce.metrics import metrics_to_json, tracking_metrics_of
 from rtforce.plant_process import start_plant_process, stop_plant_process
 from rtforce.protocol import ControllerReport, SegmentResult
+from rtforce.run_record import FlushingLog, PartialReport, TraceStream, write_atomic
 from rtforce.supervisor import ControllerGone, OnlineTuneResult, Supervisor
 
 __all__ = ["HilOptions", "run_hil"]
@@ -44,7 +49,7 @@ __all__ = ["HilOptions", "run_hil"]
 Progress = Callable[[str], None]
 _PLANT_START_TIMEOUT_S = 30.0
 _STOP_TIMEOUT_S = 15.0
-_STREAM_SAMPLES = 1000  # a long segment reaches the supervisor in pieces of this many samples
+_STREAM_S = 0.5  # s of samples: a long segment reaches the supervisor in pieces this long
 
 
 @dataclass(frozen=True)
@@ -186,7 +191,7 @@ def _bus_log(spec: str, path: Path) -> Iterator[_PlantWatch]:
     from bus.transport import open_bus
 
     bus = open_bus(spec)
-    writer = open_bus_log(path, channel=log_channel_name(spec))
+    writer = FlushingLog(open_bus_log(path, channel=log_channel_name(spec)))
     watch = _PlantWatch()
     notifier = can.Notifier(bus, [writer, watch], timeout=0.1)
     try:
@@ -214,7 +219,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     report_dir = Path(options.report_dir)
     prepare_report_dir(report_dir)
     config_file = report_dir / "config.toml"
-    _write_atomic(config_file, render_config(config, "effective configuration of this run"))
+    write_atomic(config_file, render_config(config, "effective configuration of this run"))
     gains = options.gains or config.gains.initial
     tune: OnlineTuneResult | None = None
     controller_report: ControllerReport | None = None
@@ -224,11 +229,29 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     segments: list[SegmentResult] = []
     spec = options.bus
     started = time.monotonic()
-    with _SignalForwarder() as signals:
+    traces = TraceStream(report_dir / "traces.csv", config.loop.ts)
+    live: dict[str, Any] = {"bus": spec}
+    watching: list[_PlantWatch] = []
+
+    def known_so_far() -> dict:
+        return {
+            "mode": options.mode,
+            **live,
+            "rate_hz": config.loop.rate_hz,
+            "samples": traces.rows,
+            "recorded_s": (traces.last_sample + 1) * config.loop.ts,
+            "elapsed_s": time.monotonic() - started,
+            "processes": dict(processes),
+            "plant_status": dict(watching[0].status) if watching else {},
+        }
+
+    with _SignalForwarder() as signals, PartialReport(report_dir / "report.json", known_so_far) as partial:
         with (
             _bus_for(options.bus, progress, config.firmware.hub_priority) as (spec, hub_pid),
             _bus_log(spec, report_dir / "bus.log") as watch,
         ):
+            live["bus"] = spec
+            watching.append(watch)
             processes["hub"] = hub_pid
             progress(f"bus {spec}, mode {options.mode}, {config.loop.rate_hz:g} Hz")
             plant = start_plant_process(
@@ -243,7 +266,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
             try:
                 if signals.name is None:
                     controller_report, controller_rc, tune, segments = _run_controller(
-                        config, options, spec, gains, screen, progress, signals, processes
+                        config, options, spec, gains, screen, progress, signals, processes, traces
                     )
                 if controller_report is None and plant.poll() is None:
                     # no safe state from the controller: the drive's watchdog must bring 0 V
@@ -255,6 +278,8 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
                         progress("the drive did not report 0 V (watchdog) before the plant was stopped")
             finally:
                 plant_rc = stop_plant_process(plant, _STOP_TIMEOUT_S)
+        traces.close()
+        partial.stop()
         report = _build_report(
             config, options, spec, segments, controller_report, tune, signals.name, plant_rc, controller_rc
         )
@@ -273,6 +298,7 @@ def _run_controller(
     progress: Progress,
     signals: _SignalForwarder,
     processes: dict[str, int | None],
+    traces: TraceStream,
 ) -> tuple[ControllerReport | None, int | None, OnlineTuneResult | None, list[SegmentResult]]:
     """Spawn the controller, supervise it until done or stopped; its report and exit status."""
     ctx = multiprocessing.get_context("spawn")
@@ -287,8 +313,9 @@ def _run_controller(
             "mode": options.mode,
             "dbc": dbc,
             "faults": options.faults,
-            "stream_every": _STREAM_SAMPLES,
+            "stream_every": max(1, round(_STREAM_S * config.loop.rate_hz)),
             "ready": ready,
+            "parent_pid": os.getpid(),
         },
         name="rtforce-controller",
     )
@@ -296,7 +323,7 @@ def _run_controller(
     child.close()
     processes["controller"] = controller.pid
     signals.forward_to(controller.pid, ready)
-    supervisor = Supervisor(config, parent, progress=progress)
+    supervisor = Supervisor(config, parent, progress=progress, on_result=traces.write)
     tune = None
     try:
         if options.tune:
@@ -314,13 +341,6 @@ def _run_controller(
         controller.join()
     signals.forward_to(None)
     return report, controller.exitcode, tune, supervisor.collected.segments
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """Readers never see a half-written file: write a sibling, then rename it over ``path``."""
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text, encoding="utf-8")
-    os.replace(partial, path)
 
 
 def _concatenate(segments: list[SegmentResult]) -> dict[str, np.ndarray]:
@@ -345,6 +365,7 @@ def _build_report(
     samples = len(traces["force"])
     tracked = _concatenate([s for s in segments if s.segment.kind in ("run", "evaluate")])
     report: dict[str, Any] = {
+        "partial": False,
         "mode": options.mode,
         "bus": spec,
         "rate_hz": config.loop.rate_hz,
@@ -427,8 +448,7 @@ def _write_outputs(report_dir: Path, report: dict, segments: list[SegmentResult]
             report["injected"]["plant"] = report["plant"].get("injected", {})
     if note := host_stall(report, config):
         report["host_stall"] = note
-    _write_traces(report_dir / "traces.csv", segments, config.loop.ts)
-    _write_atomic(report_dir / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+    write_atomic(report_dir / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     if segments:
         _plot(report_dir / "force.png", segments, config, report)
 
@@ -463,38 +483,6 @@ def host_stall(report: dict, config: Config) -> str | None:
         f"{who} stopped for {gap_ms:.1f} ms just before the trip (limit {limit / 1e6:g} ms): "
         "that host stalled, the bus did not fail"
     )
-
-
-_TRACE_VALUES = ("reference", "force", "position", "command")
-
-
-def _write_traces(path: Path, segments: list[SegmentResult], ts: float) -> None:
-    partial = path.with_name(path.name + ".partial")
-    with partial.open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(
-            [
-                "sample",
-                "time_s",
-                "segment",
-                "tag",
-                "reference",
-                "force",
-                "position",
-                "command",
-                "mode",
-                "fresh",
-            ]
-        )
-        for seg in segments:
-            for i in range(len(seg.force)):
-                k = seg.start_sample + i
-                writer.writerow(
-                    [k, f"{k * ts:.6f}", seg.segment.kind, seg.segment.tag]
-                    + [repr(float(getattr(seg, name)[i])) for name in _TRACE_VALUES]
-                    + [MODE_NAMES[int(seg.mode[i])], int(bool(seg.fresh[i]))]
-                )
-    os.replace(partial, path)
 
 
 def _plot(path: Path, segments: list[SegmentResult], config: Config, report: dict) -> None:

@@ -1,11 +1,14 @@
 """The plant emulator as its own process (``python -m firmware_model``), as ``hil`` and ``bench`` run it.
 
 The child runs in its own session, so a terminal's Ctrl-C reaches only the parent, which stops
-the plant in order (SIGTERM: 0 V applied and a final 'stopped' status).
+the plant in order (SIGTERM: 0 V applied and a final 'stopped' status). It is told the parent's
+pid and stops the same way when the parent dies (:mod:`rtforce.core.lifeline`): a supervisor
+killed with SIGKILL leaves no plant sending on the bus.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -32,6 +35,7 @@ def start_plant_process(
     """
     command = [
         sys.executable, "-m", "firmware_model", "--bus", spec, "--mode", mode, "--config", str(config_file),
+        "--parent-pid", str(os.getpid()),
     ]  # fmt: skip
     if report_json is not None:
         command += ["--report-json", str(report_json)]

@@ -66,10 +66,20 @@ class ControllerGone(Exception):
 
 
 class Supervisor:
-    def __init__(self, config: Config, link: Connection, *, progress: Progress | None = None) -> None:
+    def __init__(
+        self,
+        config: Config,
+        link: Connection,
+        *,
+        progress: Progress | None = None,
+        on_result: Callable[[SegmentResult], None] | None = None,
+    ) -> None:
+        """``on_result``: called with every piece and segment as it arrives, in sample order
+        (each sample once), e.g. to stream the traces to disk."""
         self.config = config
         self.link = link
         self.progress = progress or (lambda _line: None)
+        self._on_result = on_result
         self.collected = _Collector()
         self._tag = 0
         self._pieces: list[SegmentResult] = []  # of the segment still running
@@ -96,6 +106,8 @@ class Supervisor:
         if isinstance(message, ControllerReport):
             self.collected.report = message
             raise ControllerGone(message.exit_reason)
+        if self._on_result is not None:
+            self._on_result(message)
         if not message.final:
             self._pieces.append(message)
             return None

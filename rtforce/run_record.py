@@ -1,0 +1,138 @@
+"""What a live run leaves on disk while it runs, so that a killed supervisor loses at most the
+last second: traces.csv appended as the controller hands its samples over, the bus log flushed,
+and a partial report.json rewritten in the background until the final one replaces it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+
+from rtforce.laws import MODE_NAMES
+from rtforce.protocol import SegmentResult
+
+__all__ = ["FLUSH_S", "TRACE_COLUMNS", "FlushingLog", "PartialReport", "TraceStream", "write_atomic"]
+
+FLUSH_S = 0.5  # s: the longest a row or a frame waits in a buffer before it reaches the file
+TRACE_COLUMNS = (
+    "sample",
+    "time_s",
+    "segment",
+    "tag",
+    "reference",
+    "force",
+    "position",
+    "command",
+    "mode",
+    "fresh",
+)
+_TRACE_VALUES = ("reference", "force", "position", "command")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Readers never see a half-written file: write a sibling, then rename it over ``path``."""
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(text, encoding="utf-8")
+    os.replace(partial, path)
+
+
+class TraceStream:
+    """traces.csv, one row per control cycle, written piece by piece (the memory it holds does
+    not grow with the run) and flushed at least every ``flush_s`` seconds of pieces."""
+
+    def __init__(self, path: Path, ts: float, *, flush_s: float = FLUSH_S) -> None:
+        self.path = path
+        self._ts = ts
+        self._flush_s = flush_s
+        self._handle = path.open("w", newline="", encoding="utf-8")
+        self._writer = csv.writer(self._handle)
+        self._writer.writerow(TRACE_COLUMNS)
+        self._handle.flush()
+        self._flushed = time.monotonic()
+        self.rows = 0  # read by the partial report's thread (an int: no lock needed)
+        self.last_sample = -1
+
+    def write(self, result: SegmentResult) -> None:
+        """Append the samples of ``result`` (a finished segment or a piece of a running one)."""
+        seg, ts = result.segment, self._ts
+        for i in range(len(result.force)):
+            k = result.start_sample + i
+            self._writer.writerow(
+                [k, f"{k * ts:.6f}", seg.kind, seg.tag]
+                + [repr(float(getattr(result, name)[i])) for name in _TRACE_VALUES]
+                + [MODE_NAMES[int(result.mode[i])], int(bool(result.fresh[i]))]
+            )
+            self.last_sample = k
+        self.rows += len(result.force)
+        if time.monotonic() - self._flushed >= self._flush_s:
+            self.flush()
+
+    def flush(self) -> None:
+        self._handle.flush()
+        self._flushed = time.monotonic()
+
+    def close(self) -> None:
+        if not self._handle.closed:
+            self._handle.close()
+
+
+class FlushingLog(can.Listener):
+    """A python-can file writer whose file is flushed at least every ``flush_s`` seconds of
+    traffic (in the notifier's thread, the one that writes: no second writer on the file)."""
+
+    def __init__(self, writer: Any, *, flush_s: float = FLUSH_S) -> None:
+        self._writer = writer
+        self._file = getattr(writer, "file", None)
+        self._flush_s = flush_s
+        self._flushed = time.monotonic()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._writer.on_message_received(msg)
+        now = time.monotonic()
+        if self._file is not None and now - self._flushed >= self._flush_s:
+            self._file.flush()
+            self._flushed = now
+
+    def stop(self) -> None:
+        self._writer.stop()
+
+
+class PartialReport:
+    """report.json with ``"partial": true`` and what is known so far, rewritten every
+    ``every_s`` seconds by a daemon thread until :meth:`stop`; ``known()`` gives the fields."""
+
+    def __init__(self, path: Path, known: Callable[[], dict], *, every_s: float = FLUSH_S) -> None:
+        self._path = path
+        self._known = known
+        self._every_s = every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="partial-report", daemon=True)
+
+    def __enter__(self) -> PartialReport:
+        self._write()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._every_s):
+            self._write()
+
+    def _write(self) -> None:
+        report = {"partial": True, **self._known(), "written_unix_s": time.time()}
+        write_atomic(self._path, json.dumps(report, indent=2, allow_nan=False, default=str) + "\n")
