@@ -41,7 +41,7 @@ from rtforce.core.errors import UsageError
 from rtforce.metrics import metrics_to_json, tracking_metrics_of
 from rtforce.plant_process import start_plant_process, stop_plant_process
 from rtforce.protocol import ControllerReport, SegmentResult
-from rtforce.run_record import FlushingLog, PartialReport, TraceStream, write_atomic
+from rtforce.run_record import FlushingLog, PartialReport, TraceStream, samples_from_traces, write_atomic
 from rtforce.supervisor import ControllerGone, OnlineTuneResult, Supervisor
 
 __all__ = ["HilOptions", "run_hil"]
@@ -280,6 +280,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
                 plant_rc = stop_plant_process(plant, _STOP_TIMEOUT_S)
         traces.close()
         partial.stop()
+        segments = samples_from_traces(traces.path, segments)  # the run held none in memory
         report = _build_report(
             config, options, spec, segments, controller_report, tune, signals.name, plant_rc, controller_rc
         )
@@ -323,7 +324,7 @@ def _run_controller(
     child.close()
     processes["controller"] = controller.pid
     signals.forward_to(controller.pid, ready)
-    supervisor = Supervisor(config, parent, progress=progress, on_result=traces.write)
+    supervisor = Supervisor(config, parent, progress=progress, on_result=traces.write, keep_samples=False)
     tune = None
     try:
         if options.tune:

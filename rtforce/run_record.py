@@ -6,6 +6,7 @@ and a partial report.json rewritten in the background until the final one replac
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import threading
@@ -15,11 +16,20 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 
 from rtforce.laws import MODE_NAMES
 from rtforce.protocol import SegmentResult
 
-__all__ = ["FLUSH_S", "TRACE_COLUMNS", "FlushingLog", "PartialReport", "TraceStream", "write_atomic"]
+__all__ = [
+    "FLUSH_S",
+    "TRACE_COLUMNS",
+    "FlushingLog",
+    "PartialReport",
+    "TraceStream",
+    "samples_from_traces",
+    "write_atomic",
+]
 
 FLUSH_S = 0.5  # s: the longest a row or a frame waits in a buffer before it reaches the file
 TRACE_COLUMNS = (
@@ -82,6 +92,31 @@ class TraceStream:
     def close(self) -> None:
         if not self._handle.closed:
             self._handle.close()
+
+
+def samples_from_traces(path: Path, segments: list[SegmentResult]) -> list[SegmentResult]:
+    """``segments`` (in sample order, as the supervisor kept them, without samples) with their
+    samples read back from the traces.csv that :class:`TraceStream` wrote: each one's rows run
+    from its ``start_sample`` to the next one's."""
+    mode_of = {name: raw for raw, name in enumerate(MODE_NAMES)}
+    columns: dict[str, list] = {name: [] for name in ("sample", *_TRACE_VALUES, "mode", "fresh")}
+    with path.open(newline="", encoding="utf-8") as handle:
+        for row in csv.DictReader(handle):
+            columns["sample"].append(int(row["sample"]))
+            for name in _TRACE_VALUES:
+                columns[name].append(float(row[name]))
+            columns["mode"].append(mode_of[row["mode"]])
+            columns["fresh"].append(row["fresh"] == "1")
+    samples = np.asarray(columns["sample"], dtype=np.int64)
+    starts = [int(np.searchsorted(samples, result.start_sample)) for result in segments]
+    filled = []
+    for i, result in enumerate(segments):
+        rows = slice(starts[i], starts[i + 1] if i + 1 < len(starts) else len(samples))
+        arrays = {name: np.asarray(columns[name][rows], dtype=float) for name in _TRACE_VALUES}
+        arrays["mode"] = np.asarray(columns["mode"][rows], dtype=result.mode.dtype)
+        arrays["fresh"] = np.asarray(columns["fresh"][rows], dtype=result.fresh.dtype)
+        filled.append(dataclasses.replace(result, **arrays))
+    return filled
 
 
 class FlushingLog(can.Listener):

@@ -50,15 +50,20 @@ class _Collector:
     report: ControllerReport | None = None
 
 
+_SAMPLE_FIELDS = ("reference", "force", "position", "command", "mode", "fresh")
+
+
 def _joined(pieces: list[SegmentResult]) -> SegmentResult:
     """One segment's pieces as one result (the last piece's segment, the first's start)."""
-    arrays = {
-        name: np.concatenate([getattr(p, name) for p in pieces])
-        for name in ("reference", "force", "position", "command", "mode", "fresh")
-    }
+    arrays = {name: np.concatenate([getattr(p, name) for p in pieces]) for name in _SAMPLE_FIELDS}
     return SegmentResult(
         segment=pieces[-1].segment, start_sample=pieces[0].start_sample, final=True, **arrays
     )
+
+
+def without_samples(result: SegmentResult) -> SegmentResult:
+    """``result`` with empty sample arrays: what it was, not what it measured."""
+    return dataclasses.replace(result, **{name: getattr(result, name)[:0] for name in _SAMPLE_FIELDS})
 
 
 class ControllerGone(Exception):
@@ -73,13 +78,17 @@ class Supervisor:
         *,
         progress: Progress | None = None,
         on_result: Callable[[SegmentResult], None] | None = None,
+        keep_samples: bool = True,
     ) -> None:
         """``on_result``: called with every piece and segment as it arrives, in sample order
-        (each sample once), e.g. to stream the traces to disk."""
+        (each sample once), e.g. to stream the traces to disk. ``keep_samples=False``: memory
+        that does not grow with the run: ``collected.segments`` hold no samples, and only the
+        segments it scores (PSO windows) are joined with theirs."""
         self.config = config
         self.link = link
         self.progress = progress or (lambda _line: None)
         self._on_result = on_result
+        self._keep_samples = keep_samples
         self.collected = _Collector()
         self._tag = 0
         self._pieces: list[SegmentResult] = []  # of the segment still running
@@ -108,13 +117,15 @@ class Supervisor:
             raise ControllerGone(message.exit_reason)
         if self._on_result is not None:
             self._on_result(message)
+        if not self._keep_samples and message.segment.kind != "evaluate":
+            message = without_samples(message)
         if not message.final:
             self._pieces.append(message)
             return None
         if self._pieces:
             message = _joined([*self._pieces, message])
             self._pieces = []
-        self.collected.segments.append(message)
+        self.collected.segments.append(message if self._keep_samples else without_samples(message))
         return message
 
     def _keep_pieces(self) -> None:
@@ -122,11 +133,10 @@ class Supervisor:
         if self._pieces:
             joined = _joined(self._pieces)
             self._pieces = []
-            self.collected.segments.append(
-                dataclasses.replace(
-                    joined, segment=dataclasses.replace(joined.segment, samples=len(joined.force))
-                )
+            kept = dataclasses.replace(
+                joined, segment=dataclasses.replace(joined.segment, samples=len(joined.force))
             )
+            self.collected.segments.append(kept if self._keep_samples else without_samples(kept))
 
     def _await_tag(self, tag: int) -> SegmentResult:
         while True:

@@ -1,0 +1,79 @@
+"""rtforce.run_record: traces streamed piece by piece and read back unchanged; the partial report."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtforce.protocol import Segment, SegmentResult
+from rtforce.run_record import PartialReport, TraceStream, samples_from_traces
+from rtforce.supervisor import without_samples
+
+
+def _result(kind: str, tag: int, start: int, n: int, *, final: bool = True, seed: int = 0) -> SegmentResult:
+    rng = np.random.default_rng(seed)
+    return SegmentResult(
+        segment=Segment(kind, (0.01, 0.1, 9.0), max(n, 1), tag),
+        start_sample=start,
+        reference=rng.normal(size=n),
+        force=rng.normal(size=n),
+        position=rng.normal(size=n),
+        command=rng.normal(size=n),
+        mode=rng.integers(0, 4, size=n).astype(np.int8),
+        fresh=rng.random(n) > 0.1,
+        final=final,
+    )
+
+
+def test_streamed_traces_read_back_bit_for_bit_per_segment(tmp_path: Path) -> None:
+    # a run segment in two pieces, then two hold segments sharing one tag, then an empty one
+    pieces = [
+        _result("run", 1, 0, 700, final=False, seed=1),
+        _result("run", 1, 700, 300, seed=2),
+        _result("hold", 0, 1000, 50, seed=3),
+        _result("hold", 0, 1050, 20, seed=4),
+        _result("run", 2, 1070, 0, seed=5),
+    ]
+    stream = TraceStream(tmp_path / "traces.csv", 0.001)
+    for piece in pieces:
+        stream.write(piece)
+    stream.close()
+    assert stream.rows == 1070 and stream.last_sample == 1069
+    kept = [without_samples(p) for p in (pieces[0], *pieces[2:])]  # the run's pieces joined: one
+    filled = samples_from_traces(tmp_path / "traces.csv", kept)
+    run = filled[0]
+    for name in ("reference", "force", "position", "command", "mode", "fresh"):
+        expected = np.concatenate([getattr(pieces[0], name), getattr(pieces[1], name)])
+        np.testing.assert_array_equal(getattr(run, name), expected)
+        for got, original in zip(filled[1:], pieces[2:], strict=True):
+            np.testing.assert_array_equal(getattr(got, name), getattr(original, name))
+    assert run.mode.dtype == pieces[0].mode.dtype and len(filled[-1].force) == 0
+
+
+def test_the_stream_reaches_the_file_within_its_flush_interval(tmp_path: Path) -> None:
+    path = tmp_path / "traces.csv"
+    stream = TraceStream(path, 0.001, flush_s=0.0)
+    stream.write(_result("run", 1, 0, 10, final=False))
+    assert len(path.read_text().splitlines()) == 11  # header + 10 rows, with the file still open
+    stream.close()
+
+
+def test_the_partial_report_is_rewritten_until_stopped(tmp_path: Path) -> None:
+    path = tmp_path / "report.json"
+    counter = {"samples": 0}
+
+    def known() -> dict:
+        counter["samples"] += 1
+        return dict(counter)
+
+    with PartialReport(path, known, every_s=0.02):
+        first = json.loads(path.read_text())
+        time.sleep(0.2)
+        later = json.loads(path.read_text())
+    assert first["partial"] is True and later["samples"] > first["samples"]
+    stopped = json.loads(path.read_text())
+    time.sleep(0.1)
+    assert json.loads(path.read_text()) == stopped  # no write after stop
