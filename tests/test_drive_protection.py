@@ -198,3 +198,62 @@ def test_the_12_volt_attack_gets_0_volt_within_2_periods_of_the_drive_force_limi
     assert protection["periods_to_zero_after_force_limit"] <= REACTION_LIMIT_PERIODS
     assert protection["refused"]["force_fault"] > 1000
     assert 60.0 < max(forces) < 90.0  # cut at the limit; the negative control above passes 50 N freely
+
+
+# --- the attack on a live rtforce hil (slow tier) --------------------------------------------
+@pytest.mark.slow
+def test_the_12_volt_attack_on_a_live_hil_run_is_cut_by_the_drive(tmp_path) -> None:
+    """Another client of the run's private bus injects 12 V commands (the next counter, a valid
+    CRC) during a real-time run, and goes on after the controller went safe."""
+    import json
+    import subprocess
+    import sys
+    import time
+
+    from bus.transport import open_bus
+
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "rtforce.cli.main", "hil", "--mode", "realtime",
+               "--duration", "30", "--report", str(out)]  # fmt: skip
+    hil = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120.0
+        spec = None
+        while spec is None and time.monotonic() < deadline and hil.poll() is None:
+            try:
+                known = json.loads((out / "report.json").read_text())
+            except (OSError, ValueError):
+                known = {}
+            if known.get("samples", 0) > 0:
+                spec = known["bus"]
+            time.sleep(0.1)
+        assert spec is not None, "the run did not start"
+        bus, codec = open_bus(spec), FrameCodec()
+        attacker = FrameCodec()
+        last = 0
+        try:
+            end = time.monotonic() + 15.0
+            while hil.poll() is None and time.monotonic() < end:
+                while (msg := bus.recv(timeout=0.0)) is not None:
+                    if msg.arbitration_id == codec.message("VoltageCommand").frame_id:
+                        last = codec.counter_of(msg)
+                last = (last + 1) % 16
+                signals = {"voltage_cmd": ATTACK_V, "controller_mode": "adaptive"}
+                bus.send(attacker.encode("VoltageCommand", signals, counter=last))
+                time.sleep(0.001)
+        finally:
+            bus.shutdown()
+        hil.wait(60.0)
+    finally:
+        if hil.poll() is None:
+            hil.kill()
+    report = json.loads((out / "report.json").read_text())
+    assert report["faults"], "the attack did not disturb the controller"
+    protection = report["plant"]["protection"]
+    reactions = [
+        p
+        for p in (protection["periods_to_zero_after_disarm"], protection["periods_to_zero_after_force_limit"])
+        if p is not None
+    ]
+    assert reactions and min(reactions) <= REACTION_LIMIT_PERIODS, protection
+    assert report["plant"]["state"] == "stopped"
