@@ -132,10 +132,11 @@ class DriveFirmware:
         if self.state == DriveState.STOPPED:
             return
         if state != ARMED_STATUS:
-            self._armed = False
-            if self.state != DriveState.WATCHDOG_FAULT:
-                self._latch_zero(DriveState.DISARMED)
+            if self._armed or self.disarm_sample < 0:  # the controller left running: the cause
                 self.disarm_sample = self.sample
+            self._armed = False
+            if self.state not in _ZERO_VOLT_STATES:  # a drive already at 0 V stays in its latch
+                self._latch_zero(DriveState.DISARMED)
             return
         if self._armed:  # a heartbeat of the armed controller: the ceiling only goes down
             self._ceiling = min(self._ceiling, voltage_ceiling)
@@ -150,8 +151,8 @@ class DriveFirmware:
         """The drive's own protection: ceiling, arming, force limit, refused commands, and the
         periods from the latch's cause (status or force sample) to the first 0 V tick."""
 
-        def periods(cause: int) -> int | None:
-            return self.zero_sample - cause if cause >= 0 and self.zero_sample >= cause else None
+        def periods(cause: int) -> int | None:  # 0: the drive was at 0 V already
+            return max(0, self.zero_sample - cause) if cause >= 0 and self.zero_sample >= 0 else None
 
         return {
             "voltage_ceiling": self._ceiling,
@@ -242,7 +243,7 @@ class DriveFirmware:
             if self.state == DriveState.RUNNING and self._ticks_without_command >= self._watchdog_periods:
                 self.state = DriveState.WATCHDOG_FAULT
                 self.applied = 0.0
-                self.watchdog_trip_sample = self.sample
+                self.watchdog_trip_sample = self.zero_sample = self.sample
             elif self._zero_when_missing and self.state == DriveState.RUNNING:
                 self.applied = drive_voltage(0.0, self.applied, self._ceiling, self._slew)
             return

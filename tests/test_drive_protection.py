@@ -257,3 +257,19 @@ def test_the_12_volt_attack_on_a_live_hil_run_is_cut_by_the_drive(tmp_path) -> N
     ]
     assert reactions and min(reactions) <= REACTION_LIMIT_PERIODS, protection
     assert report["plant"]["state"] == "stopped"
+    # on the wire: from the controller's safe status on, the drive reports 0 V applied
+    decoded = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "--single-line", "bus/rtforce.dbc"],
+        stdin=(out / "bus.log").open(),
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.splitlines()
+
+    def stamp(line: str) -> float:
+        return float(line[1 : line.index(")")])
+
+    safe = next(line for line in decoded if "ControllerStatus(" in line and "state: safe" in line)
+    grace_s = REACTION_LIMIT_PERIODS / report["rate_hz"]  # a status already on its way may differ
+    after = [line for line in decoded if "PlantStatus(" in line and stamp(line) > stamp(safe) + grace_s]
+    assert after and all("applied_voltage: 0.0 V" in line for line in after), after[:3]
