@@ -92,6 +92,7 @@ class Supervisor:
         self.collected = _Collector()
         self._tag = 0
         self._pieces: list[SegmentResult] = []  # of the segment still running
+        self._piece_samples = 0  # their samples (the pieces may be kept without them)
 
     # --------------------------------------------------------------- link
     def _send(self, kind: str, gains: tuple[float, float, float], samples: int, **where: int) -> int:
@@ -117,6 +118,8 @@ class Supervisor:
             raise ControllerGone(message.exit_reason)
         if self._on_result is not None:
             self._on_result(message)
+        if not message.final:
+            self._piece_samples += len(message.force)
         if not self._keep_samples and message.segment.kind != "evaluate":
             message = without_samples(message)
         if not message.final:
@@ -124,7 +127,7 @@ class Supervisor:
             return None
         if self._pieces:
             message = _joined([*self._pieces, message])
-            self._pieces = []
+            self._pieces, self._piece_samples = [], 0
         self.collected.segments.append(message if self._keep_samples else without_samples(message))
         return message
 
@@ -132,10 +135,10 @@ class Supervisor:
         """The controller is gone in the middle of a segment: keep what it streamed of it."""
         if self._pieces:
             joined = _joined(self._pieces)
-            self._pieces = []
             kept = dataclasses.replace(
-                joined, segment=dataclasses.replace(joined.segment, samples=len(joined.force))
+                joined, segment=dataclasses.replace(joined.segment, samples=self._piece_samples)
             )
+            self._pieces, self._piece_samples = [], 0
             self.collected.segments.append(kept if self._keep_samples else without_samples(kept))
 
     def _await_tag(self, tag: int) -> SegmentResult:

@@ -77,3 +77,34 @@ def test_the_partial_report_is_rewritten_until_stopped(tmp_path: Path) -> None:
     stopped = json.loads(path.read_text())
     time.sleep(0.1)
     assert json.loads(path.read_text()) == stopped  # no write after stop
+
+
+class _LinkOf:
+    """A supervisor link that delivers ``messages`` and then says the controller is gone."""
+
+    def __init__(self, messages: list) -> None:
+        self._messages = list(messages)
+
+    def send(self, _message: object) -> None:
+        pass
+
+    def poll(self, _timeout: float | None = None) -> bool:
+        return True
+
+    def recv(self) -> object:
+        if not self._messages:
+            raise EOFError
+        return self._messages.pop(0)
+
+
+def test_a_supervisor_without_samples_keeps_a_killed_controllers_pieces_with_their_length() -> None:
+    from rtforce.core.config import Config
+    from rtforce.supervisor import Supervisor
+
+    pieces = [_result("run", 1, start, 500, final=False, seed=start) for start in (0, 500)]
+    seen: list[SegmentResult] = []
+    supervisor = Supervisor(Config(), _LinkOf(pieces), on_result=seen.append, keep_samples=False)
+    assert supervisor.stop(timeout=1.0) is None  # killed: no report
+    (kept,) = supervisor.collected.segments
+    assert kept.segment.samples == 1000 and len(kept.force) == 0 and kept.start_sample == 0
+    assert [len(s.force) for s in seen] == [500, 500]  # the stream got every sample
