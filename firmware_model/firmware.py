@@ -143,9 +143,10 @@ class DriveFirmware:
             return
         self._armed = True
         self._ceiling = min(self._limit, voltage_ceiling)
-        if self.state in (DriveState.DISARMED, DriveState.FORCE_FAULT):
+        if self.state in (DriveState.DISARMED, DriveState.FORCE_FAULT):  # the latch ends: a fresh record
             self.state = DriveState.INIT
             self._ticks_without_command = 0
+            self.disarm_sample = self.force_trip_sample = self.zero_sample = -1
 
     def protection_report(self) -> dict:
         """The drive's own protection: ceiling, arming, force limit, refused commands, and the
