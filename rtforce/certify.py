@@ -2,7 +2,7 @@
 
 ``rtforce certify`` writes it; ``rtforce gateway`` refuses gains that do not come in one. The file
 holds the gains, the stability gate's verdict, what they were certified for (the parts of the
-configuration the gate's model depends on: rate, plant model, k_env and its schedule, PI gains, the
+configuration the gate's model depends on: rate, plant model, the assumed k_env ([model]), PI gains, the
 gate's thresholds and solvers) and two SHA-256 hashes:
 
 - ``certified_for_hash``: of ``certified_for`` alone. The gateway computes it from its own
@@ -51,8 +51,7 @@ GAIN_NAMES = ("mass", "spring", "damper")
 _WHERE = {
     "rate_hz": "[loop] rate_hz",
     "plant_model": "[plant] model",
-    "k_env": "[plant] k_env",
-    "k_env_schedule": "[plant] k_env_schedule",
+    "k_env": "[model] k_env",
     "kp": "[pi] kp",
     "ki": "[pi] ki",
 }
@@ -72,8 +71,7 @@ def certification_conditions(config: Config) -> dict[str, Any]:
     return {
         "rate_hz": config.loop.rate_hz,
         "plant_model": config.plant.model,
-        "k_env": config.plant.k_env,
-        "k_env_schedule": [list(step) for step in config.plant.k_env_schedule],
+        "k_env": config.model.k_env,
         "kp": config.pi.kp,
         "ki": config.pi.ki,
         "gate": {
@@ -82,7 +80,6 @@ def certification_conditions(config: Config) -> dict[str, Any]:
             "lmi_margin": gate.lmi_margin,
             "solver": gate.solver,
             "fallback_solver": gate.fallback_solver,
-            "check_schedule": gate.check_schedule,
         },
     }
 

@@ -104,9 +104,25 @@ class LoopConfig:
 @dataclass(frozen=True)
 class PlantConfig:
     model: str = _spec("eq8", _choice("eq8", "table1"), "eq8 = paper's eq. (8); table1 = Table 1")
-    k_env: float = _spec(1000.0, _range(1e-3, 1e9), "environment spring stiffness (N/rad)")
+    k_env: float = _spec(1000.0, _range(1e-3, 1e9), "true spring stiffness, emulator only (N/rad)")
     k_env_schedule: tuple[tuple[float, float], ...] = _spec(
-        (), _schedule, "[[t_s, k_env], ...] stiffness changes during a run"
+        (), _schedule, "[[t_s, k_env], ...] true stiffness changes during a run, emulator only"
+    )
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """What the controller believes about the environment; ``[plant]`` is the emulator's truth."""
+
+    k_env: float = _spec(1000.0, _range(1e-3, 1e9), "prior spring stiffness the controller assumes (N/rad)")
+    k_env_range: tuple[float, float] = _spec(
+        (200.0, 5000.0), _interval, "[low, high] stiffness the product promises to handle (N/rad)"
+    )
+    estimator_memory: float = _spec(
+        0.1, _range(0.0, 60.0, open_lo=True), "forgetting time constant of the stiffness estimate (s)"
+    )
+    trust_rel_std: float = _spec(
+        0.01, _range(0.0, 1.0, open_lo=True), "estimate trusted once its std / estimate is below this"
     )
 
 
@@ -207,7 +223,6 @@ class GateConfig:
     fallback_solver: str = _spec(
         "scs", _choice("scs", "clarabel", "none"), "tried when the first gives no decisive answer"
     )
-    check_schedule: bool = _spec(True, None, "also certify every k_env of [plant] k_env_schedule")
 
 
 @dataclass(frozen=True)
@@ -299,6 +314,7 @@ class GatewayConfig:
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     drive: DriveConfig = field(default_factory=DriveConfig)
     pi: PiConfig = field(default_factory=PiConfig)
@@ -420,6 +436,9 @@ def _check_cross_fields(config: Config, source: str) -> None:
             f"{source}: [reference] window: at most {_MAX_WINDOW_SAMPLES:,} samples at [loop] rate_hz "
             f"({_MAX_WINDOW_SAMPLES / config.loop.rate_hz:g} s)"
         )
+    lo, hi = config.model.k_env_range
+    if not lo <= config.model.k_env <= hi:
+        raise ConfigError(f"{source}: [model] k_env: must lie in k_env_range [{lo:g}, {hi:g}]")
     if config.runtime.lockstep_retry >= config.runtime.lockstep_timeout:
         raise ConfigError(f"{source}: [runtime] lockstep_retry: must be < lockstep_timeout")
 

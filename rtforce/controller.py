@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 
-from rtforce.laws import MODE_SAFE, controller_step, hold_step, new_state, rebase_state
+from rtforce.laws import MODE_SAFE, controller_step, hold_step, new_state, rebase_state, state_estimate
 from rtforce.protocol import Segment, SegmentResult
 from rtforce.reference import reference_samples
 from rtforce.system import ControlSystem
@@ -51,6 +51,7 @@ class ControlLoop:
         self._command = np.zeros(n)
         self._mode = np.zeros(n, dtype=np.int8)
         self._fresh = np.zeros(n, dtype=bool)
+        self._k_estimate = np.zeros(n)
 
     @property
     def reference_now(self) -> float:
@@ -105,6 +106,7 @@ class ControlLoop:
         self._command[i] = u
         self._mode[i] = mode
         self._fresh[i] = fresh
+        self._k_estimate[i] = state_estimate(self.state, self.system.loop)[0]
         self.last_command, self.last_mode = u, mode
         self.index = i + 1
         self.sample += 1
@@ -128,6 +130,7 @@ class ControlLoop:
             mode=self._mode[start:end].copy(),
             fresh=self._fresh[start:end].copy(),
             final=final,
+            k_estimate=self._k_estimate[start:end].copy(),
         )
 
     def piece(self) -> SegmentResult:

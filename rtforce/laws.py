@@ -11,14 +11,22 @@ force back toward the band: here ``e > +band`` (force too low) gives ``+V``.
 Timing model (the same in simulation, lockstep and real time): the command computed from the
 sample taken at k is applied by the drive over [k+1, k+2] (one-sample transport delay). The
 hybrid layer therefore judges a candidate command by the force error it predicts at k+2, using
-the nominal plant model driven by the commands already sent: it acts before the band edge, not
+the nominal motor model driven by the commands already sent: it acts before the band edge, not
 after it.
+
+The spring the layer protects is not assumed: every fresh measurement updates an online
+stiffness estimate (:mod:`rtforce.stiffness`). The layer's prediction and its bang-bang magnitude
+use the estimate's upper confidence bound once it is trusted, and the envelope's stiffest spring
+(``[model] k_env_range``) until then. While bang-bang holds the force, the adaptive law is kept at
+the plant (position reference on the motor, integral at rest), so leaving bang-bang is bumpless.
 
 Arrays (float64):
 - impedance coefficients ``imp`` (IMP_SIZE): ZOH discretization of 1/(M s^2 + B s + K) with the
   physical state [x, x'] so that a change of gains keeps the position reference continuous.
-- loop parameters ``loop`` (LOOP_SIZE): PI, limits, hybrid band and the nominal plant predictor.
-- controller state ``state`` (STATE_SIZE), updated in place by :func:`controller_step`.
+- loop parameters ``loop`` (LOOP_SIZE): PI, limits, hybrid band, the nominal motor predictor and
+  the stiffness estimator's parameters.
+- controller state ``state`` (STATE_SIZE), updated in place by :func:`controller_step`; its tail
+  ``state[S_EST:]`` is the stiffness estimator's state.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from rtforce.jit import njit
+from rtforce.stiffness import ESTIMATOR_PARAMS, ESTIMATOR_SIZE, stiffness_estimate, stiffness_update
 
 __all__ = [
     "IMP_SIZE",
@@ -43,11 +52,13 @@ __all__ = [
     "hold_step",
     "impedance_coefficients",
     "impedance_step",
+    "layer_stiffness",
     "loop_parameters",
     "new_state",
     "pi_output",
     "pi_update",
     "rebase_state",
+    "state_estimate",
 ]
 
 MODE_ADAPTIVE, MODE_BANG_UP, MODE_BANG_DOWN, MODE_SAFE = 0, 1, 2, 3
@@ -68,7 +79,6 @@ IMP_SIZE = 6
     L_BAND,
     L_MARGIN,
     L_VBB,
-    L_KNOM,
     L_G1,
     L_G2,
     L_B0,
@@ -78,12 +88,20 @@ IMP_SIZE = 6
     L_AF22,
     L_BF1,
     L_BF2,
-) = range(19)
-LOOP_SIZE = 19
+    L_STEADY,
+    L_KLO,
+    L_KHI,
+) = range(21)
+L_EST = 21  # the stiffness estimator's parameters follow
+LOOP_SIZE = L_EST + ESTIMATOR_PARAMS
 
 # controller state indices
 S_X, S_V, S_INTEG, S_Z1, S_Z2, S_INFLIGHT = range(6)
-STATE_SIZE = 6
+S_EST = 6  # the stiffness estimator's state follows
+STATE_SIZE = S_EST + ESTIMATOR_SIZE
+
+UPPER_SIGMAS = 3.0  # the layer's stiffness: estimate + this many standard deviations...
+UNTRUSTED_SIGMAS = 6.0  # ...and this many before the estimate is trusted
 
 
 def impedance_coefficients(mass: float, spring: float, damper: float, ts: float) -> np.ndarray:
@@ -113,20 +131,29 @@ def loop_parameters(
     hybrid: bool,
     band: float,
     margin: float,
-    bang_bang_voltage: float,
-    k_nominal: float,
+    bang_bang_voltage: float | None,
+    k_range: tuple[float, float],
+    steady_increment_per_volt: float,
+    estimator: np.ndarray,
     plant_ad: np.ndarray,
     plant_bd: np.ndarray,
 ) -> np.ndarray:
-    """Pack the loop parameters; ``plant_ad``/``plant_bd`` are the nominal discrete plant."""
+    """Pack the loop parameters; ``plant_ad``/``plant_bd`` are the nominal discrete motor model.
+
+    ``bang_bang_voltage`` None sizes the bang-bang online: one sample moves the force band/2 at
+    the layer's stiffness. ``steady_increment_per_volt`` is theta's increment per sample under 1 V
+    (rad/V); ``estimator`` is :func:`rtforce.stiffness.estimator_parameters`.
+    """
     loop = np.zeros(LOOP_SIZE)
     loop[L_KP], loop[L_KI], loop[L_TS] = kp, ki, ts
     loop[L_UMAX] = voltage_limit
     loop[L_TRACK] = ts / tracking_time
     loop[L_HYBRID] = 1.0 if hybrid else 0.0
     loop[L_BAND], loop[L_MARGIN] = band, margin
-    loop[L_VBB] = min(bang_bang_voltage, voltage_limit)
-    loop[L_KNOM] = k_nominal
+    loop[L_VBB] = -1.0 if bang_bang_voltage is None else min(bang_bang_voltage, voltage_limit)
+    loop[L_KLO], loop[L_KHI] = k_range
+    loop[L_STEADY] = steady_increment_per_volt
+    loop[L_EST:] = estimator
     loop[L_G1], loop[L_G2], loop[L_B0] = plant_ad[0, 1], plant_ad[0, 2], plant_bd[0]
     loop[L_AF11], loop[L_AF12] = plant_ad[1, 1], plant_ad[1, 2]
     loop[L_AF21], loop[L_AF22] = plant_ad[2, 1], plant_ad[2, 2]
@@ -135,8 +162,28 @@ def loop_parameters(
 
 
 def new_state() -> np.ndarray:
-    """A controller state at rest."""
+    """A controller state at rest, with no stiffness data yet."""
     return np.zeros(STATE_SIZE)
+
+
+@njit
+def state_estimate(state: np.ndarray, loop: np.ndarray) -> tuple[float, float, bool]:
+    """The stiffness estimate a state carries: (k in N/rad, variance, trusted)."""
+    return stiffness_estimate(state[S_EST:], loop[L_EST:])
+
+
+@njit
+def layer_stiffness(state: np.ndarray, loop: np.ndarray) -> float:
+    """The spring the safety layer sizes itself for (N/rad).
+
+    The estimate's upper confidence bound (a stiffer spring moves the force further per volt);
+    until the estimate is trusted, a wider bound capped at the envelope's stiffest spring, which
+    is where the layer starts before any data.
+    """
+    k, variance, trusted = state_estimate(state, loop)
+    if trusted:
+        return k + UPPER_SIGMAS * math.sqrt(variance)
+    return min(max(loop[L_KHI], k), k + UNTRUSTED_SIGMAS * math.sqrt(variance))
 
 
 @njit
@@ -207,16 +254,20 @@ def _hybrid(
     error_now: float,
     predicted_error_coast: float,
     u_adaptive: float,
+    k_layer: float,
 ) -> tuple[float, int]:
-    """Choose the adaptive command or bang-bang. ``predicted_error_coast`` is e(k+2) for u = 0."""
-    force_per_volt = loop[L_KNOM] * loop[L_B0]
-    predicted = predicted_error_coast - force_per_volt * u_adaptive
+    """Choose the adaptive command or bang-bang. ``predicted_error_coast`` is e(k+2) for u = 0
+    and ``k_layer`` the spring the layer assumes (N/rad)."""
+    predicted = predicted_error_coast - k_layer * loop[L_B0] * u_adaptive
     band = loop[L_BAND]
     if abs(error_now) <= band and abs(predicted) <= band - loop[L_MARGIN]:
         return u_adaptive, MODE_ADAPTIVE
+    vbb = loop[L_VBB]
+    if vbb < 0.0:
+        vbb = min(0.5 * band / (k_layer * loop[L_STEADY]), loop[L_UMAX])
     if predicted_error_coast > 0.0:
-        return loop[L_VBB], MODE_BANG_UP
-    return -loop[L_VBB], MODE_BANG_DOWN
+        return vbb, MODE_BANG_UP
+    return -vbb, MODE_BANG_DOWN
 
 
 @njit
@@ -250,6 +301,7 @@ def controller_step(
     """
     if not (math.isfinite(force) and math.isfinite(theta)):
         return 0.0, MODE_SAFE
+    stiffness_update(state[S_EST:], loop[L_EST:], force, theta)
     error = reference_now - force
     x_ref, v_ref = impedance_step(imp, state[S_X], state[S_V], error)
     position_error = x_ref - theta
@@ -258,16 +310,22 @@ def controller_step(
 
     delta1, z1_next, z2_next = _predict(loop, state)
     delta2_coast = loop[L_G1] * z1_next + loop[L_G2] * z2_next
-    coast_force = force + loop[L_KNOM] * (delta1 + delta2_coast)
     if loop[L_HYBRID] > 0.5:
-        u, mode = _hybrid(loop, error, reference_ahead - coast_force, u_adaptive)
+        k_layer = layer_stiffness(state, loop)
+        coast_force = force + k_layer * (delta1 + delta2_coast)
+        u, mode = _hybrid(loop, error, reference_ahead - coast_force, u_adaptive, k_layer)
     else:
         u, mode = u_adaptive, MODE_ADAPTIVE
     if not math.isfinite(u):
         return 0.0, MODE_SAFE
 
-    state[S_X], state[S_V] = x_ref, v_ref
-    state[S_INTEG] = pi_update(loop, state[S_INTEG], position_error, u_pi, u)
+    if mode == MODE_ADAPTIVE:
+        state[S_X], state[S_V] = x_ref, v_ref
+        state[S_INTEG] = pi_update(loop, state[S_INTEG], position_error, u_pi, u)
+    else:
+        # held at the plant: the reference where the motor will be at k+1, the integral at rest
+        state[S_X], state[S_V] = theta + delta1, 0.0
+        state[S_INTEG] = 0.0
     state[S_Z1], state[S_Z2] = z1_next, z2_next
     state[S_INFLIGHT] = u
     return u, mode

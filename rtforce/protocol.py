@@ -55,6 +55,8 @@ class SegmentResult:
     # False: a piece of a segment still running (ControllerNode streams long segments so that a
     # killed controller loses at most the last piece); the supervisor joins the pieces
     final: bool = True
+    # the controller's stiffness estimate after each cycle (N/rad)
+    k_estimate: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,8 @@
 """Offline simulation: the control laws against the exact discrete plant, many particles at once.
 
+The plant side reads ``[plant]`` (the true spring and its schedule); the controller side reads
+only what :func:`rtforce.system.build_system` packed from ``[model]``.
+
 The inner loop is compiled with numba and calls the same ``controller_step`` the real-time loop
 calls, and the same drive arithmetic the plant emulator uses. Timing follows the system's model:
 the command computed at sample k is applied by the drive over [k+1, k+2].
@@ -13,7 +16,7 @@ import numpy as np
 
 from firmware_model.drive import drive_voltage, plant_step, quantize
 from rtforce.jit import njit
-from rtforce.laws import STATE_SIZE, controller_step, rebase_state
+from rtforce.laws import STATE_SIZE, controller_step, rebase_state, state_estimate
 from rtforce.metrics import tracking_metrics
 from rtforce.reference import reference_samples
 from rtforce.system import ControlSystem
@@ -23,7 +26,8 @@ __all__ = ["LoopState", "SwarmTraces", "k_env_samples", "simulate", "simulate_sw
 
 @dataclass(frozen=True)
 class SwarmTraces:
-    """Per-particle traces, shape (particles, samples); force is what the controller measured."""
+    """Per-particle traces, shape (particles, samples); force is what the controller measured,
+    ``k_estimate`` its stiffness estimate after each sample (N/rad)."""
 
     force: np.ndarray
     command: np.ndarray
@@ -31,6 +35,7 @@ class SwarmTraces:
     reference: np.ndarray
     diverged: np.ndarray
     ts: float
+    k_estimate: np.ndarray
 
 
 @dataclass
@@ -62,6 +67,7 @@ def _simulate_batch(
     force_out: np.ndarray,
     command_out: np.ndarray,
     mode_out: np.ndarray,
+    k_out: np.ndarray,
     diverged: np.ndarray,
 ) -> None:
     """Particles one after another; ``chained`` carries plant and controller state across them.
@@ -86,6 +92,7 @@ def _simulate_batch(
                 force_out[p, k:] = np.nan
                 command_out[p, k:] = np.nan
                 mode_out[p, k:] = -1
+                k_out[p, k:] = np.nan
                 x[:] = 0.0
                 applied = 0.0
                 state[:] = 0.0
@@ -96,6 +103,7 @@ def _simulate_batch(
             force_out[p, k] = force
             command_out[p, k] = u
             mode_out[p, k] = mode
+            k_out[p, k] = state_estimate(state, loop)[0]
             plant_step(ad, bd, x, applied)
             applied = drive_voltage(quantize(u, drive[2]), applied, drive[0], drive[1])
         plant_state[:3] = x
@@ -155,6 +163,7 @@ def simulate_swarm(
         noise = _noise(system, n * count, start_sample).reshape(count, n)
     force, command = np.empty((count, n)), np.empty((count, n))
     mode = np.empty((count, n), dtype=np.int8)
+    k_estimate = np.empty((count, n))
     diverged = np.zeros(count, dtype=np.bool_)
     _simulate_batch(
         imp,
@@ -173,9 +182,10 @@ def simulate_swarm(
         force,
         command,
         mode,
+        k_estimate,
         diverged,
     )
-    return SwarmTraces(force, command, mode, ref[:n], diverged, system.ts)
+    return SwarmTraces(force, command, mode, ref[:n], diverged, system.ts, k_estimate)
 
 
 def swarm_fitness(
@@ -190,4 +200,5 @@ def simulate(system: ControlSystem, gains: tuple[float, float, float], duration:
     """One particle: metrics (JSON-ready) plus its traces."""
     traces = simulate_swarm(system, np.array([gains]), duration)
     metrics = {key: value[0] for key, value in tracking_metrics(traces, system.config).items()}
+    metrics["k_env_estimate"] = traces.k_estimate[0, -1]
     return {"metrics": metrics, "traces": traces}

@@ -54,7 +54,7 @@ def _joined(pieces: list[SegmentResult]) -> SegmentResult:
     """One segment's pieces as one result (the last piece's segment, the first's start)."""
     arrays = {
         name: np.concatenate([getattr(p, name) for p in pieces])
-        for name in ("reference", "force", "position", "command", "mode", "fresh")
+        for name in ("reference", "force", "position", "command", "mode", "fresh", "k_estimate")
     }
     return SegmentResult(
         segment=pieces[-1].segment, start_sample=pieces[0].start_sample, final=True, **arrays

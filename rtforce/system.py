@@ -1,4 +1,8 @@
-"""From a Config to the numbers the laws and the plant need: one place, used by every runner."""
+"""From a Config to the numbers the laws and the plant need: one place, used by every runner.
+
+The controller's side reads ``[model]`` (the spring it assumes and the envelope it promises),
+never ``[plant]``'s stiffness, which is the emulator's truth.
+"""
 
 from __future__ import annotations
 
@@ -9,20 +13,24 @@ import numpy as np
 from firmware_model.plant import DiscretePlant, discretize, motor_parameters
 from rtforce.config import Config
 from rtforce.laws import impedance_coefficients, loop_parameters
+from rtforce.stiffness import estimator_parameters
 
 __all__ = ["ControlSystem", "bang_bang_voltage", "build_system"]
 
 
-def bang_bang_voltage(config: Config, plant: DiscretePlant) -> float:
+def bang_bang_voltage(config: Config, plant: DiscretePlant, k_env: float | None = None) -> float:
     """The configured bang-bang magnitude, or "auto": one sample moves the force by band/2.
 
-    At 1 kHz a full 12 V moves the force about 8.7 N per sample, far more than the band; the
-    automatic value is sized to the loop rate and the band instead (about 1.4 V at 1 kHz).
+    At 1 kHz a full 12 V moves the force about 8.7 N per sample at 1000 N/rad, far more than the
+    band; the automatic value is sized to the loop rate, the band and the spring ``k_env`` (N/rad,
+    default ``[model] k_env``) instead (about 1.4 V at 1 kHz and 1000 N/rad). In the loop the
+    automatic magnitude follows the layer's stiffness sample by sample (:mod:`rtforce.laws`).
     """
     value = config.hybrid.bang_bang_voltage
     if value != "auto":
         return float(value)
-    per_volt = config.plant.k_env * _steady_increment_per_volt(plant)
+    spring = config.model.k_env if k_env is None else k_env
+    per_volt = spring * _steady_increment_per_volt(plant)
     return min((config.hybrid.band / 2.0) / per_volt, config.drive.voltage_limit)
 
 
@@ -52,8 +60,8 @@ class ControlSystem:
 
     @property
     def force_per_volt(self) -> float:
-        """Nominal force change per sample under 1 V, once the motor's fast states settled (N/V)."""
-        return self.config.plant.k_env * _steady_increment_per_volt(self.plant)
+        """Force change per sample under 1 V at the assumed spring, fast states settled (N/V)."""
+        return self.config.model.k_env * _steady_increment_per_volt(self.plant)
 
     def impedance(self, mass: float, spring: float, damper: float) -> np.ndarray:
         return impedance_coefficients(mass, spring, damper, self.ts)
@@ -64,6 +72,16 @@ def build_system(config: Config, *, hybrid: bool | None = None) -> ControlSystem
     ts = config.loop.ts
     plant = discretize(motor_parameters(config.plant.model), ts)
     vbb = bang_bang_voltage(config, plant)
+    model, sensor = config.model, config.sensor
+    estimator = estimator_parameters(
+        ts=ts,
+        memory=model.estimator_memory,
+        force_noise_std=sensor.force_noise_std,
+        force_resolution=sensor.force_resolution,
+        position_resolution=sensor.position_resolution,
+        trust_rel_std=model.trust_rel_std,
+        k_prior=model.k_env,
+    )
     loop = loop_parameters(
         kp=config.pi.kp,
         ki=config.pi.ki,
@@ -73,8 +91,10 @@ def build_system(config: Config, *, hybrid: bool | None = None) -> ControlSystem
         hybrid=config.hybrid.enabled if hybrid is None else hybrid,
         band=config.hybrid.band,
         margin=config.hybrid.margin,
-        bang_bang_voltage=vbb,
-        k_nominal=config.plant.k_env,
+        bang_bang_voltage=None if config.hybrid.bang_bang_voltage == "auto" else vbb,
+        k_range=model.k_env_range,
+        steady_increment_per_volt=_steady_increment_per_volt(plant),
+        estimator=estimator,
         plant_ad=plant.ad,
         plant_bd=plant.bd,
     )

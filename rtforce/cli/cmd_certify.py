@@ -4,7 +4,7 @@
     rtforce certify --gains M,K,B                           --config FILE --out gains.json
 
 The stability gate checks the gains for the configuration given (the gateway's own: what it
-certifies is the rate, plant model, k_env and its schedule, PI gains and the gate's thresholds).
+certifies is the rate, plant model, the assumed k_env ([model]), PI gains and the gate's thresholds).
 Exit codes: 0 certified (the file is written), 1 rejected by the gate (nothing written), 2 bad input.
 """
 

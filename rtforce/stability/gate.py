@@ -1,7 +1,7 @@
 """The stability gate: no (M, K, B) is applied unless a convex certificate proves it stable, with margin.
 
-A candidate is accepted only if, for every environment stiffness it will meet (``[plant] k_env``
-and, with ``[gate] check_schedule``, every value of ``k_env_schedule``), one solve of
+A candidate is accepted only if, for the stiffness the controller assumes (``[model] k_env``; the
+gate never reads ``[plant]``, the emulator's truth), one solve of
 :class:`~rtforce.stability.certificates.CertificateProblem` returned
 
 1. a Lyapunov matrix P, checked in float64, proving that every mode decays faster than
@@ -106,10 +106,7 @@ class StabilityGate:
                 f"a mode near the PI zero, so nothing could be accepted), got {gate.decay_rate!r}"
             )
         self.plant: DiscretePlant = discretize(motor_parameters(config.plant.model), self.ts)
-        stiffness = [config.plant.k_env]
-        if gate.check_schedule:
-            stiffness += [k for _, k in config.plant.k_env_schedule]
-        self.stiffnesses = tuple(sorted(set(stiffness)))
+        self.stiffnesses = (config.model.k_env,)
         solvers = [gate.solver.upper()]
         if gate.fallback_solver != "none" and gate.fallback_solver != gate.solver:
             solvers.append(gate.fallback_solver.upper())
@@ -123,7 +120,7 @@ class StabilityGate:
             self.plant,
             kp=self.config.pi.kp,
             ki=self.config.pi.ki,
-            k_env=self.config.plant.k_env if k_env is None else k_env,
+            k_env=self.config.model.k_env if k_env is None else k_env,
             mass=mass,
             spring=spring,
             damper=damper,
@@ -193,7 +190,7 @@ class StabilityGate:
             phase_margin_deg=phase,
             solve_ms=0.0,
             solver="",
-            k_env=self.config.plant.k_env if k_env is None else k_env,
+            k_env=self.config.model.k_env if k_env is None else k_env,
             pc_gain_margin=pc.gain_margin if pc else math.nan,
             pc_phase_margin_deg=pc.phase_margin_deg if pc else math.nan,
             pc_modulus_margin=pc.modulus_margin if pc else math.nan,
