@@ -91,8 +91,10 @@ IMP_SIZE = 6
     L_STEADY,
     L_KLO,
     L_KHI,
-) = range(21)
-L_EST = 21  # the stiffness estimator's parameters follow
+    L_R1,
+    L_R2,
+) = range(23)
+L_EST = 23  # the stiffness estimator's parameters follow
 LOOP_SIZE = L_EST + ESTIMATOR_PARAMS
 
 # controller state indices
@@ -158,6 +160,9 @@ def loop_parameters(
     loop[L_AF11], loop[L_AF12] = plant_ad[1, 1], plant_ad[1, 2]
     loop[L_AF21], loop[L_AF22] = plant_ad[2, 1], plant_ad[2, 2]
     loop[L_BF1], loop[L_BF2] = plant_bd[1], plant_bd[2]
+    # theta's remaining travel from the fast states z with no further voltage: g (I - Af)^-1 z
+    rest = np.linalg.solve((np.eye(2) - plant_ad[1:, 1:]).T, plant_ad[0, 1:])
+    loop[L_R1], loop[L_R2] = rest[0], rest[1]
     return loop
 
 
@@ -249,6 +254,15 @@ def _predict(loop: np.ndarray, state: np.ndarray) -> tuple[float, float, float]:
 
 
 @njit
+def _travel_to_rest(loop: np.ndarray, z1: float, z2: float, u: float) -> float:
+    """Theta's travel (rad) from fast states z at k+1 under ``u`` over [k+1, k+2], then 0 V."""
+    delta = loop[L_G1] * z1 + loop[L_G2] * z2 + loop[L_B0] * u
+    z1_after = loop[L_AF11] * z1 + loop[L_AF12] * z2 + loop[L_BF1] * u
+    z2_after = loop[L_AF21] * z1 + loop[L_AF22] * z2 + loop[L_BF2] * u
+    return delta + loop[L_R1] * z1_after + loop[L_R2] * z2_after
+
+
+@njit
 def _hybrid(
     loop: np.ndarray,
     error_now: float,
@@ -323,8 +337,9 @@ def controller_step(
         state[S_X], state[S_V] = x_ref, v_ref
         state[S_INTEG] = pi_update(loop, state[S_INTEG], position_error, u_pi, u)
     else:
-        # held at the plant: the reference where the motor will be at k+1, the integral at rest
-        state[S_X], state[S_V] = theta + delta1, 0.0
+        # held at the plant: the reference where the motor comes to rest after this command
+        # (zero volts after it), at rest itself, the integral at the rest voltage
+        state[S_X], state[S_V] = theta + delta1 + _travel_to_rest(loop, z1_next, z2_next, u), 0.0
         state[S_INTEG] = 0.0
     state[S_Z1], state[S_Z2] = z1_next, z2_next
     state[S_INFLIGHT] = u

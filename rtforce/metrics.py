@@ -12,11 +12,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from rtforce.config import Config
-from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
+from rtforce.jit import njit
+from rtforce.laws import MODE_ADAPTIVE, MODE_BANG_DOWN, MODE_BANG_UP, MODE_SAFE
 
-__all__ = ["fitness", "metrics_to_json", "tracking_metrics", "tracking_metrics_of"]
+__all__ = ["fitness", "metrics_to_json", "reversals_after_entry", "tracking_metrics", "tracking_metrics_of"]
 
 SETTLING_FRACTION = 0.02  # settling band: 2 % of the step size
+# a reversal is a move of at least this much against the force's last direction (N): ten times
+# the sensor noise of 0.02 N, so that noise alone does not count
+REVERSAL_HYSTERESIS = 0.2
 
 
 class _Traces(Protocol):
@@ -51,6 +55,54 @@ def _excursion_after_entry(abs_error: np.ndarray, reference: np.ndarray, band: f
         beyond = np.where(entered, np.nan_to_num(seg - band, nan=np.inf), 0.0)
         worst = np.maximum(worst, np.max(np.maximum(beyond, 0.0), axis=1))
     return worst
+
+
+@njit
+def _zigzag(force: np.ndarray, active: np.ndarray, hysteresis: float, out: np.ndarray) -> None:
+    """Mark where each row's force turns by >= ``hysteresis`` (N) while ``active``; in place."""
+    for p in range(force.shape[0]):
+        direction = 0
+        extreme = np.nan
+        for k in range(force.shape[1]):
+            f = force[p, k]
+            if not active[p, k] or not np.isfinite(f):
+                direction = 0
+                extreme = np.nan
+                continue
+            if not np.isfinite(extreme):
+                extreme = f
+            elif direction >= 0 and f <= extreme - hysteresis:
+                out[p, k] = direction > 0
+                direction, extreme = -1, f
+            elif direction <= 0 and f >= extreme + hysteresis:
+                out[p, k] = direction < 0
+                direction, extreme = 1, f
+            elif (direction > 0 and f > extreme) or (direction < 0 and f < extreme):
+                extreme = f
+
+
+def reversals_after_entry(
+    force: np.ndarray, reference: np.ndarray, band: float, hysteresis: float = REVERSAL_HYSTERESIS
+) -> np.ndarray:
+    """Boolean (particles, samples): the force reverses direction on a plateau after entering the
+    band (a turn of at least ``hysteresis`` N against the last direction; each plateau alone)."""
+    force = np.atleast_2d(force)
+    abs_error = np.abs(reference[None, :] - force)
+    active = np.zeros(force.shape, dtype=np.bool_)
+    for start, end in _segments(reference):
+        active[:, start:end] = np.maximum.accumulate(abs_error[:, start:end] <= band, axis=1)
+    marks = np.zeros(force.shape, dtype=np.bool_)
+    _zigzag(np.ascontiguousarray(force, dtype=np.float64), active, hysteresis, marks)
+    return marks
+
+
+def _mode_switches(mode: np.ndarray) -> np.ndarray:
+    """Changes between the adaptive law and bang-bang (safe cycles are skipped over)."""
+    switches = np.zeros(mode.shape[0], dtype=np.int64)
+    for p in range(mode.shape[0]):
+        row = mode[p][(mode[p] >= MODE_ADAPTIVE) & (mode[p] < MODE_SAFE)]
+        switches[p] = np.count_nonzero(np.diff(row != MODE_ADAPTIVE))
+    return switches
 
 
 def _step_response(force: np.ndarray, reference: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -107,6 +159,8 @@ def tracking_metrics_of(
         "settling_time_s": settling,
         "final_error": error[:, -1],
         "bang_bang_fraction": np.mean(bang, axis=1),
+        "mode_switches": _mode_switches(mode),
+        "force_reversals_after_entry": np.sum(reversals_after_entry(force, reference, band), axis=1),
         "samples": np.full(force.shape[0], force.shape[1]),
         "stable": ~diverged,
     }
