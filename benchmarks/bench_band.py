@@ -38,7 +38,9 @@ ALLOWED_EXCESS = 2
 def _particles(config: Config, count: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     pso = config.pso
-    return np.column_stack([rng.uniform(*pso.mass, count), rng.uniform(*pso.spring, count), rng.uniform(*pso.damper, count)])
+    return np.column_stack(
+        [rng.uniform(*pso.mass, count), rng.uniform(*pso.spring, count), rng.uniform(*pso.damper, count)]
+    )
 
 
 def _stable_alone(config: Config, particles: np.ndarray, k_true: float) -> np.ndarray:
@@ -112,13 +114,15 @@ def main() -> None:
             worst_excursion = max(worst_excursion, r["excursion"])
             worst_excess = max(worst_excess, r["excess_max"])
             print(
-                f"{k_true:6g}  {noise:5.2f}  {r['excursion']:11.3f}  {r['diverged']:8d}  {r['stable_alone']:12d}"
-                f"  {r['excess_max']:10d}  {r['excess_median']:13.1f}  {r['excess_over']:7.1%}"
+                f"{k_true:6g}  {noise:5.2f}  {r['excursion']:11.3f}  {r['diverged']:8d}"
+                f"  {r['stable_alone']:12d}  {r['excess_max']:10d}  {r['excess_median']:13.1f}  {r['excess_over']:7.1%}"
                 f"  {r['reversals_median']:12.1f}  {r['switches_median']:12.1f}  {r['bang_median']:8.1%}"
                 f"  {time.perf_counter() - start:4.1f}"
             )
     print(f"worst excursion beyond the band after entry: {worst_excursion:.3f} N (goal <= 0.25)")
-    print(f"worst reversal excess in 0.5 s over the layer-off trace: {worst_excess} (goal <= {ALLOWED_EXCESS})")
+    print(
+        f"worst reversal excess in 0.5 s over the layer-off trace: {worst_excess} (goal <= {ALLOWED_EXCESS})"
+    )
 
 
 if __name__ == "__main__":

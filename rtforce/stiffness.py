@@ -13,9 +13,12 @@ rests on one plateau (one equation, two unknowns).
 - Forgetting is directional: a sample forgets old data in proportion to its own information
   ((F / F_INFORMATIVE)^2, at most 1), so a long rest at 0 N does not wash the estimate out.
 - A change of spring shows as innovations ``F - k theta`` far outside their predicted spread:
-  ``OUTLIER_RUN`` of them in a row restart the estimate from the new data alone.
+  such samples are held out of the statistics, and ``OUTLIER_RUN`` of them in a row restart the
+  estimate from the new data alone.
 - The estimate is *trusted* once its relative standard deviation is below ``trust_rel_std`` and
-  it rests on at least ``TRUST_MIN_INFORMATION`` N^2 of force data.
+  it rests on at least ``TRUST_MIN_INFORMATION`` N^2 of force data, and only while it is
+  confirmed: not after an outlier, and not after ``STALE_SAMPLES`` without a sample of at least
+  ``F_CONFIRM`` (the spring may have changed while unloaded). The variance then reads infinite.
 
 Pure functions over a float64 state array (:data:`ESTIMATOR_SIZE`; all zeros = no data yet),
 compiled with numba; the control law calls :func:`stiffness_update` once per fresh measurement
@@ -41,9 +44,9 @@ __all__ = [
     "stiffness_update",
 ]
 
-# state indices: weighted sums, estimate, variance, trusted flag, outlier run length
-E_STT, E_SFT, E_SFF, E_W, E_K, E_VAR, E_TRUSTED, E_OUTLIERS = range(8)
-ESTIMATOR_SIZE = 8
+# state indices: weighted sums, estimate, variance, trusted flag, outlier run, samples unloaded
+E_STT, E_SFT, E_SFF, E_W, E_K, E_VAR, E_TRUSTED, E_OUTLIERS, E_UNLOADED = range(9)
+ESTIMATOR_SIZE = 9
 
 # parameter indices
 P_FORGET, P_FLOOR_F2, P_FLOOR_T2, P_TRUST, P_PRIOR = range(5)
@@ -53,6 +56,8 @@ F_INFORMATIVE = 2.0  # N; a sample at or above this forgets old data at the full
 TRUST_MIN_INFORMATION = 40.0  # N^2 of sum(w F^2): about ten samples at 2 N
 OUTLIER_SIGMAS = 5.0  # innovation beyond this many predicted standard deviations is an outlier
 OUTLIER_RUN = 3  # consecutive outliers that mean the spring has changed
+F_CONFIRM = 0.25  # N; a sample this loaded confirms (or refutes) the estimate: > 10 noise sigmas
+STALE_SAMPLES = 20  # samples below F_CONFIRM after which the estimate needs confirming again
 
 
 def estimator_parameters(
@@ -77,9 +82,12 @@ def estimator_parameters(
 
 @njit
 def stiffness_estimate(est: np.ndarray, params: np.ndarray) -> tuple[float, float, bool]:
-    """(k in N/rad, its variance, trusted); the prior with infinite variance before any data."""
+    """(k in N/rad, its variance, trusted); the prior with infinite variance before any data, an
+    unconfirmed estimate (stale or after an outlier) with infinite variance."""
     if est[E_SFT] <= 0.0 or est[E_STT] <= 0.0:
         return params[P_PRIOR], math.inf, False
+    if est[E_OUTLIERS] > 0.0 or (est[E_TRUSTED] > 0.5 and est[E_UNLOADED] >= STALE_SAMPLES):
+        return est[E_K], math.inf, False
     return est[E_K], est[E_VAR], est[E_TRUSTED] > 0.5
 
 
@@ -92,6 +100,7 @@ def _restart(est: np.ndarray) -> None:
     est[E_VAR] = math.inf
     est[E_TRUSTED] = 0.0
     est[E_OUTLIERS] = 0.0
+    est[E_UNLOADED] = 0.0
 
 
 @njit
@@ -117,10 +126,12 @@ def stiffness_update(est: np.ndarray, params: np.ndarray, force: float, theta: f
     """Add one measurement (force in N, angle in rad, same frame) to the estimate, in place."""
     if est[E_TRUSTED] > 0.5 and _is_outlier(est, params, force, theta):
         est[E_OUTLIERS] += 1.0
-        if est[E_OUTLIERS] >= OUTLIER_RUN:
-            _restart(est)
+        if est[E_OUTLIERS] < OUTLIER_RUN:
+            return
+        _restart(est)
     else:
         est[E_OUTLIERS] = 0.0
+    est[E_UNLOADED] = 0.0 if abs(force) >= F_CONFIRM else est[E_UNLOADED] + 1.0
     share = min((force / F_INFORMATIVE) ** 2, 1.0)
     keep = 1.0 - (1.0 - params[P_FORGET]) * share
     est[E_STT] = keep * est[E_STT] + theta * theta

@@ -102,11 +102,11 @@ def test_an_edited_certificate_is_refused(certified, tmp_path):
 
 def test_certificates_for_another_k_env_or_rate_name_the_fields(certified):
     cert = load_certified(certified)
-    other = parse_config({"plant": {"k_env": 1500.0}, "loop": {"rate_hz": 500.0}})
+    other = parse_config({"model": {"k_env": 1500.0}, "loop": {"rate_hz": 500.0}})
     problems = conditions_mismatch(cert.certified_for, other)
     assert problems == [
         "[loop] rate_hz: certified 1000.0, here 500.0",
-        "[plant] k_env: certified 1000.0, here 1500.0",
+        "[model] k_env: certified 1000.0, here 1500.0",
     ]
     with pytest.raises(UsageError, match=r"certified for another configuration: \[loop\] rate_hz"):
         cert.check_for(other)
@@ -186,7 +186,7 @@ def test_gateway_refuses_a_certificate_the_gate_rejected(certified, tmp_path, ca
 @pytest.mark.parametrize(
     "extra, field",
     [
-        ("[plant]\nk_env = 1500.0\n", r"\[plant\] k_env: certified 1000.0, here 1500.0"),
+        ("[model]\nk_env = 1500.0\n", r"\[model\] k_env: certified 1000.0, here 1500.0"),
         ("[loop]\nrate_hz = 500.0\n", r"\[loop\] rate_hz: certified 1000.0, here 500.0"),
     ],
     ids=["k_env", "rate"],
@@ -217,7 +217,7 @@ def test_gateway_refuses_an_invalid_configuration(tmp_path, capsys, toml, messag
 
 
 def test_refusal_end_to_end_is_one_line_and_exit_2(certified, tmp_path):
-    config = _gateway_toml(tmp_path, extra="[plant]\nk_env = 1500.0\n")
+    config = _gateway_toml(tmp_path, extra="[model]\nk_env = 1500.0\n")
     _copy_certified(certified, tmp_path)
     result = subprocess.run(
         [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config)],

@@ -46,7 +46,7 @@ def _raw_radius(gate: StabilityGate, gains) -> float:
         ({}, PAPER_OPTIMUM),
         ({}, (1.0, 1.0, 50.0)),
         ({}, (20.0, 20.0, 700.0)),
-        ({"plant": {"k_env": 2500.0}}, (0.5, 3.0, 120.0)),
+        ({"plant": {"k_env": 2500.0}, "model": {"k_env": 2500.0}}, (0.5, 3.0, 120.0)),
         ({"loop": {"rate_hz": 2000.0}}, (0.05, 0.5, 30.0)),
         ({"plant": {"model": "table1"}}, (2.0, 5.0, 80.0)),
     ],
@@ -199,12 +199,12 @@ def test_the_scs_fallback_alone_certifies_the_papers_optimum():
     assert v.accepted and v.solver == "SCS" and v.gamma == pytest.approx(3.3346, rel=1e-3)
 
 
-def test_every_stiffness_of_the_schedule_is_certified():
-    schedule = Config().with_values("plant", k_env_schedule=((1.0, 5000.0),))
-    v = StabilityGate(schedule).check(*PAPER_OPTIMUM, cross_check=False)
+def test_the_gate_certifies_the_assumed_stiffness_not_the_true_one():
+    stiff_model = Config().with_values("model", k_env=5000.0)
+    v = StabilityGate(stiff_model).check(*PAPER_OPTIMUM, cross_check=False)
     assert not v.accepted and "k_env 5000" in v.reason  # the optimum has GM 4.03 in k_env
-    only_base = schedule.with_values("gate", check_schedule=False)
-    assert StabilityGate(only_base).check(*PAPER_OPTIMUM, cross_check=False).accepted
+    stiff_truth = Config().with_values("plant", k_env=5000.0, k_env_schedule=((1.0, 5000.0),))
+    assert StabilityGate(stiff_truth).check(*PAPER_OPTIMUM, cross_check=False).accepted
 
 
 def test_invalid_gains_are_rejected_not_raised(gate):

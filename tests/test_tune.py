@@ -3,7 +3,7 @@
 import numpy as np
 
 from rtforce.config import Config
-from rtforce.simulate import swarm_fitness
+from rtforce.simulate import LoopState, swarm_fitness
 from rtforce.system import build_system
 from rtforce.tune import tune_offline
 
@@ -21,8 +21,16 @@ def test_seed_1_is_no_worse_than_the_papers_optimum():
     assert len(result.history) == 20
     assert np.all(np.diff(result.history) <= 0)
     assert result.best_fitness <= paper
-    # the found gains are also better than the paper's when both start from rest
-    assert float(swarm_fitness(system, np.array([result.best]))[0]) <= paper
+    # the found gains are also no worse than the paper's when both run the window after the same one
+    assert _after_the_papers_window(system, result.best) <= _after_the_papers_window(system, PAPER_OPTIMUM)
+
+
+def _after_the_papers_window(system, gains) -> float:
+    state = LoopState()
+    swarm_fitness(system, np.array([PAPER_OPTIMUM]), chained=state)
+    return float(
+        swarm_fitness(system, np.array([gains]), chained=state, start_sample=system.window_samples)[0]
+    )
 
 
 def test_from_rest_evaluation_reproduces_the_best_exactly():
