@@ -115,7 +115,8 @@ def main() -> None:
             worst_excess = max(worst_excess, r["excess_max"])
             print(
                 f"{k_true:6g}  {noise:5.2f}  {r['excursion']:11.3f}  {r['diverged']:8d}"
-                f"  {r['stable_alone']:12d}  {r['excess_max']:10d}  {r['excess_median']:13.1f}  {r['excess_over']:7.1%}"
+                f"  {r['stable_alone']:12d}  {r['excess_max']:10d}  {r['excess_median']:13.1f}"
+                f"  {r['excess_over']:7.1%}"
                 f"  {r['reversals_median']:12.1f}  {r['switches_median']:12.1f}  {r['bang_median']:8.1%}"
                 f"  {time.perf_counter() - start:4.1f}"
             )
