@@ -383,7 +383,7 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def _concatenate(segments: list[SegmentResult]) -> dict[str, np.ndarray]:
-    fields = ("reference", "force", "position", "command", "mode", "fresh")
+    fields = ("reference", "force", "position", "command", "mode", "fresh", "k_estimate")
     if not segments:
         return {name: np.zeros(0) for name in fields}
     return {name: np.concatenate([getattr(s, name) for s in segments]) for name in fields}
@@ -426,6 +426,8 @@ def _build_report(
     report["rt_setup"] = controller.rt_setup if controller else {}
     report["injected"] = {"controller": controller.injected if controller else {}}
     report["missed_measurements"] = int(np.count_nonzero(~traces["fresh"].astype(bool))) if samples else 0
+    if len(traces["k_estimate"]):
+        report["k_env_estimate"] = float(traces["k_estimate"][-1])  # the controller's, at the end (N/rad)
     if tune is not None:
         report["tune"] = {
             "particles_evaluated": tune.evaluations,
@@ -511,7 +513,7 @@ def host_stall(report: dict, config: Config) -> str | None:
     )
 
 
-_TRACE_VALUES = ("reference", "force", "position", "command")
+_TRACE_VALUES = ("reference", "force", "position", "command", "k_estimate")
 
 
 def _write_traces(path: Path, segments: list[SegmentResult], ts: float) -> None:
@@ -528,6 +530,7 @@ def _write_traces(path: Path, segments: list[SegmentResult], ts: float) -> None:
                 "force",
                 "position",
                 "command",
+                "k_estimate",
                 "mode",
                 "fresh",
             ]
@@ -556,6 +559,7 @@ def _plot(path: Path, segments: list[SegmentResult], config: Config) -> None:
             traces["reference"],
             np.zeros(1, bool),
             config.loop.ts,
+            traces["k_estimate"][None, :],
         ),
         path,
         title="HIL run: force as the controller received it",

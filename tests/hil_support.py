@@ -36,7 +36,8 @@ def read_traces(folder: Path) -> dict[str, np.ndarray]:
     with (folder / "traces.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     out = {
-        key: np.array([float(r[key]) for r in rows]) for key in ("reference", "force", "position", "command")
+        key: np.array([float(r[key]) for r in rows])
+        for key in ("reference", "force", "position", "command", "k_estimate")
     }
     out["segment"] = np.array([r["segment"] for r in rows])
     out["sample"] = np.array([int(r["sample"]) for r in rows])

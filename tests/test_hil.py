@@ -83,6 +83,8 @@ def test_lockstep_with_the_default_config_is_the_simulation(tmp_path):
     run = traces["segment"] == "run"
     sim = simulate(build_system(Config()), PAPER_GAINS, 1.0)["traces"]
     np.testing.assert_array_equal(traces["force"][run], sim.force[0])
+    np.testing.assert_array_equal(traces["k_estimate"][run], sim.k_estimate[0])
+    assert read_report(out)["k_env_estimate"] == traces["k_estimate"][-1]
 
 
 def _host_stalls_ms(report: dict, min_ms: float) -> list[float]:
