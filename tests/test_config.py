@@ -17,6 +17,7 @@ def test_defaults_are_the_papers_settings():
     assert (c.pso.inertia_start, c.pso.inertia_end, c.pso.velocity_divisor) == (0.9, 0.6, 2.0)
     assert (c.pso.mass, c.pso.spring, c.pso.damper) == ((0.01, 20.0), (0.01, 20.0), (1.0, 700.0))
     assert (c.pi.kp, c.pi.ki, c.plant.k_env, c.hybrid.band) == (28.5, 7.0, 1000.0, 2.0)
+    assert (c.model.k_env, c.model.k_env_range) == (1000.0, (200.0, 5000.0))
 
 
 @pytest.mark.parametrize("section, key", FIELDS)
@@ -46,6 +47,10 @@ def test_unknown_keys_are_rejected(section):
         ({"reference": {"steps": [[0.0, 1.0], [3.0, 2.0]]}}, "last step time must be < window"),
         ({"plant": {"k_env_schedule": [[1.0, 5.0], [0.5, 6.0]]}}, "increasing"),
         ({"plant": {"model": "eq9"}}, "model: must be one of"),
+        ({"model": {"k_env_range": [5000.0, 200.0]}}, r"\[model\] k_env_range: must be \[low, high\]"),
+        ({"model": {"k_env": 100.0}}, r"\[model\] k_env: must lie in k_env_range \[200, 5000\]"),
+        ({"model": {"k_env_range": [200.0, float("inf")]}}, "k_env_range"),
+        ({"model": {"estimator_memory": 0.0}}, "estimator_memory: must be > 0"),
         ({"gains": {"initial": [0.01, -1, 2]}}, "initial"),
         ({"pso": "not a table"}, "must be a table"),
     ],
