@@ -32,7 +32,9 @@ def _after_the_papers_window(system, gains) -> float:
     """Fitness of ``gains`` in the window after one of the paper's optimum, as the chain runs it."""
     state = LoopState()
     swarm_fitness(system, np.array([PAPER_OPTIMUM]), chained=state)
-    return float(swarm_fitness(system, np.array([gains]), chained=state, start_sample=system.window_samples)[0])
+    return float(
+        swarm_fitness(system, np.array([gains]), chained=state, start_sample=system.window_samples)[0]
+    )
 
 
 def test_from_rest_evaluation_reproduces_the_best_exactly():
