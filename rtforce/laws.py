@@ -224,8 +224,8 @@ def pi_output(loop: np.ndarray, integ: float, position_error: float) -> float:
 def pi_update(loop: np.ndarray, integ: float, position_error: float, u_pi: float, u_applied: float) -> float:
     """Integrate, with back-calculation toward the command actually applied.
 
-    The same term handles voltage saturation and a bang-bang override, so the integrator
-    never winds up and the switch back to the adaptive law is bumpless.
+    The term handles voltage saturation, so the integrator never winds up; while bang-bang
+    overrides the law, :func:`controller_step` holds the law at the plant instead.
     """
     return integ + loop[L_KI] * loop[L_TS] * position_error + loop[L_TRACK] * (u_applied - u_pi)
 
