@@ -12,7 +12,8 @@ rests on one plateau (one equation, two unknowns).
 
 - Forgetting is directional: a sample forgets old data in proportion to its own information
   ((F / F_INFORMATIVE)^2, at most 1), so a long rest at 0 N does not wash the estimate out.
-- A change of spring shows as innovations ``F - k theta`` far outside their predicted spread:
+- A change of spring shows as innovations ``F - k theta`` far outside their predicted spread
+  (and beyond ``OUTLIER_SHARE`` of the force):
   such samples are held out of the statistics, and ``OUTLIER_RUN`` of them in a row restart the
   estimate from the new data alone.
 - The estimate is *trusted* once its relative standard deviation is below ``trust_rel_std`` and
@@ -56,6 +57,9 @@ F_INFORMATIVE = 2.0  # N; a sample at or above this forgets old data at the full
 TRUST_MIN_INFORMATION = 40.0  # N^2 of sum(w F^2): about ten samples at 2 N
 OUTLIER_SIGMAS = 5.0  # innovation beyond this many predicted standard deviations is an outlier
 OUTLIER_RUN = 3  # consecutive outliers that mean the spring has changed
+# ...and at least this share of the force: a smaller change does not matter to the safety layer,
+# and a sensor whose quantization the configuration understates must not read as a change
+OUTLIER_SHARE = 0.05
 F_CONFIRM = 0.25  # N; a sample this loaded confirms (or refutes) the estimate: > 10 noise sigmas
 STALE_SAMPLES = 20  # samples below F_CONFIRM after which the estimate needs confirming again
 
@@ -117,8 +121,8 @@ def _residual_variance(est: np.ndarray, params: np.ndarray, k: float) -> float:
 def _is_outlier(est: np.ndarray, params: np.ndarray, force: float, theta: float) -> bool:
     k = est[E_K]
     spread = _residual_variance(est, params, k) + theta * theta * est[E_VAR]
-    innovation = force - k * theta
-    return innovation * innovation > OUTLIER_SIGMAS * OUTLIER_SIGMAS * spread
+    innovation = abs(force - k * theta)
+    return innovation > max(OUTLIER_SIGMAS * math.sqrt(spread), OUTLIER_SHARE * abs(force))
 
 
 @njit
