@@ -19,6 +19,7 @@ candidate keeps its whole window, scored (or penalised when it diverges) as befo
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 
@@ -259,7 +260,14 @@ def _stopped_at(traces: SwarmTraces, stop: SafetyStop) -> SwarmTraces:
     command, mode = traces.command[:, :n].copy(), traces.mode[:, :n].copy()
     if stop.fault.holds_reading:  # that cycle: its reading, 0 V, mode safe
         command[:, stop.sample], mode[:, stop.sample] = 0.0, MODE_SAFE
-    return SwarmTraces(traces.force[:, :n], command, mode, traces.reference[:n], traces.diverged, traces.ts)
+    return dataclasses.replace(
+        traces,
+        force=traces.force[:, :n],
+        command=command,
+        mode=mode,
+        reference=traces.reference[:n],
+        k_estimate=traces.k_estimate[:, :n],
+    )
 
 
 def simulate(

@@ -77,8 +77,8 @@ def estimator_parameters(
     """Pack the parameters: forgetting per sample from ``memory`` (s), noise floors, trust level."""
     params = np.zeros(ESTIMATOR_PARAMS)
     params[P_FORGET] = math.exp(-ts / memory)
-    params[P_FLOOR_F2] = force_noise_std**2 + force_resolution**2 / 12.0
-    params[P_FLOOR_T2] = position_resolution**2 / 12.0
+    params[P_FLOOR_F2] = force_noise_std * force_noise_std + force_resolution * force_resolution / 12.0
+    params[P_FLOOR_T2] = position_resolution * position_resolution / 12.0
     params[P_TRUST] = trust_rel_std
     params[P_PRIOR] = k_prior
     return params

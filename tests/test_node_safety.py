@@ -141,8 +141,9 @@ def test_a_stuck_reading_is_found_after_stuck_cycles_readings_that_should_have_m
     node.loop.begin(Segment("run", node.loop.gains, 100_000, 0))
     # at 0 N with a 0 N reference the law commands ~0 V: an unchanging reading is no fault
     assert feed(node, [(0.0, True)] * 50) == -1
-    # then the reference is 10 N (the profile's step at 0.1 s): the law pushes, the reading stays
-    node = node_on(spec)
+    # then the reference is 10 N (the profile's step at 0.1 s): the law pushes, the reading stays;
+    # the envelope is the prior alone, so every push counts at that spring's force per volt
+    node = node_on(spec, Config().with_values("model", k_env_range=(999.0, 1001.0)))
     for _ in range(100):
         node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
     stopped = feed(node, [(0.0, True)] * 20)
@@ -150,6 +151,13 @@ def test_a_stuck_reading_is_found_after_stuck_cycles_readings_that_should_have_m
     assert node.stopped.fault == "sensor_fault" and "stuck" in node.stopped.reason
     # the first push shows two cycles after it was sent, then stuck_cycles readings must fail it
     assert stopped <= cycles + 2
+    # with the default envelope a push counts at its softest spring (200 N/rad): the same stuck
+    # sensor is found later, and a soft spring's small steps never read as a stuck one
+    node = node_on(spec)
+    for _ in range(100):
+        node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
+    softest = feed(node, [(0.0, True)] * 200)
+    assert node.stopped.fault == "sensor_fault" and cycles <= softest
     record(
         "force reading stuck while the commands push (exact)",
         reaction="safe state at the stuck_cycles-th reading that a latched command should have moved",

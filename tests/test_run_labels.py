@@ -27,7 +27,9 @@ def drawn(monkeypatch) -> list:
 
 def _traces(force: np.ndarray, reference: np.ndarray) -> SwarmTraces:
     zeros = np.zeros_like(force)
-    return SwarmTraces(force[None], zeros[None], zeros[None].astype(int), reference, np.zeros(1, bool), TS)
+    return SwarmTraces(
+        force[None], zeros[None], zeros[None].astype(int), reference, np.zeros(1, bool), TS, zeros[None]
+    )
 
 
 def test_the_title_names_gains_bus_mode_and_a_partial_fitness():

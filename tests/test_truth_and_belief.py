@@ -4,9 +4,9 @@ import dataclasses
 
 import numpy as np
 import pytest
-from rtforce.controller import ControlLoop
 
 from rtforce.certify import certification_conditions
+from rtforce.control_loop import ControlLoop
 from rtforce.core.config import Config
 from rtforce.protocol import Segment
 from rtforce.simulate import simulate_swarm
