@@ -60,6 +60,7 @@ __all__ = [
     "FrameCodec",
     "FrameReceiver",
     "load_dbc",
+    "message_attribute",
     "profile2_crc",
 ]
 
@@ -283,8 +284,8 @@ class DecodedFrame:
     timestamp: float
 
 
-def _attribute_text(message: DbcMessage, name: str) -> str | None:
-    """The value of a DBC message attribute as text (enum attributes by choice name)."""
+def message_attribute(message: DbcMessage, name: str) -> str | None:
+    """The value of a DBC message attribute as text (enum attributes by choice name); None if unset."""
     attributes = message.dbc.attributes if message.dbc is not None else {}
     attribute = attributes.get(name)
     if attribute is None:
@@ -298,7 +299,7 @@ def _attribute_text(message: DbcMessage, name: str) -> str | None:
 
 def _named_signal(message: DbcMessage, attribute: str, start: int, length: int, path: Path) -> str:
     """The signal the ``attribute`` names; profile 2 fixes its ``start`` bit and ``length``."""
-    name = _attribute_text(message, attribute)
+    name = message_attribute(message, attribute)
     where = f"{path}: message {message.name} attribute {attribute}"
     if not name:
         raise DbcError(f"{where} is missing (profile 2 needs it)")
@@ -320,7 +321,7 @@ def _check_crc_parameters(message: DbcMessage, path: Path) -> None:
         (E2E_CRC_INIT_ATTRIBUTE, CRC8_INIT),
         (E2E_CRC_XOR_OUT_ATTRIBUTE, CRC8_XOR_OUT),
     ):
-        text = _attribute_text(message, attribute)
+        text = message_attribute(message, attribute)
         where = f"{path}: message {message.name} attribute {attribute}"
         if text is None:
             raise DbcError(f"{where} is missing (profile 2: 0x{expected:02X})")
@@ -342,7 +343,7 @@ def _parse_data_ids(text: str | None, message: DbcMessage, path: Path) -> tuple[
 
 
 def _read_protection(message: DbcMessage, path: Path) -> E2EProtection | None:
-    profile = _attribute_text(message, E2E_PROFILE_ATTRIBUTE)
+    profile = message_attribute(message, E2E_PROFILE_ATTRIBUTE)
     if profile in (None, E2E_NONE):
         return None
     if profile != E2E_PROFILE2:
@@ -355,7 +356,7 @@ def _read_protection(message: DbcMessage, path: Path) -> E2EProtection | None:
             message, E2E_COUNTER_SIGNAL_ATTRIBUTE, _COUNTER_START_BIT, _COUNTER_LENGTH, path
         ),
         crc_signal=_named_signal(message, E2E_CRC_SIGNAL_ATTRIBUTE, _CRC_START_BIT, _CRC_LENGTH, path),
-        data_ids=_parse_data_ids(_attribute_text(message, E2E_DATA_IDS_ATTRIBUTE), message, path),
+        data_ids=_parse_data_ids(message_attribute(message, E2E_DATA_IDS_ATTRIBUTE), message, path),
     )
 
 

@@ -190,6 +190,8 @@ def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
             from bus.local import LocalBus
 
             return LocalBus(bus_spec.channel, **kwargs)
+        if bus_spec.interface == "socketcan":
+            kwargs.setdefault("fd", True)  # CAN FD frames (SecOC) too; classic frames as before
         return can.Bus(interface=bus_spec.interface, channel=bus_spec.channel, **kwargs)
     except (can.CanError, OSError, ImportError) as exc:
         raise BusUnavailableError(f"cannot open {bus_spec}: {exc}{_hint(bus_spec)}") from exc

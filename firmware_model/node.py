@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 
 import can
 
-from bus.codec import FrameCodec, FrameReceiver
+from bus.codec import FrameCodec
 from firmware_model.firmware import DriveFirmware, DriveState, Measurement
+from rtforce.core.bus_auth import node_codec, node_receiver
 from rtforce.core.config import Config
 from rtforce.core.drive import compile_now
 from rtforce.core.physics import configured_plant
@@ -80,10 +81,10 @@ class PlantNode:
         self.config = config
         self.bus = bus
         self.mode = mode
-        self.codec = codec or FrameCodec()
+        self.codec = node_codec(config, codec)  # authenticated under [bus] authentication
         # the controller's status and telemetry are accepted (checked, counted) but not acted on
-        self.rx = FrameReceiver(
-            ["VoltageCommand", "ControllerStatus", "ControllerTelemetry"], codec=self.codec
+        self.rx = node_receiver(
+            config, ["VoltageCommand", "ControllerStatus", "ControllerTelemetry"], self.codec
         )
         self.firmware = build_firmware(config)
         compile_now()

@@ -17,8 +17,9 @@ from typing import Any
 
 import can
 
-from bus.codec import FrameCodec, FrameReceiver
+from bus.codec import FrameCodec
 from bus.frames import signal_facts
+from rtforce.core.bus_auth import node_codec, node_receiver
 from rtforce.core.config import Config
 from rtforce.core.runtime import LoopStatistics
 from rtforce.laws import MODE_NAMES, MODE_SAFE
@@ -52,11 +53,11 @@ class ControllerIO:
 
     def __init__(self, config: Config, bus: can.BusABC, codec: FrameCodec, stats: LoopStatistics) -> None:
         self.bus = bus
-        self.codec = codec
+        self.codec = codec = node_codec(config, codec)  # authenticated under [bus] authentication
         self.stats = stats  # round trips are recorded into it
         self._voltage_limit = config.drive.voltage_limit
-        self.rx = FrameReceiver(_RECEIVED, codec=codec)
-        self.backlog_rx = FrameReceiver(_RECEIVED, codec=codec)  # frames queued before the start
+        self.rx = node_receiver(config, _RECEIVED, codec)
+        self.backlog_rx = node_receiver(config, _RECEIVED, codec)  # frames queued before the start
         # frames received between two cycles, with their arrival times (preallocated: no tuple,
         # no list growth per frame)
         self._stash_msgs: list[can.Message | None] = [None] * _STASH_SIZE

@@ -147,10 +147,10 @@ def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[tuple
 class _PlantWatch(can.Listener):
     """Follows the drive's PlantStatus on the logger's bus (its watchdog, its state)."""
 
-    def __init__(self) -> None:
-        from bus.codec import FrameReceiver
+    def __init__(self, config: Config) -> None:
+        from rtforce.core.bus_auth import node_codec, node_receiver
 
-        self._rx = FrameReceiver(["PlantStatus"])
+        self._rx = node_receiver(config, ["PlantStatus"], node_codec(config))  # SecOC-checked if on
         self._changed = threading.Condition()
         self._seen = 0
         self.status: dict[str, Any] = {}
@@ -182,12 +182,12 @@ class _PlantWatch(can.Listener):
 
 
 @contextlib.contextmanager
-def _bus_log(spec: str, path: Path) -> Iterator[_PlantWatch]:
+def _bus_log(spec: str, path: Path, config: Config) -> Iterator[_PlantWatch]:
     from bus.transport import open_bus
 
     bus = open_bus(spec)
     writer = open_bus_log(path, channel=log_channel_name(spec))
-    watch = _PlantWatch()
+    watch = _PlantWatch(config)
     notifier = can.Notifier(bus, [writer, watch], timeout=0.1)
     try:
         yield watch
@@ -227,7 +227,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     with _SignalForwarder() as signals:
         with (
             _bus_for(options.bus, progress, config.firmware.hub_priority) as (spec, hub_pid),
-            _bus_log(spec, report_dir / "bus.log") as watch,
+            _bus_log(spec, report_dir / "bus.log", config) as watch,
         ):
             processes["hub"] = hub_pid
             progress(f"bus {spec}, mode {options.mode}, {config.loop.rate_hz:g} Hz")

@@ -287,6 +287,19 @@ class FirmwareConfig:
 
 
 @dataclass(frozen=True)
+class BusConfig:
+    """Frame authentication on the bus (docs/frames.md, "Authenticated frames")."""
+
+    authentication: str = _spec(
+        "none", _choice("none", "secoc"), "none = E2E only; secoc = AES-CMAC and 64-bit freshness on CAN FD"
+    )
+    key_file: str = _spec("", None, "secoc: file with the hex AES key, mode 0600; relative: from the cwd")
+    freshness_window: float = _spec(
+        1.0, _range(0.0, 3600.0, open_lo=True), "secoc: max age of a message's first frame (s)"
+    )
+
+
+@dataclass(frozen=True)
 class GatewayConfig:
     """``rtforce gateway``: the controller as a service on a real bus (docs/deployment.md)."""
 
@@ -307,6 +320,7 @@ class GatewayConfig:
     supervisor: bool = _spec(False, None, "also supervise: the profile in windows, each scored in the status")
     require_rt: bool = _spec(False, None, "refuse to start unless SCHED_FIFO and mlockall are granted")
     stop_timeout: float = _spec(5.0, _range(0.5, 60.0), "after SIGTERM: max wait for the safe state (s)")
+    require_authentication: bool = _spec(False, None, 'refuse to start unless [bus] authentication = "secoc"')
 
 
 @dataclass(frozen=True)
@@ -326,6 +340,7 @@ class Config:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
     gateway: GatewayConfig = field(default_factory=GatewayConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
 
     def with_values(self, section: str, **values: Any) -> Config:
         """A copy with some values of one section replaced, validated like a file."""

@@ -14,7 +14,8 @@ from typing import Any
 
 import can
 
-from bus.codec import FrameCodec, FrameReceiver
+from bus.codec import FrameCodec
+from bus.secoc import receiver_for
 
 __all__ = ["CONTROLLER_MESSAGES", "MESSAGES", "BusMonitor"]
 
@@ -30,7 +31,7 @@ def _plain(value: Any) -> Any:
 
 class BusMonitor(can.Listener):
     def __init__(self, codec: FrameCodec | None = None) -> None:
-        self._rx = FrameReceiver(MESSAGES, codec=codec)
+        self._rx = receiver_for(MESSAGES, codec or FrameCodec())  # SecOC-checked for a SecOCCodec
         self._controller_ids = frozenset(self._rx.codec.message(n).frame_id for n in CONTROLLER_MESSAGES)
         #: frames with the controller's IDs seen, valid or not (to know when the log has them all)
         self.controller_frames = 0

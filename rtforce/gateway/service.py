@@ -42,6 +42,7 @@ from bus.errors import BusError
 from bus.transport import BusSpec, open_bus, parse_bus_spec
 from rtforce import __version__
 from rtforce.certify import CertifiedGains, load_certified, recheck
+from rtforce.core.bus_auth import authenticated, node_codec, require_authentication
 from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
 from rtforce.gateway.buslog import RotatingBusLog
@@ -209,7 +210,16 @@ class Gateway:
                 "(socketcan:can0, ...)"
             )
         self._passed("config", f"{where}: valid; bus {spec}, {self.config.loop.rate_hz:g} Hz")
+        self._passed("authentication", self._check_authentication())
         return spec
+
+    def _check_authentication(self) -> str:
+        """``[gateway] require_authentication`` met, and the key file private and readable."""
+        require_authentication(self.config)
+        if not authenticated(self.config):
+            return "none (E2E only)"
+        node_codec(self.config)  # loads the key: ConfigError when missing or not 0600
+        return f"secoc (AES-CMAC, 64-bit freshness, CAN FD), key {self.config.bus.key_file}"
 
     def _check_bus(self, spec: BusSpec) -> can.BusABC:
         gateway = self.config.gateway
@@ -426,7 +436,7 @@ class Gateway:
             count=gateway.log_count,
             channel=self.spec.channel.rsplit("/", 1)[-1] or "can0",
         )
-        monitor = BusMonitor()
+        monitor = BusMonitor(node_codec(self.config))
         return buslog, monitor, can.Notifier(self.bus, [buslog, monitor], timeout=0.1)
 
     def _serve(self, process, link, monitor: BusMonitor, buslog: RotatingBusLog) -> str | None:
