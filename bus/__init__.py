@@ -4,6 +4,8 @@ Modules (import what you need; importing ``bus`` itself loads nothing):
 
 * ``bus.codec``: :class:`FrameCodec` (encode, fills E2E counter + CRC) and
   :class:`FrameReceiver` (checks ID, length, CRC, counter; counts rejections and losses).
+* ``bus.secoc``: :class:`SecOCCodec` and :class:`SecOCReceiver`, authenticated frames on CAN FD
+  (AES-CMAC, 64-bit freshness; docs/frames.md), :func:`load_key` (a 0600 key file).
 * ``bus.transport``: :func:`open_bus` and :func:`parse_bus_spec` for spec strings such as
   ``socketcan:vcan0``, ``remote:ws://127.0.0.1:PORT`` or ``virtual:NAME``;
   :func:`resolve_auto`.

@@ -176,7 +176,8 @@ def _normalize_remote_url(channel: str, spec: str) -> str:
 def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
     """Open the bus named by ``spec``; extra keyword arguments go to python-can.
 
-    For ``remote:`` buses, ``connect_timeout`` (seconds) bounds the connection.
+    For ``remote:`` buses, ``connect_timeout`` (seconds) bounds the connection. SocketCAN buses
+    open with ``fd=True`` unless told otherwise: CAN FD frames (bus.secoc) pass, classic ones too.
     Raises :class:`BusSpecError` for a bad spec, :class:`BusUnavailableError` when the
     bus cannot be opened or reached.
     """

@@ -314,3 +314,91 @@ def test_lockstep_with_authentication_is_the_simulation_sample_by_sample(tmp_pat
     fd_frame = re.compile(r" [0-9A-F]{3}##[0-9A-F]{49}( [RT])?$")
     frames = [line for line in (out / "bus.log").read_text().splitlines() if line.strip()]
     assert frames and all(fd_frame.search(line) for line in frames)
+
+
+# --------------------------------------------------------------------------------- gateway
+def _gateway_refusal(tmp_path: Path, toml: str, capsys) -> str:
+    from rtforce.cli.main import main
+
+    config = tmp_path / "gateway.toml"
+    config.write_text(
+        toml + '\n[gateway]\nbus = "socketcan:vcan7"\nbitrate = 0\nrequire_authentication = true\n'
+    )
+    assert main(["gateway", "--config", str(config)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rtforce gateway: error: "), err
+    return err[0]
+
+
+def test_the_gateway_refuses_to_start_without_authentication_when_required(tmp_path, capsys):
+    assert "require_authentication: refusing to start" in _gateway_refusal(tmp_path, "", capsys)
+
+
+def test_the_gateway_refuses_a_key_file_others_can_read(tmp_path, key_file, capsys):
+    key_file.chmod(0o644)
+    toml = f'[bus]\nauthentication = "secoc"\nkey_file = "{key_file}"\n'
+    assert "mode 0644; it must be 0600" in _gateway_refusal(tmp_path, toml, capsys)
+
+
+def test_the_gateway_monitor_checks_authenticated_frames(key):
+    from rtforce.gateway.monitor import BusMonitor
+
+    sender = SecOCCodec(FrameCodec(), key)
+    monitor = BusMonitor(SecOCCodec(FrameCodec(), key))
+    status = sender.encode("ControllerStatus", STATUS)
+    for msg in (status, status, FrameCodec().encode("ControllerStatus", STATUS)):
+        monitor.on_message_received(msg)
+    seen = monitor.snapshot()
+    assert seen["heartbeats"] == 1 and seen["controller"]["cycle_count"] == 7
+    assert seen["frames"]["rejected"]["stale_freshness"] == seen["frames"]["rejected"]["unauthenticated"] == 1
+
+
+# ------------------------------------------------------------------------------ transports
+def test_the_local_and_virtual_buses_carry_authenticated_fd_frames(key):
+    from bus.local import LocalBus, PrivateBus
+
+    msg = SecOCCodec(FrameCodec(), key).encode("VoltageCommand", COMMAND)
+    with PrivateBus() as private:
+        a, b = LocalBus(str(private.path)), LocalBus(str(private.path))
+        v1, v2 = (can.Bus(interface="virtual", channel="secoc-test") for _ in range(2))
+        try:
+            for sender, receiver in ((a, b), (v1, v2)):
+                sender.send(msg)
+                got = receiver.recv(2.0)
+                assert (
+                    got is not None
+                    and got.is_fd
+                    and got.bitrate_switch
+                    and bytes(got.data) == bytes(msg.data)
+                )
+        finally:
+            for bus in (a, b, v1, v2):
+                bus.shutdown()
+
+
+@pytest.mark.slow
+def test_the_hub_carries_authenticated_fd_frames(key):
+    from bus.hub import Hub
+    from bus.transport import open_bus
+
+    msg = SecOCCodec(FrameCodec(), key).encode("VoltageCommand", COMMAND)
+    with Hub() as hub:
+        a, b = open_bus(hub.spec), open_bus(hub.spec)
+        try:
+            a.send(msg)
+            got = b.recv(5.0)
+            assert got is not None and got.is_fd and bytes(got.data) == bytes(msg.data)
+        finally:
+            a.shutdown()
+            b.shutdown()
+
+
+def test_socketcan_buses_open_with_fd_frames_enabled(monkeypatch):
+    from bus import transport
+
+    opened = {}
+    monkeypatch.setattr(transport.can, "Bus", lambda **kwargs: opened.update(kwargs) or object())
+    transport.open_bus("socketcan:vcan0")
+    assert opened["fd"] is True
+    transport.open_bus("socketcan:vcan0", fd=False)
+    assert opened["fd"] is False

@@ -36,9 +36,13 @@ def node_codec(config: Config, codec: FrameCodec | None = None) -> FrameCodec:
     if not key_file:
         raise ConfigError('[bus] key_file: authentication = "secoc" needs a key file (mode 0600)')
     try:
-        return SecOCCodec(base, load_key(key_file))  # type: ignore[return-value]
+        key = load_key(key_file)
     except BusError as err:
         raise ConfigError(f"[bus] key_file: {err}") from None
+    try:
+        return SecOCCodec(base, key)  # type: ignore[return-value]
+    except BusError as err:  # a DBC without the SecOC attributes
+        raise ConfigError(f"[bus] authentication: {err}") from None
 
 
 def node_receiver(config: Config, listen_to: Iterable[str], codec: FrameCodec) -> FrameReceiver:
