@@ -282,7 +282,8 @@ def test_gateway_check_runs_every_check_and_leaves_no_status_file(tmp_path):
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     names = [line.split(":")[1].strip() for line in lines[:-1]]
-    assert names == ["config", "gains", "bus", "bit rate", "gate re-check", "outputs", "real time"]
+    checks = ["config", "authentication", "gains", "bus", "bit rate", "gate re-check", "outputs", "real time"]
+    assert names == checks
     assert lines[-1] == "rtforce gateway: all start-up checks passed"
     assert not (tmp_path / "run" / "status.json").exists() and not (tmp_path / "logs" / "bus.log").exists()
 
