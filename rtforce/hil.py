@@ -185,9 +185,9 @@ class _PlantWatch(can.Listener):
 def _bus_log(spec: str, path: Path, config: Config) -> Iterator[_PlantWatch]:
     from bus.transport import open_bus
 
+    watch = _PlantWatch(config)  # first: a bad [bus] key_file stops the run before the bus opens
     bus = open_bus(spec)
     writer = open_bus_log(path, channel=log_channel_name(spec))
-    watch = _PlantWatch(config)
     notifier = can.Notifier(bus, [writer, watch], timeout=0.1)
     try:
         yield watch

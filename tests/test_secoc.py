@@ -402,3 +402,20 @@ def test_socketcan_buses_open_with_fd_frames_enabled(monkeypatch):
     assert opened["fd"] is True
     transport.open_bus("socketcan:vcan0", fd=False)
     assert opened["fd"] is False
+
+
+@pytest.mark.slow
+def test_hil_with_a_key_file_others_can_read_stops_before_any_frame_with_exit_2(tmp_path, key_file):
+    from tests.hil_support import rtforce
+
+    key_file.chmod(0o604)
+    config_file = tmp_path / "secoc.toml"
+    config_file.write_text(f'[bus]\nauthentication = "secoc"\nkey_file = "{key_file}"\n')
+    out = tmp_path / "run"
+    result = rtforce("hil", "--mode", "lockstep", "--duration", "0.1", "--config", str(config_file),
+                     "--report", str(out), timeout=120)  # fmt: skip
+    assert result.returncode == 2
+    errors = [line for line in result.stderr.splitlines() if "error" in line]
+    assert errors == [f"rtforce hil: error: [bus] key_file: key file {key_file} has mode 0604; "
+                      f"it must be 0600 (chmod 600 {key_file})"]  # fmt: skip
+    assert not (out / "bus.log").exists()
