@@ -64,8 +64,9 @@ FRESHNESS_BYTES: Final = 8
 MAC_BYTES: Final = 8
 SECOC_FRAME_LENGTH: Final = PDU_BYTES + FRESHNESS_BYTES + MAC_BYTES
 _AUTHENTICATED_BYTES: Final = PDU_BYTES + FRESHNESS_BYTES
-#: Largest age (s) of the first frame of a message a receiver accepts.
-DEFAULT_FRESHNESS_WINDOW_S: Final = 1.0
+#: Largest age (s) of the first frame of a message a receiver accepts: long enough that a host
+#: stall cannot lock a lockstep pair out (a re-sent frame keeps its freshness).
+DEFAULT_FRESHNESS_WINDOW_S: Final = 5.0
 _KEY_LENGTHS: Final = (16, 32)
 _NS: Final = 1_000_000_000
 

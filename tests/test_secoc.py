@@ -288,9 +288,7 @@ def test_lockstep_with_authentication_is_the_simulation_sample_by_sample(tmp_pat
     from tests.hil_support import WIRE_TOML, read_report, read_traces, rtforce
 
     config_file = tmp_path / "secoc.toml"
-    config_file.write_text(
-        WIRE_TOML + f'[bus]\nauthentication = "secoc"\nkey_file = "{key_file}"\nfreshness_window = 10.0\n'
-    )
+    config_file.write_text(WIRE_TOML + f'[bus]\nauthentication = "secoc"\nkey_file = "{key_file}"\n')
     out = tmp_path / "run"
     seconds = 2.0
     result = rtforce("hil", "--mode", "lockstep", "--gains", "0.01,0.1,9.263", "--duration", str(seconds),

@@ -295,7 +295,7 @@ class BusConfig:
     )
     key_file: str = _spec("", None, "secoc: file with the hex AES key, mode 0600; relative: from the cwd")
     freshness_window: float = _spec(
-        1.0, _range(0.0, 3600.0, open_lo=True), "secoc: max age of a message's first frame (s)"
+        5.0, _range(0.0, 3600.0, open_lo=True), "secoc: max age of a message's first frame (s)"
     )
 
 
