@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import typing
 from pathlib import Path
@@ -27,7 +28,11 @@ def files(tmp_path_factory) -> dict[str, str]:
     (d / "binary.toml").write_bytes(b"\xff\xfe\x00")
     (d / "columns.csv").write_text("a,b\n1,2\n")
     (d / "number.csv").write_text("mass,spring,damper\n1,x,3\n")
+    os.mkfifo(d / "fifo.toml")
+    (d / "wide.toml").write_text("[drive]\nvoltage_limit = 100\n[hybrid]\nbang_bang_voltage = 50\n")
     return {
+        "fifo": str(d / "fifo.toml"),
+        "wide": str(d / "wide.toml"),
         "dir": str(d),
         "file": str(d / "file.txt"),
         "under_file": str(d / "file.txt" / "x.json"),
@@ -63,6 +68,11 @@ CASES = [
     (["simulate", *G, "--config", "{binary}"], "cannot read"),
     (["simulate", *G, "--config", "{dir}"], "cannot read"),
     (["simulate", *G, "--config", "{bad_value}"], "[pso] particles"),
+    (["simulate", *G, "--config", "{fifo}"], "not a regular file"),
+    (["simulate", *G, "--config", "/dev/zero"], "not a regular file"),
+    (["simulate", *G, "--config", "{wide}"], "[drive] voltage_limit: must be <= 30.0"),
+    (["hil", "--config", "{wide}"], "the VoltageCommand frame carries -30..30 V"),
+    (["gateway", "--check", "--config", "{fifo}"], "not a regular file"),
     (["simulate", *G, "--json", "{under_file}"], "not a folder"),
     (["simulate", *G, "--json", "{dir}"], "is a folder"),
     (["simulate", *G, "--plot", "{under_file}.png"], "not a folder"),

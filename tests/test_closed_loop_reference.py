@@ -35,13 +35,13 @@ def test_linear_loop_matches_python_control(gains):
     # the linear loop: no saturation, no quantization of the wire, no bang-bang
     config = (
         Config()
-        .with_values("drive", voltage_limit=1000.0, command_resolution=0.0)
+        .with_values("drive", voltage_limit=30.0, command_resolution=0.0)  # the frame's most
         .with_values("sensor", force_resolution=0.0, position_resolution=0.0)
     )
     system = build_system(config, hybrid=False)
     traces = simulate_swarm(system, np.array([gains]))
     assert not traces.diverged[0]
-    assert np.max(np.abs(traces.command)) < 1000.0  # the linear regime: no saturation
+    assert np.max(np.abs(traces.command)) < 10.0  # the linear regime: the 30 V limit never reached
     closed = _reference_closed_loop(*gains, kp=config.pi.kp, ki=config.pi.ki)
     n = traces.force.shape[1]
     response = control.forced_response(closed, T=np.arange(n) * TS, U=traces.reference)

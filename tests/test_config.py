@@ -72,3 +72,74 @@ def test_the_shipped_default_file_equals_the_defaults():
     from importlib.resources import files
 
     assert load_config(files("rtforce") / "default.toml") == Config()
+
+
+# ------------------------------------------------------ against the wire
+@pytest.mark.parametrize(
+    "data, fragment",
+    [
+        ({"drive": {"voltage_limit": 100.0}}, "[drive] voltage_limit: must be <= 30.0 (the VoltageCommand"),
+        ({"drive": {"voltage_limit": 1000}}, "carries -30..30 V"),
+        ({"hybrid": {"bang_bang_voltage": 50.0}}, "[hybrid] bang_bang_voltage: must be <= 30.0"),
+        (
+            {"safety": {"force_limit": 900.0}},
+            "force_limit: must be <= 838.8607 (the ForceMeasurement",
+        ),
+        ({"fitness": {"divergence_force": 1e4}}, "[fitness] divergence_force: must be <= 838.8607"),
+        ({"pso": {"damper": [1.0, 900.0]}}, "[pso] damper: must lie within [1, 700]"),
+        ({"pso": {"mass": [0.001, 1.0]}}, "[pso] mass: must lie within [0.01, 20]"),
+        (
+            {"gains": {"initial": [0.01, 0.1, 1e308]}},
+            "[gains] initial: B = 1e+308 is outside [1, 700]",
+        ),
+    ],
+)
+def test_a_limit_its_frame_cannot_carry_is_refused_naming_the_key_and_the_range(data, fragment):
+    with pytest.raises(ConfigError) as caught:
+        parse_config(data)
+    assert fragment in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_the_issue_configuration_is_refused_on_the_voltage_limit():
+    with pytest.raises(ConfigError, match=r"\[drive\] voltage_limit: .*-30\.\.30 V\), got 100"):
+        parse_config({"drive": {"voltage_limit": 100}, "hybrid": {"bang_bang_voltage": 50}})
+
+
+def test_every_limit_the_defaults_allow_fits_its_frame():
+    from bus.frames import signal_facts
+
+    c = Config()
+    command = signal_facts("VoltageCommand", "voltage_cmd")
+    force = signal_facts("ForceMeasurement", "force")
+    assert c.drive.voltage_limit <= command.maximum and -c.drive.voltage_limit >= command.minimum
+    assert c.safety.force_limit <= force.maximum and c.fitness.divergence_force <= force.maximum
+
+
+# ------------------------------------------------------------ the file
+def test_a_bom_is_accepted(tmp_path):
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf[pso]\nparticles = 12\n")
+    assert load_config(path).pso.particles == 12
+
+
+def test_a_fifo_is_refused_at_once(tmp_path):
+    import os
+
+    fifo = tmp_path / "config.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_config(fifo)  # with no writer, a plain open() would block here
+
+
+def test_a_device_is_refused_without_reading_it():
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_config("/dev/zero")
+
+
+def test_a_file_over_the_size_cap_is_refused(tmp_path):
+    from rtforce.core.config import MAX_CONFIG_BYTES
+
+    path = tmp_path / "big.toml"
+    path.write_text("#" * (MAX_CONFIG_BYTES + 1))
+    with pytest.raises(ConfigError, match="larger than 1,048,576 bytes"):
+        load_config(path)

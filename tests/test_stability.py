@@ -54,14 +54,14 @@ def _raw_radius(gate: StabilityGate, gains) -> float:
 def test_the_linear_model_is_the_simulated_loop(overrides, gains):
     """Hybrid off and a voltage limit never reached: the simulator is linear, and it is this model."""
     data = {
-        "drive": {"voltage_limit": 1000.0, "command_resolution": 0.0},
+        "drive": {"voltage_limit": 30.0, "command_resolution": 0.0},  # the most the frame carries
         "sensor": {"force_resolution": 0.0, "position_resolution": 0.0},
         "hybrid": {"enabled": False},
     } | overrides
     config = parse_config(data)
     system = build_system(config)
     traces = simulate_swarm(system, np.array([gains]), duration=1.5)
-    assert not traces.diverged[0] and np.max(np.abs(traces.command)) < 100.0  # far from the limit
+    assert not traces.diverged[0] and np.max(np.abs(traces.command)) < 10.0  # far from the limit
     loop = StabilityGate(config).loop(*gains)
     n = traces.force.shape[1]
     r = reference_samples(config.reference, config.loop.ts, n)

@@ -8,6 +8,8 @@ raises :class:`ConfigError` naming the field, e.g. ``[pso] particles: must be >=
 from __future__ import annotations
 
 import math
+import os
+import stat
 import tomllib
 import types
 import typing
@@ -16,10 +18,18 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from bus.frames import signal_facts
+from bus.frames import SignalFacts, signal_facts
 from rtforce.core.errors import ConfigError
 
-__all__ = ["Config", "ConfigError", "load_config", "parse_config"]
+__all__ = [
+    "GAIN_BOUNDS",
+    "MAX_CONFIG_BYTES",
+    "Config",
+    "ConfigError",
+    "gains_problem",
+    "load_config",
+    "parse_config",
+]
 
 Check = Callable[[Any], str | None]
 
@@ -27,6 +37,15 @@ Check = Callable[[Any], str | None]
 _FORCE_FRAME = signal_facts("ForceMeasurement", "force")
 _POSITION_FRAME = signal_facts("ForceMeasurement", "position")
 _COMMAND_FRAME = signal_facts("VoltageCommand", "voltage_cmd")
+_GAIN_FRAMES = tuple(signal_facts("ControllerTelemetry", name) for name in ("mass", "spring", "damper"))
+
+#: Hard bounds of the impedance gains (M kg, K N/m, B N s/m): the ranges the ControllerTelemetry
+#: frame carries, so every gain the controller runs can be reported on the wire.
+GAIN_BOUNDS: tuple[tuple[float, float], ...] = tuple((f.minimum, f.maximum) for f in _GAIN_FRAMES)
+_GAIN_NAMES = ("M", "K", "B")
+
+#: Largest configuration file read (bytes).
+MAX_CONFIG_BYTES = 2**20
 
 
 def _range(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False) -> Check:
@@ -37,6 +56,43 @@ def _range(lo: float | None = None, hi: float | None = None, *, open_lo: bool = 
             return f"must be {'>' if open_lo else '>='} {lo}"
         if hi is not None and value > hi:
             return f"must be <= {hi}"
+        return None
+
+    return check
+
+
+def _wire(facts: SignalFacts, frame: str, lo: float | None = None, *, open_lo: bool = False) -> Check:
+    """A range check whose upper bound is what ``frame`` carries: the problem names the frame's range."""
+    in_range = _range(lo, facts.maximum, open_lo=open_lo)
+
+    def check(value: Any) -> str | None:
+        problem = in_range(value)
+        if problem and isinstance(value, float) and math.isfinite(value) and value > facts.maximum:
+            return f"{problem} (the {frame} frame carries {facts.minimum:g}..{facts.maximum:g} {facts.unit})"
+        return problem
+
+    return check
+
+
+def gains_problem(gains: tuple[float, ...]) -> str | None:
+    """Why ``(M, K, B)`` are no gains the controller may run (finite, > 0, within GAIN_BOUNDS), or None."""
+    if len(gains) != 3 or not all(isinstance(g, float | int) and math.isfinite(g) and g > 0 for g in gains):
+        return "M, K, B must be three finite numbers > 0"
+    for name, value, (lo, hi) in zip(_GAIN_NAMES, gains, GAIN_BOUNDS, strict=True):
+        if not lo <= value <= hi:
+            return f"{name} = {value:g} is outside [{lo:g}, {hi:g}] (the ControllerTelemetry frame's range)"
+    return None
+
+
+def _gain_range(index: int) -> Check:
+    lo, hi = GAIN_BOUNDS[index]
+
+    def check(value: tuple[float, float]) -> str | None:
+        problem = _interval(value)
+        if problem:
+            return problem
+        if value[0] < lo or value[1] > hi:
+            return f"must lie within [{lo:g}, {hi:g}] (the ControllerTelemetry frame's range)"
         return None
 
     return check
@@ -77,10 +133,12 @@ def _steps(value: tuple[tuple[float, float], ...]) -> str | None:
     return None
 
 
-def _auto_or_positive(value: Any) -> str | None:
-    if value == "auto" or (isinstance(value, float) and math.isfinite(value) and value > 0):
+def _auto_or_command(value: Any) -> str | None:
+    if value == "auto":
         return None
-    return 'must be "auto" or a number > 0'
+    if not (isinstance(value, float) and math.isfinite(value) and value > 0):
+        return 'must be "auto" or a number > 0'
+    return _wire(_COMMAND_FRAME, "VoltageCommand")(value)
 
 
 def _nonempty(value: str) -> str | None:
@@ -134,7 +192,11 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class DriveConfig:
-    voltage_limit: float = _spec(12.0, _range(0.0, 1000.0, open_lo=True), "+-V at the drive (V)")
+    voltage_limit: float = _spec(
+        12.0,
+        _wire(_COMMAND_FRAME, "VoltageCommand", 0.0, open_lo=True),
+        "+-V at the drive (V); at most the VoltageCommand frame's range",
+    )
     slew_rate: float = _spec(0.0, _range(0.0), "max voltage change (V/s); 0 = unlimited")
     command_resolution: float = _spec(
         _COMMAND_FRAME.scale,
@@ -156,7 +218,7 @@ class HybridConfig:
     band: float = _spec(2.0, _range(0.0, open_lo=True), "force error band +-band (N)")
     margin: float = _spec(0.25, _range(0.0), "predicted error must stay inside band - margin (N)")
     bang_bang_voltage: float | str = _spec(
-        "auto", _auto_or_positive, 'V of the bang-bang; "auto" = moves the force band/2 per sample'
+        "auto", _auto_or_command, 'V of the bang-bang; "auto" = moves the force band/2 per sample'
     )
 
 
@@ -174,7 +236,9 @@ class ReferenceConfig:
 class FitnessConfig:
     w1: float = _spec(1.0, _range(0.0), "weight of ISE = sum e^2 (N^2)")
     w2: float = _spec(1000.0, _range(0.0), "weight of SD of e (N)")
-    divergence_force: float = _spec(200.0, _range(0.0, open_lo=True), "|F| above this = diverged (N)")
+    divergence_force: float = _spec(
+        200.0, _wire(_FORCE_FRAME, "ForceMeasurement", 0.0, open_lo=True), "|F| above this = diverged (N)"
+    )
     penalty: float = _spec(1e9, _range(0.0, open_lo=True), "fitness of a diverged or rejected particle")
 
 
@@ -187,9 +251,9 @@ class PsoConfig:
     inertia_start: float = _spec(0.9, _range(0.0, 2.0), "inertia weight at the first iteration")
     inertia_end: float = _spec(0.6, _range(0.0, 2.0), "inertia weight at the last iteration")
     velocity_divisor: float = _spec(2.0, _range(0.0, open_lo=True), "v_max = range / divisor")
-    mass: tuple[float, float] = _spec((0.01, 20.0), _interval, "range of M (kg)")
-    spring: tuple[float, float] = _spec((0.01, 20.0), _interval, "range of K (N/m)")
-    damper: tuple[float, float] = _spec((1.0, 700.0), _interval, "range of B (N s/m)")
+    mass: tuple[float, float] = _spec((0.01, 20.0), _gain_range(0), "range of M (kg)")
+    spring: tuple[float, float] = _spec((0.01, 20.0), _gain_range(1), "range of K (N/m)")
+    damper: tuple[float, float] = _spec((1.0, 700.0), _gain_range(2), "range of B (N s/m)")
     seed: int = _spec(1, _range(0), "random seed")
     evaluation: str = _spec(
         "chained",
@@ -251,7 +315,7 @@ class SafetyConfig:
 
     force_limit: float = _spec(
         100.0,
-        _range(0.0, _FORCE_FRAME.maximum, open_lo=True),
+        _wire(_FORCE_FRAME, "ForceMeasurement", 0.0, open_lo=True),
         "|force reading| above this (N) -> sensor_fault; at most the ForceMeasurement frame's range",
     )
     stuck_cycles: int = _spec(
@@ -419,8 +483,9 @@ def _check_cross_fields(config: Config, source: str) -> None:
     steps = config.reference.steps
     if steps[-1][0] >= config.reference.window:
         raise ConfigError(f"{source}: [reference] steps: last step time must be < window")
-    if any(not (math.isfinite(g) and g > 0) for g in config.gains.initial):
-        raise ConfigError(f"{source}: [gains] initial: M, K, B must be finite and > 0")
+    problem = gains_problem(config.gains.initial)
+    if problem:
+        raise ConfigError(f"{source}: [gains] initial: {problem}")
     if config.hybrid.margin >= config.hybrid.band:
         raise ConfigError(f"{source}: [hybrid] margin: must be < band ({config.hybrid.band})")
     peak = max(abs(f) for _, f in steps) + config.hybrid.band
@@ -438,17 +503,49 @@ def _check_cross_fields(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [runtime] lockstep_retry: must be < lockstep_timeout")
 
 
+def _read_at_most(fd: int, limit: int) -> bytes:
+    chunks, total = [], 0
+    while total < limit and (chunk := os.read(fd, min(65536, limit - total))):
+        chunks.append(chunk)
+        total += len(chunk)
+    return b"".join(chunks)
+
+
+def _read_config_text(path: Path) -> str:
+    """The file's text: a regular file of at most MAX_CONFIG_BYTES, UTF-8 with or without a BOM.
+
+    Opened without blocking and checked on the open descriptor, so a FIFO, a device such as
+    /dev/zero or a folder is refused at once instead of hanging or filling the memory."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err.strerror}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ConfigError(f"{path}: cannot read: not a regular file (a configuration is a TOML file)")
+        data = _read_at_most(fd, MAX_CONFIG_BYTES + 1)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err.strerror}") from None
+    finally:
+        os.close(fd)
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: cannot read: larger than {MAX_CONFIG_BYTES:,} bytes")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: cannot read: not UTF-8 text (byte {err.start})") from None
+
+
 def load_config(path: str | Path | None) -> Config:
     """Load and validate a TOML file; ``None`` gives the defaults."""
     if path is None:
         return Config()
     path = Path(path)
+    text = _read_config_text(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such configuration file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: cannot read: {err}") from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: invalid TOML: {err}") from None
     return parse_config(data, source=str(path))
