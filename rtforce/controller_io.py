@@ -4,7 +4,9 @@ Frames are stashed with their arrival time (``CLOCK_MONOTONIC``) in preallocated
 they arrive while the loop waits; a cycle then checks them all (E2E, in
 :class:`bus.codec.FrameReceiver`) and keeps the newest valid force frame. Every command goes
 through the safety filter: a non-finite voltage becomes 0 V, any other is clipped to the
-drive's limit. Per cycle nothing here creates a container of its own (the command's signal
+drive's limit and to the VoltageCommand frame's range (the loader refuses a limit beyond the
+frame; this is the second line), and a command that still cannot be encoded goes out as 0 V.
+Per cycle nothing here creates a container of its own (the command's signal
 dict is reused); what python-can and the codec create per frame is theirs.
 """
 
@@ -18,6 +20,7 @@ from typing import Any
 import can
 
 from bus.codec import FrameCodec, FrameReceiver
+from bus.errors import FrameEncodeError
 from bus.frames import signal_facts
 from rtforce.core.config import Config
 from rtforce.core.runtime import LoopStatistics
@@ -54,7 +57,12 @@ class ControllerIO:
         self.bus = bus
         self.codec = codec
         self.stats = stats  # round trips are recorded into it
-        self._voltage_limit = config.drive.voltage_limit
+        frame = signal_facts("VoltageCommand", "voltage_cmd")
+        self._voltage_range = (
+            max(-config.drive.voltage_limit, frame.minimum),
+            min(config.drive.voltage_limit, frame.maximum),
+        )
+        self.unencodable = 0  # commands that could not be encoded even clipped, sent as 0 V
         self.rx = FrameReceiver(_RECEIVED, codec=codec)
         self.backlog_rx = FrameReceiver(_RECEIVED, codec=codec)  # frames queued before the start
         # frames received between two cycles, with their arrival times (preallocated: no tuple,
@@ -146,15 +154,21 @@ class ControllerIO:
 
     # ----------------------------------------------------------------- send
     def send_command(self, voltage: float, mode: int) -> int:
-        """Send one command through the safety filter (finite, within the drive's limit); its counter."""
-        limit = self._voltage_limit
+        """Send one command through the safety filter (finite, within the drive's limit and the
+        frame's range; 0 V if it still cannot be encoded); its counter."""
+        lowest, highest = self._voltage_range
         if not math.isfinite(voltage):
             voltage, mode = 0.0, MODE_SAFE
-        voltage = min(max(voltage, -limit), limit)
+        voltage = min(max(voltage, lowest), highest)
         signals = self._command_signals  # reused (the codec copies it)
         signals["voltage_cmd"] = voltage
         signals["controller_mode"] = MODE_NAMES[mode]
-        msg = self.codec.encode("VoltageCommand", signals)
+        try:
+            msg = self.codec.encode("VoltageCommand", signals)
+        except FrameEncodeError:
+            self.unencodable += 1
+            signals["voltage_cmd"], signals["controller_mode"] = 0.0, MODE_NAMES[MODE_SAFE]
+            msg = self.codec.encode("VoltageCommand", signals)
         counter = self.codec.counter_of(msg)
         self.last_command_msg = msg
         self.bus.send(msg)

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import math
 import random
@@ -499,3 +500,49 @@ def test_a_receive_queue_that_overflowed_before_the_start_is_no_loss_of_the_run(
     assert report.fault == "none" and report.cycles == 100
     assert report.frames["lost"] == 0
     assert report.frames["backlog"]["accepted"] >= 2
+
+
+# ------------------------------------------------- a limit beyond the frame
+def _beyond_the_frame() -> Config:
+    """voltage_limit 100 V, bang-bang 50 V: what the loader refuses (the frame carries 30 V),
+    built past it, as a caller constructing a Config by hand could."""
+    config = Config()
+    return dataclasses.replace(
+        config,
+        drive=dataclasses.replace(config.drive, voltage_limit=100.0),
+        hybrid=dataclasses.replace(config.hybrid, bang_bang_voltage=50.0),
+    )
+
+
+def test_a_command_beyond_the_frame_is_clipped_to_the_frames_range(wire):
+    spec, listener = wire
+    node = node_on(spec, _beyond_the_frame())
+    node.io.send_command(50.0, 1)
+    node.io.send_command(-1e9, 2)
+    assert voltages_on(listener) == [(30.0, "bang_bang_up"), (-30.0, "bang_bang_down")]
+
+
+def test_a_command_the_codec_still_refuses_goes_out_as_0_v_safe(wire, monkeypatch):
+    from bus.errors import FrameEncodeError
+
+    spec, listener = wire
+    node = node_on(spec)
+    encode = node.io.codec.encode
+
+    def refuse_nonzero(name, signals, **kwargs):
+        if name == "VoltageCommand" and signals["voltage_cmd"] != 0.0:
+            raise FrameEncodeError("VoltageCommand: refused")
+        return encode(name, signals, **kwargs)
+
+    monkeypatch.setattr(node.io.codec, "encode", refuse_nonzero)
+    node.io.send_command(5.0, 0)
+    assert voltages_on(listener) == [(0.0, "safe")] and node.io.unencodable == 1
+
+
+def test_a_run_with_a_limit_beyond_the_frame_records_its_cycles_and_ends_at_0_v(wire):
+    spec, listener = wire
+    config = _beyond_the_frame().with_values("runtime", lockstep_retry=0.005)
+    report, node, _ = run_lockstep(config, spec, config.gains.initial, duration=0.3)
+    assert report.cycles == node.loop.sample > 0
+    sent = voltages_on(listener)
+    assert all(abs(v) <= 30.0 for v, _ in sent) and sent[-1] == (0.0, "safe")
