@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from rtforce import __version__
-from rtforce.core.config import Config
+from rtforce.core.config import Config, gains_problem
 from rtforce.core.errors import UsageError
 
 __all__ = [
@@ -136,13 +136,14 @@ class CertifiedGains:
         )
 
 
-def _finite_gains(values: Any, where: str) -> tuple[float, float, float]:
+def _valid_gains(values: Any, where: str) -> tuple[float, float, float]:
     try:
         gains = tuple(float(values[name]) for name in GAIN_NAMES)
     except (KeyError, TypeError, ValueError):
         raise UsageError(f"{where}: needs numbers mass, spring, damper") from None
-    if not all(math.isfinite(g) and g > 0 for g in gains):
-        raise UsageError(f"{where}: mass, spring, damper must be finite and > 0, got {list(gains)}")
+    problem = gains_problem(gains)
+    if problem:
+        raise UsageError(f"{where}: {problem}, got {list(gains)}")
     return gains  # type: ignore[return-value]
 
 
@@ -167,11 +168,11 @@ def gains_from_file(path: str | Path) -> tuple[tuple[float, float, float], str]:
     if not isinstance(data, dict):
         raise UsageError(f"--from {path}: expected a JSON object")
     if data.get("format") == FORMAT:
-        return _finite_gains(data.get("gains"), f"--from {path}: gains"), "certified"
+        return _valid_gains(data.get("gains"), f"--from {path}: gains"), "certified"
     if isinstance(data.get("tune"), dict) and "best" in data["tune"]:
-        return _finite_gains(data["tune"]["best"], f"--from {path}: tune.best"), "hil"
+        return _valid_gains(data["tune"]["best"], f"--from {path}: tune.best"), "hil"
     if "best" in data:
-        return _finite_gains(data["best"], f"--from {path}: best"), "tune"
+        return _valid_gains(data["best"], f"--from {path}: best"), "tune"
     hint = " (a hil report has a 'tune' section only after `rtforce hil --tune`)" if "faults" in data else ""
     raise UsageError(
         f"--from {path}: no gains found: expected a `rtforce tune --json` result ('best'), a "
@@ -245,7 +246,7 @@ def load_certified(path: str | Path) -> CertifiedGains:
         or _sha256(data["certified_for"]) != data["certified_for_hash"]
     ):
         raise UsageError(f"gains {path}: certified_for does not match certified_for_hash; re-certify it")
-    gains = _finite_gains(data["gains"], f"gains {path}: gains")
+    gains = _valid_gains(data["gains"], f"gains {path}: gains")
     verdict = data["verdict"]
     if not isinstance(verdict, dict) or verdict.get("accepted") is not True:
         reason = verdict.get("reason") if isinstance(verdict, dict) else None

@@ -364,3 +364,38 @@ def test_cli_bad_gains_and_config_exit_2(tmp_path, capsys):
     bad.write_text("[gate]\ndecay_rate = 0.5\n")
     assert main(["check-gains", "--gains", "0.01,0.1,9.263", "--config", str(bad)]) == 2
     assert "decay_rate" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ('mass,spring,damper\n0.01,0.1,9.263\n1,"2,3\n1,2,3\n', 'line 3: unterminated quoted field'),
+        ('mass,spring,damper\n"1"x,2,3\n', "line 2: malformed CSV"),
+        ("mass,spring,damper\n1e308,1e308,1e308\n", "line 2: M = 1e+308 is outside [0.01, 20]"),
+        ("mass,spring,damper\n0.01,0.1,9.263\n" + "1" * 70000 + "\n", "line 3: longer than 65,536"),
+    ],
+)
+def test_cli_csv_is_parsed_strictly(tmp_path, capsys, content, message):
+    path = tmp_path / "gains.csv"
+    path.write_text(content)
+    assert main(["check-gains", "--csv", str(path), "--no-cross-check"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and message in captured.err and captured.err.count("\n") == 1
+
+
+def test_cli_csv_with_a_bom_is_read(tmp_path, capsys):
+    path = tmp_path / "gains.csv"
+    path.write_bytes(b"\xef\xbb\xbfmass,spring,damper\n0.01,0.1,9.263\n")
+    assert main(["check-gains", "--csv", str(path), "--json", "--no-cross-check"]) == 0
+    assert json.loads(capsys.readouterr().out)["accepted"] is True
+
+
+def test_cli_csv_is_streamed_row_by_row(monkeypatch, capsys):
+    """A bad row on stdin comes after the verdicts of the rows before it: nothing read ahead."""
+    import sys
+
+    lines = ["mass,spring,damper\n", "0.01,0.1,9.263\n", "0.01,0.1,9.263\n", "1,x,3\n"]
+    monkeypatch.setattr(sys, "stdin", io.StringIO("".join(lines)))
+    assert main(["check-gains", "--csv", "-", "--json", "--no-cross-check"]) == 2
+    captured = capsys.readouterr()
+    assert len(captured.out.splitlines()) == 2 and "<stdin> line 4: spring is not a number" in captured.err

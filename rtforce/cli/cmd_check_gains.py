@@ -5,7 +5,10 @@
 
 Exit codes: single gains: 0 accepted, 1 rejected; batch (``--csv``): 0 once every row has a verdict,
 accepted or not (the verdicts are the output). Bad input (missing file, missing columns, a value
-that is not a finite number > 0): one line on stderr, exit 2.
+that is not a finite number > 0 or outside the gains' bounds, an unterminated quote): one line on
+stderr, exit 2. The CSV is read strictly and row by row (UTF-8, with or without a BOM), never
+held whole: a file is checked to its end before the first verdict; on stdin a bad row ends the
+batch there, after the verdicts of the rows before it.
 
 The batch form reads the columns ``mass``, ``spring`` and ``damper`` (others are ignored; ``-``
 reads stdin) and writes one verdict per row to stdout: CSV by default, JSON lines with ``--json``.
@@ -18,20 +21,25 @@ k_env_range`` (docs/stability.md, section 11); the result names the interval (``
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import io
 import json
 import math
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TextIO
 
 from rtforce.cli.common import add_config_argument, config_from_args, parse_gains, progress
+from rtforce.core.config import gains_problem
 from rtforce.core.errors import UsageError
 
 __all__ = ["register"]
 
 GAIN_COLUMNS = ("mass", "spring", "damper")
 INTERVAL_COLUMNS = ("k_lo", "k_hi")
+MAX_CSV_LINE = 65536  # characters of one CSV line
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -71,8 +79,7 @@ def _run(args: argparse.Namespace) -> int:
         rows = None
     else:
         gains = None
-        rows = _read_rows(args.csv)  # all rows are validated before the first verdict is printed
-        rows = [_row_interval(row, interval, config, args.csv) for row in rows]
+        rows = _checked_rows(args.csv, interval, config)
 
     progress("check-gains", "loading the stability gate (cvxpy)...")
     from rtforce.stability.gate import StabilityGate
@@ -105,6 +112,15 @@ def _run(args: argparse.Namespace) -> int:
     if writer is None and not args.json:
         sys.stdout.write(",".join(_csv_columns(None)) + "\n")
     return 0
+
+
+def _checked_rows(path: str, interval, config) -> Iterator[tuple]:
+    """(M, K, B, interval or None) per CSV row, streamed. A file is read twice, row by row:
+    once to check every row before the first verdict, once for the verdicts (stdin, once)."""
+    if path != "-":
+        for row in _read_rows(path):
+            _row_interval(row, interval, config, path)
+    return (_row_interval(row, interval, config, path) for row in _read_rows(path))
 
 
 def _row_interval(row, interval, config, name: str):
@@ -156,58 +172,115 @@ def _csv_columns(payload: dict | None) -> list[str]:
     return list(GAIN_COLUMNS) + [key for key in keys if key not in GAIN_COLUMNS]
 
 
-def _read_rows(path: str) -> list[tuple]:
-    if path == "-":
-        return list(_parse_csv(sys.stdin, "<stdin>"))
+def _read_rows(path: str) -> Iterator[tuple]:
+    """The CSV's rows, one at a time (the file is never held whole): (M, K, B, bounds, line).
+
+    The file is opened and its header checked now; each row is read and checked when the
+    iterator reaches it."""
+    name = "<stdin>" if path == "-" else path
+    handle = _open_csv(path)
     try:
-        with Path(path).open(newline="", encoding="utf-8") as handle:
-            return list(_parse_csv(handle, path))
+        reader = csv.reader(_bounded_lines(handle, name), skipinitialspace=True, strict=True)
+        columns = _read_header(reader, name)
+    except BaseException:
+        if path != "-":
+            handle.close()
+        raise
+    return _rows(handle, reader, columns, name)
+
+
+def _open_csv(path: str) -> TextIO:
+    if path == "-":
+        stdin = getattr(sys.stdin, "buffer", None)
+        return io.TextIOWrapper(stdin, encoding="utf-8-sig", newline="") if stdin else sys.stdin
+    try:
+        return Path(path).open(newline="", encoding="utf-8-sig")  # _rows closes it
     except FileNotFoundError:
         raise UsageError(f"--csv: no such file: {path}") from None
     except IsADirectoryError:
         raise UsageError(f"--csv: is a directory: {path}") from None
-    except UnicodeDecodeError:
-        raise UsageError(f"--csv: {path} is not UTF-8 text") from None
     except OSError as err:
         raise UsageError(f"--csv: cannot read {path}: {err.strerror}") from None
 
 
-def _parse_csv(handle, name: str) -> Iterator[tuple]:
-    """(M, K, B, (k_lo, k_hi) or None, line) per row; k_lo,k_hi are optional columns, both or none."""
+def _bounded_lines(handle: TextIO, name: str) -> Iterator[str]:
+    """The handle's lines, each at most MAX_CSV_LINE characters (a file with no line breaks
+    would otherwise be read whole)."""
+    number = 0
     try:
-        reader = csv.DictReader(handle, skipinitialspace=True)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in GAIN_COLUMNS if c not in header]
-        if missing:
-            found = ",".join(header) if header else "nothing (empty file)"
-            raise UsageError(
-                f"--csv: {name}: needs columns mass,spring,damper; missing {','.join(missing)}; found {found}"
-            )
-        reader.fieldnames = header
-        with_interval = [c for c in INTERVAL_COLUMNS if c in header]
-        if len(with_interval) == 1:
-            raise UsageError(f"--csv: {name}: has column {with_interval[0]} but not the other of k_lo,k_hi")
-        for line, row in enumerate(reader, start=2):
-            values = []
-            for column in GAIN_COLUMNS:
-                text = row.get(column)
-                try:
-                    value = float((text or "").strip())
-                except ValueError:
-                    raise UsageError(
-                        f"--csv: {name} line {line}: {column} is not a number: {text!r}"
-                    ) from None
-                if not (math.isfinite(value) and value > 0):
-                    raise UsageError(
-                        f"--csv: {name} line {line}: {column} must be finite and > 0, got {text!r}"
-                    )
-                values.append(value)
-            bounds = None
-            if with_interval:
-                bounds = tuple(_bound(row.get(c), c, name, line) for c in INTERVAL_COLUMNS)
-            yield (*values, bounds, line)
+        while line := handle.readline(MAX_CSV_LINE + 1):
+            number += 1
+            if len(line) > MAX_CSV_LINE and not line.endswith("\n"):
+                raise UsageError(f"--csv: {name} line {number}: longer than {MAX_CSV_LINE:,} characters")
+            yield line
+    except UnicodeDecodeError:
+        raise UsageError(f"--csv: {name} line {number + 1}: not UTF-8 text") from None
+    except OSError as err:
+        raise UsageError(f"--csv: cannot read {name}: {err.strerror}") from None
+
+
+def _read_header(reader, name: str) -> dict[str, int]:
+    """The gain columns (and k_lo, k_hi when present) -> their index; UsageError when missing."""
+    header = [h.strip() for h in (_next_record(reader, name) or [])]
+    if header:
+        header[0] = header[0].removeprefix("\ufeff")  # a BOM the decoder did not take (stdin)
+    missing = [c for c in GAIN_COLUMNS if c not in header]
+    if missing:
+        found = ",".join(header) if header else "nothing (empty file)"
+        raise UsageError(
+            f"--csv: {name}: needs columns mass,spring,damper; missing {','.join(missing)}; found {found}"
+        )
+    with_interval = [c for c in INTERVAL_COLUMNS if c in header]
+    if len(with_interval) == 1:
+        raise UsageError(f"--csv: {name}: has column {with_interval[0]} but not the other of k_lo,k_hi")
+    return {column: header.index(column) for column in (*GAIN_COLUMNS, *with_interval)}
+
+
+def _rows(handle: TextIO, reader, columns: dict[str, int], name: str) -> Iterator[tuple]:
+    """(M, K, B, (k_lo, k_hi) or None, line) per row; an unterminated quote is an error naming
+    the line its record starts on. Closes ``handle`` at the end."""
+    with_interval = [c for c in INTERVAL_COLUMNS if c in columns]
+    with contextlib.nullcontext() if name == "<stdin>" else handle:
+        while True:
+            line = reader.line_num + 1
+            record = _next_record(reader, name)
+            if record is None:
+                return
+            if not record:  # a blank line
+                continue
+            row = {column: record[i] if i < len(record) else None for column, i in columns.items()}
+            yield _row_values(row, with_interval, name, line)
+
+
+def _next_record(reader, name: str) -> list[str] | None:
+    line = reader.line_num + 1
+    try:
+        return next(reader)
+    except StopIteration:
+        return None
     except csv.Error as err:
-        raise UsageError(f"--csv: {name}: malformed CSV: {err}") from None
+        problem = "unterminated quoted field" if "end of data" in str(err) else f"malformed CSV: {err}"
+        raise UsageError(f"--csv: {name} line {line}: {problem}") from None
+
+
+def _row_values(row: dict[str, str | None], with_interval: list[str], name: str, line: int) -> tuple:
+    values = []
+    for column in GAIN_COLUMNS:
+        text = row.get(column)
+        try:
+            value = float((text or "").strip())
+        except ValueError:
+            raise UsageError(f"--csv: {name} line {line}: {column} is not a number: {text!r}") from None
+        if not (math.isfinite(value) and value > 0):
+            raise UsageError(f"--csv: {name} line {line}: {column} must be finite and > 0, got {text!r}")
+        values.append(value)
+    problem = gains_problem(tuple(values))
+    if problem:
+        raise UsageError(f"--csv: {name} line {line}: {problem}")
+    bounds = None
+    if with_interval:
+        bounds = tuple(_bound(row.get(c), c, name, line) for c in INTERVAL_COLUMNS)
+    return (*values, bounds, line)
 
 
 def _bound(text: str | None, column: str, name: str, line: int) -> float:

@@ -9,7 +9,7 @@ import argparse
 import math
 import sys
 
-from rtforce.core.config import Config, load_config
+from rtforce.core.config import Config, gains_problem, load_config
 from rtforce.core.errors import UsageError
 from rtforce.core.node_io import check_output_file
 
@@ -31,23 +31,29 @@ MAX_DURATION_S = 3600.0
 _PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff", ".webp")
 
 
-def parse_gains(text: str) -> tuple[float, float, float]:
-    """'M,K,B' -> three finite positive floats, or UsageError."""
+def parse_gains(text: str, option: str = "--gains") -> tuple[float, float, float]:
+    """'M,K,B' -> three finite positive floats within GAIN_BOUNDS, or UsageError."""
     parts = text.split(",")
     try:
         values = tuple(float(p) for p in parts)
     except ValueError:
-        raise UsageError(f"--gains: expected M,K,B as three numbers, got {text!r}") from None
+        raise UsageError(f"{option}: expected M,K,B as three numbers, got {text!r}") from None
     if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values):
-        raise UsageError(f"--gains: expected M,K,B as three finite numbers > 0, got {text!r}")
+        raise UsageError(f"{option}: expected M,K,B as three finite numbers > 0, got {text!r}")
+    problem = gains_problem(values)
+    if problem:
+        raise UsageError(f"{option}: {problem}")
     return values  # type: ignore[return-value]
 
 
 def check_gains(gains: tuple[float, float, float], config: Config, option: str = "--gains") -> None:
-    """Gains whose impedance filter is finite at the loop rate, or UsageError (1e-300 is a
-    number > 0, but no filter: the law would only ever command 0 V)."""
+    """Gains within GAIN_BOUNDS whose impedance filter is finite at the loop rate, or UsageError
+    (a filter that is not finite would only ever command 0 V)."""
     from rtforce.laws import impedance_coefficients
 
+    problem = gains_problem(gains)
+    if problem:
+        raise UsageError(f"{option}: {problem}")
     coefficients = impedance_coefficients(*gains, config.loop.ts)
     if not all(math.isfinite(c) for c in coefficients):
         raise UsageError(
