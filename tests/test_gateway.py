@@ -457,3 +457,63 @@ print("ok")
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+# --- bounded gains, unsafe configurations ---------------------------------------------------------
+
+
+def test_a_certificate_for_gains_beyond_their_bounds_is_refused(certified, tmp_path, capsys):
+    """A hand-made file with intact hashes for gains 1e308 (the gate once certified them)."""
+    from rtforce.certify import _sha256
+
+    data = json.loads(certified.read_text())
+    huge = {"mass": 1e308, "spring": 1e308, "damper": 1e308}
+    data["gains"] = huge
+    data["verdict"].update(huge)
+    data["hash"] = _sha256({k: v for k, v in data.items() if k != "hash"})
+    (tmp_path / "gains.json").write_text(json.dumps(data))
+    with pytest.raises(UsageError, match=r"M = 1e\+308 is outside \[0.01, 20\]"):
+        load_certified(tmp_path / "gains.json")
+    line = _refusal(["gateway", "--check", "--config", str(_gateway_toml(tmp_path))], capsys)
+    assert "outside [0.01, 20]" in line
+
+
+UNSAFE = [
+    ("[hybrid]\nenabled = false\n", "[hybrid] enabled = false"),
+    ("[drive]\nvoltage_limit = 24.0\n", "voltage_limit = 24 V: beyond the drive's rating"),
+    ("[safety]\nforce_limit = 838.8607\n", "[safety] force_limit = 838.861 N: no limit"),
+    ("[safety]\nband_excursion = 0.0\n", "[safety] band_excursion = 0"),
+    ("[safety]\ncomm_quality_min = 0.0\n", "[safety] comm_quality_min = 0"),
+    ("[runtime]\nforce_timeout_periods = 1000\n", "[runtime] force_timeout_periods = 1000: 1000 ms"),
+    ("[firmware]\nwatchdog_periods = 200\n", "[firmware] watchdog_periods = 200: 200 ms"),
+]
+
+
+@pytest.mark.parametrize("extra, named", UNSAFE, ids=[named.split(" =")[0] for _, named in UNSAFE])
+def test_gateway_check_refuses_an_unsafe_configuration_naming_it(tmp_path, capsys, extra, named):
+    config = _gateway_toml(tmp_path, extra=extra)
+    line = _refusal(["gateway", "--check", "--config", str(config)], capsys)
+    assert "unsafe configuration: " in line and named in line and "--allow-unsafe" in line
+
+
+def test_allow_unsafe_goes_on_and_the_status_lists_what_is_unsafe(tmp_path, capsys):
+    from rtforce.gateway.service import Gateway
+
+    extra = "[hybrid]\nenabled = false\n[safety]\nband_excursion = 0.0\n"
+    config_path = _gateway_toml(tmp_path, extra=extra)
+    line = _refusal(["gateway", "--check", "--allow-unsafe", "--config", str(config_path)], capsys)
+    assert "gains" in line  # past the safety check: the next one (no gains file here) refuses
+    config = load_config(config_path)
+    status = Gateway(config, config_path, allow_unsafe=True, progress=lambda _: None)._status()
+    assert [item.split(":")[0] for item in status["unsafe"]] == [
+        "[hybrid] enabled = false",
+        "[safety] band_excursion = 0",
+    ]
+    assert Gateway(Config(), progress=lambda _: None)._status()["unsafe"] == []
+
+
+def test_the_defaults_and_the_shipped_gateway_configuration_are_safe():
+    from rtforce.gateway.unsafe import unsafe_settings
+
+    assert unsafe_settings(Config()) == []
+    assert unsafe_settings(load_config(DEPLOY / "etc" / "gateway.toml")) == []

@@ -131,8 +131,10 @@ def _run(tmp_path: Path, bus: str, rate: float, gains: str, *, supervisor: bool 
             [sys.executable, "-m", "firmware_model", "--bus", spec, "--config", str(config)],
             stdin=subprocess.DEVNULL,
         )
+        # VM_TOLERANT turns safety stops off: the gateway runs it only when told so
+        unsafe = [] if spec.startswith("remote:") else ["--allow-unsafe"]
         gateway = subprocess.Popen(
-            [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config)],
+            [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config), *unsafe],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             stdin=subprocess.DEVNULL,
         )  # fmt: skip
@@ -224,6 +226,7 @@ def test_gateway_runs_and_stops_into_the_safe_state_on_sigterm(tmp_path, bus, ra
         assert status is not None, err
         for check in (
             "config:",
+            "safety:",
             "gains:",
             "bus:",
             "bit rate:",
@@ -234,6 +237,9 @@ def test_gateway_runs_and_stops_into_the_safe_state_on_sigterm(tmp_path, bus, ra
             assert f"rtforce gateway: {check}" in out, out + err
         if bus != "hub":
             assert "bit rate: not reported (vcan has no bit rate)" in out
+            assert "safety: UNSAFE, allowed by --allow-unsafe" in out and status["unsafe"]
+        else:
+            assert status["unsafe"] == []
         assert status["gains"]["damper"] == float(gains.split(",")[2]) and status["rate_hz"] == rate
         # the test saw "running" at its first poll of the status file, which the gateway writes every
         # STATUS_INTERVAL s: the uptime in the last file written may trail the test's RUN_S by that much
@@ -282,7 +288,7 @@ def test_gateway_check_runs_every_check_and_leaves_no_status_file(tmp_path):
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     names = [line.split(":")[1].strip() for line in lines[:-1]]
-    assert names == ["config", "gains", "bus", "bit rate", "gate re-check", "outputs", "real time"]
+    assert names == ["config", "safety", "gains", "bus", "bit rate", "gate re-check", "outputs", "real time"]
     assert lines[-1] == "rtforce gateway: all start-up checks passed"
     assert not (tmp_path / "run" / "status.json").exists() and not (tmp_path / "logs" / "bus.log").exists()
 

@@ -1,11 +1,13 @@
 """``rtforce gateway``: the controller as a service on the configured CAN bus (docs/deployment.md).
 
-    rtforce gateway --config FILE [--check] [--dbc PATH]
+    rtforce gateway --config FILE [--check] [--allow-unsafe] [--dbc PATH]
 
 Exit codes: 0 stopped by SIGTERM/SIGINT in the safe state (``--check``: every check passed);
 1 the controller stopped on a fault, in the safe state; 2 refused to start (one line on stderr:
-invalid configuration, missing or down bus, wrong bit rate, uncertified gains or gains certified
-for another configuration, outputs not writable, real time refused under ``require_rt``).
+invalid configuration, an unsafe one without ``--allow-unsafe`` (a protection off, a limit
+beyond the drive's rating: :mod:`rtforce.gateway.unsafe`), missing or down bus, wrong bit rate,
+uncertified gains or gains certified for another configuration, outputs not writable, real time
+refused under ``require_rt``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--config", metavar="FILE", required=True, help="TOML configuration with [gateway]")
     parser.add_argument("--check", action="store_true", help="run the start-up checks only, then exit")
+    parser.add_argument(
+        "--allow-unsafe",
+        action="store_true",
+        help="run a configuration with a protection off or a limit beyond the drive's rating "
+        "(listed in the status file as 'unsafe') instead of refusing it",
+    )
     parser.add_argument("--dbc", metavar="PATH", help="frame definitions (default: bus/rtforce.dbc)")
     parser.set_defaults(handler=_run)
 
@@ -44,7 +52,7 @@ def _run(args: argparse.Namespace) -> int:
             FrameCodec(args.dbc)
         except BusError as err:
             raise UsageError(f"--dbc: {err}") from err
-    gateway = Gateway(config, args.config, dbc=args.dbc)
+    gateway = Gateway(config, args.config, dbc=args.dbc, allow_unsafe=args.allow_unsafe)
     if not args.check:
         return gateway.run()
     try:

@@ -77,7 +77,7 @@ def _wire(facts: SignalFacts, frame: str, lo: float | None = None, *, open_lo: b
 def gains_problem(gains: tuple[float, ...]) -> str | None:
     """Why ``(M, K, B)`` are no gains the controller may run (finite, > 0, within GAIN_BOUNDS), or None."""
     if len(gains) != 3 or not all(isinstance(g, float | int) and math.isfinite(g) and g > 0 for g in gains):
-        return "M, K, B must be three finite numbers > 0"
+        return "M, K, B must be finite and > 0"
     for name, value, (lo, hi) in zip(_GAIN_NAMES, gains, GAIN_BOUNDS, strict=True):
         if not lo <= value <= hi:
             return f"{name} = {value:g} is outside [{lo:g}, {hi:g}] (the ControllerTelemetry frame's range)"
@@ -196,6 +196,11 @@ class DriveConfig:
         12.0,
         _wire(_COMMAND_FRAME, "VoltageCommand", 0.0, open_lo=True),
         "+-V at the drive (V); at most the VoltageCommand frame's range",
+    )
+    rated_voltage: float = _spec(
+        12.0,
+        _wire(_COMMAND_FRAME, "VoltageCommand", 0.0, open_lo=True),
+        "the drive's rated voltage (V); rtforce gateway calls a voltage_limit above it unsafe",
     )
     slew_rate: float = _spec(0.0, _range(0.0), "max voltage change (V/s); 0 = unlimited")
     command_resolution: float = _spec(

@@ -6,10 +6,12 @@ own interpreter and GIL, real-time set-up, never cvxpy). The service's states an
 between them are :mod:`rtforce.gateway.lifecycle`'s. No plant emulator: the drive is on the bus.
 
 Start-up, in order, each check printing one line or refusing with one clear message (exit 2):
-configuration, certified gains file (intact, certified for this configuration), bus present and
-up, bit rate, the stability gate re-run on the gains (in a one-shot process, so cvxpy never stays
-in the service), log folder and status file writable, real time (the controller reports what
-:func:`realtime_section` achieved; refused only under ``[gateway] require_rt``).
+configuration, safety (no protection off, no limit beyond the drive's rating, unless
+``--allow-unsafe``: :mod:`rtforce.gateway.unsafe`), certified gains file (intact, certified for
+this configuration), bus present and up, bit rate, the stability gate re-run on the gains (in a
+one-shot process, so cvxpy never stays in the service), log folder and status file writable,
+real time (the controller reports what :func:`realtime_section` achieved; refused only under
+``[gateway] require_rt``).
 
 Running: the controller follows the reference profile with the certified gains and sends its
 heartbeat (ControllerStatus) and telemetry at ``[runtime] heartbeat_hz``; this process logs every
@@ -49,6 +51,7 @@ from rtforce.gateway.checks import check_bitrate, check_socketcan_up
 from rtforce.gateway.lifecycle import Lifecycle, State
 from rtforce.gateway.monitor import BusMonitor
 from rtforce.gateway.status import write_status
+from rtforce.gateway.unsafe import unsafe_settings
 from rtforce.gateway.windows import WindowPlanner
 from rtforce.protocol import ControllerReport, Go, NotStarted, Ready, RealtimeSetup, Refused, Stop
 
@@ -133,8 +136,13 @@ class Gateway:
         *,
         dbc: str | None = None,
         progress: Progress | None = None,
+        allow_unsafe: bool = False,
     ) -> None:
+        """``allow_unsafe``: run a configuration :func:`unsafe_settings` objects to (listed in the
+        status file as ``unsafe``) instead of refusing it."""
         self.config = config
+        self.allow_unsafe = allow_unsafe
+        self.unsafe = unsafe_settings(config)
         self.paths = resolve_paths(config, config_path)
         self.dbc = dbc
         self.progress = progress or (lambda line: print(f"rtforce gateway: {line}", flush=True))
@@ -171,6 +179,7 @@ class Gateway:
     def _static_checks(self) -> None:
         """The quick ones: configuration, gains file, bus; opens the service's bus connection."""
         self.spec = self._check_config()
+        self._check_safety()
         self.cert = load_certified(self.paths.gains_file)
         self.cert.check_for(self.config)
         mass, spring, damper = self.cert.gains
@@ -210,6 +219,18 @@ class Gateway:
             )
         self._passed("config", f"{where}: valid; bus {spec}, {self.config.loop.rate_hz:g} Hz")
         return spec
+
+    def _check_safety(self) -> None:
+        """Protections on and limits within the drive's rating, unless --allow-unsafe."""
+        if not self.unsafe:
+            self._passed("safety", "hybrid layer on, limits within the drive's rating, every safety stop on")
+        elif not self.allow_unsafe:
+            raise UsageError(
+                f"unsafe configuration: {'; '.join(self.unsafe)} (--allow-unsafe runs it anyway, "
+                "and the status file lists it)"
+            )
+        else:
+            self._passed("safety", f"UNSAFE, allowed by --allow-unsafe: {'; '.join(self.unsafe)}")
 
     def _check_bus(self, spec: BusSpec) -> can.BusABC:
         gateway = self.config.gateway
@@ -278,6 +299,7 @@ class Gateway:
             "config": str(self.paths.config) if self.paths.config else None,
             "bus": str(self.spec) if self.spec else self.config.gateway.bus,
             "rate_hz": self.config.loop.rate_hz,
+            "unsafe": self.unsafe if self.allow_unsafe else [],
             "cycles": heartbeat["cycle_count"] if heartbeat else 0,
             "gains": None
             if cert is None
