@@ -177,8 +177,9 @@ def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
     """Open the bus named by ``spec``; extra keyword arguments go to python-can.
 
     For ``remote:`` buses, ``connect_timeout`` (seconds) bounds the connection.
-    Raises :class:`BusSpecError` for a bad spec, :class:`BusUnavailableError` when the
-    bus cannot be opened or reached.
+    Raises :class:`BusSpecError` for a bad spec (also one the interface's constructor refuses,
+    e.g. ``socketcand:HOST`` without its port), :class:`BusUnavailableError` when the bus
+    cannot be opened or reached.
     """
     bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
     if bus_spec.interface == AUTO:
@@ -193,6 +194,10 @@ def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
         return can.Bus(interface=bus_spec.interface, channel=bus_spec.channel, **kwargs)
     except (can.CanError, OSError, ImportError) as exc:
         raise BusUnavailableError(f"cannot open {bus_spec}: {exc}{_hint(bus_spec)}") from exc
+    except (TypeError, ValueError) as exc:  # an interface that needs more than INTERFACE:CHANNEL
+        raise BusSpecError(
+            f"cannot open {bus_spec}: the {bus_spec.interface} interface refuses it: {exc}"
+        ) from exc
 
 
 def _hint(bus_spec: BusSpec) -> str:

@@ -118,6 +118,7 @@ CASES = [
     (["plant"], "required: --bus"),
     (["plant", "--bus", "nosuch:x"], "unknown interface"),
     (["plant", "--bus", "udp_multicast:x"], "udp_multicast"),
+    (["plant", "--bus", "socketcand:127.0.0.1"], "the socketcand interface refuses it"),
     (["plant", "--bus", "remote:ws://10.0.0.1:1/"], "not a loopback address"),
     (["plant", *VB, "--dbc", "/nonexistent.dbc"], "DBC file not found"),
     (["plant", *VB, "--faults", "drop=2"], "fault spec item 'drop=2'"),

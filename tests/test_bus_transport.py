@@ -573,3 +573,23 @@ def test_candump_log_format(tmp_path: Path) -> None:
 def test_unknown_log_suffix_is_refused(tmp_path: Path, name: str) -> None:
     with pytest.raises(BusSpecError, match=r"\.log"):
         open_bus_log(tmp_path / name)
+
+
+@pytest.mark.parametrize(
+    ("raised", "expected"),
+    [
+        (TypeError("__init__() missing 2 required positional arguments: 'host' and 'port'"), BusSpecError),
+        (ValueError("bad channel"), BusSpecError),
+        (OSError(19, "No such device"), BusUnavailableError),
+        (can.CanError("controller gone"), BusUnavailableError),
+    ],
+    ids=["TypeError", "ValueError", "OSError", "CanError"],
+)
+def test_an_interface_that_fails_to_open_raises_a_bus_error_from_it(monkeypatch, raised, expected) -> None:
+    def refuse(**_kwargs):
+        raise raised
+
+    monkeypatch.setattr(can, "Bus", refuse)
+    with pytest.raises(expected, match=r"cannot open socketcand:127\.0\.0\.1: ") as caught:
+        open_bus("socketcand:127.0.0.1")
+    assert caught.value.__cause__ is raised
