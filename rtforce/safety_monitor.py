@@ -117,7 +117,8 @@ class SafetyMonitor:
     """The per-cycle checks of one controller run (see the module's docstring)."""
 
     def __init__(self, config: Config, *, force_per_volt: float, command_step: float) -> None:
-        """``force_per_volt``: the nominal force change per sample under 1 V (N/V);
+        """``force_per_volt``: the least force change per sample under 1 V (N/V), at the softest
+        spring the controller allows for (the stuck-sensor check must not trip on a soft one);
         ``command_step``: the voltage command's resolution on the wire (V)."""
         safety = config.safety
         self._force_limit = safety.force_limit
