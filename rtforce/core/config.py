@@ -192,15 +192,19 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class SensorConfig:
-    force_noise_std: float = _spec(0.0, _range(0.0), "force sensor noise, standard deviation (N)")
+    force_noise_std: float = _spec(
+        0.0,
+        _wire(_FORCE_FRAME, "ForceMeasurement", 0.0),
+        "force sensor noise, standard deviation (N); at most the ForceMeasurement frame's range",
+    )
     force_resolution: float = _spec(
         _FORCE_FRAME.scale,
-        _range(0.0),
+        _wire(_FORCE_FRAME, "ForceMeasurement", 0.0),
         "force quantization step (N); 0 = none; default: the ForceMeasurement frame's step",
     )
     position_resolution: float = _spec(
         _POSITION_FRAME.scale,
-        _range(0.0),
+        _wire(_POSITION_FRAME, "ForceMeasurement", 0.0),
         "encoder quantization step (rad); default: the ForceMeasurement frame's step",
     )
     seed: int = _spec(0, _range(0), "seed of the sensor noise")
@@ -221,7 +225,7 @@ class DriveConfig:
     slew_rate: float = _spec(0.0, _range(0.0), "max voltage change (V/s); 0 = unlimited")
     command_resolution: float = _spec(
         _COMMAND_FRAME.scale,
-        _range(0.0),
+        _wire(_COMMAND_FRAME, "VoltageCommand", 0.0),
         "voltage command quantization (V); 0 = none; default: the VoltageCommand frame's step",
     )
 
