@@ -62,12 +62,14 @@ def _range(lo: float | None = None, hi: float | None = None, *, open_lo: bool = 
 
 
 def _wire(facts: SignalFacts, frame: str, lo: float | None = None, *, open_lo: bool = False) -> Check:
-    """A range check whose upper bound is what ``frame`` carries: the problem names the frame's range."""
-    in_range = _range(lo, facts.maximum, open_lo=open_lo)
+    """A range check whose upper bound is the largest magnitude ``frame`` carries both ways (the
+    values it bounds are +- limits or steps); the problem names the frame's range."""
+    reach = min(facts.maximum, -facts.minimum) if facts.minimum < 0 else facts.maximum
+    in_range = _range(lo, reach, open_lo=open_lo)
 
     def check(value: Any) -> str | None:
         problem = in_range(value)
-        if problem and isinstance(value, float) and math.isfinite(value) and value > facts.maximum:
+        if problem and isinstance(value, float) and math.isfinite(value) and value > reach:
             return f"{problem} (the {frame} frame carries {facts.minimum:g}..{facts.maximum:g} {facts.unit})"
         return problem
 
