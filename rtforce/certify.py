@@ -3,8 +3,8 @@
 ``rtforce certify`` writes it; ``rtforce gateway`` refuses gains that do not come in one. The file
 holds the gains, the stability gate's verdict, with ``--k-env-range`` the interval certificate
 (``certified_interval``: the gate's verdict for every k_env in [k_lo, k_hi]), what they were
-certified for (the parts of the configuration the gate's model depends on: rate, plant model, the assumed k_env ([model]), PI gains, the
-gate's thresholds and solvers) and two SHA-256 hashes:
+certified for (the parts of the configuration the gate's model depends on: rate, plant model,
+the assumed k_env ([model]), PI gains, the gate's thresholds and solvers) and two SHA-256 hashes:
 
 - ``certified_for_hash``: of ``certified_for`` alone. The gateway computes it from its own
   configuration; a different value means "certified for another configuration", and

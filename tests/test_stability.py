@@ -369,7 +369,7 @@ def test_cli_bad_gains_and_config_exit_2(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("content", "message"),
     [
-        ('mass,spring,damper\n0.01,0.1,9.263\n1,"2,3\n1,2,3\n', 'line 3: unterminated quoted field'),
+        ('mass,spring,damper\n0.01,0.1,9.263\n1,"2,3\n1,2,3\n', "line 3: unterminated quoted field"),
         ('mass,spring,damper\n"1"x,2,3\n', "line 2: malformed CSV"),
         ("mass,spring,damper\n1e308,1e308,1e308\n", "line 2: M = 1e+308 is outside [0.01, 20]"),
         ("mass,spring,damper\n0.01,0.1,9.263\n" + "1" * 70000 + "\n", "line 3: longer than 65,536"),
