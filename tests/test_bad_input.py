@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import typing
 from pathlib import Path
@@ -27,7 +28,11 @@ def files(tmp_path_factory) -> dict[str, str]:
     (d / "binary.toml").write_bytes(b"\xff\xfe\x00")
     (d / "columns.csv").write_text("a,b\n1,2\n")
     (d / "number.csv").write_text("mass,spring,damper\n1,x,3\n")
+    os.mkfifo(d / "fifo.toml")
+    (d / "wide.toml").write_text("[drive]\nvoltage_limit = 100\n[hybrid]\nbang_bang_voltage = 50\n")
     return {
+        "fifo": str(d / "fifo.toml"),
+        "wide": str(d / "wide.toml"),
         "dir": str(d),
         "file": str(d / "file.txt"),
         "under_file": str(d / "file.txt" / "x.json"),
@@ -52,7 +57,11 @@ CASES = [
     (["simulate", "--gains", "1,2"], "three finite numbers > 0"),
     (["simulate", "--gains", "0,1,1"], "three finite numbers > 0"),
     (["simulate", "--gains", "nan,1,1"], "three finite numbers > 0"),
-    (["simulate", "--gains", "1e-300,1,1"], "no finite impedance filter"),
+    (["simulate", "--gains", "1e-300,1,1"], "M = 1e-300 is outside [0.01, 20]"),
+    (["simulate", "--gains", "1e308,1e308,1e308"], "M = 1e+308 is outside [0.01, 20]"),
+    (["simulate", "--gains", "0.01,0.1,701"], "B = 701 is outside [1, 700]"),
+    (["check-gains", "--gains", "1e308,1e308,1e308"], "outside [0.01, 20]"),
+    (["certify", "--gains", "1e308,1e308,1e308", "--out", "{dir}/g.json"], "outside [0.01, 20]"),
     (["simulate", *G, "--duration", "-1"], "finite number > 0"),
     (["simulate", *G, "--duration", "0"], "finite number > 0"),
     (["simulate", *G, "--duration", "nan"], "finite number > 0"),
@@ -63,6 +72,11 @@ CASES = [
     (["simulate", *G, "--config", "{binary}"], "cannot read"),
     (["simulate", *G, "--config", "{dir}"], "cannot read"),
     (["simulate", *G, "--config", "{bad_value}"], "[pso] particles"),
+    (["simulate", *G, "--config", "{fifo}"], "not a regular file"),
+    (["simulate", *G, "--config", "/dev/zero"], "not a regular file"),
+    (["simulate", *G, "--config", "{wide}"], "[drive] voltage_limit: must be <= 30.0"),
+    (["hil", "--config", "{wide}"], "the VoltageCommand frame carries -30..30 V"),
+    (["gateway", "--check", "--config", "{fifo}"], "not a regular file"),
     (["simulate", *G, "--json", "{under_file}"], "not a folder"),
     (["simulate", *G, "--json", "{dir}"], "is a folder"),
     (["simulate", *G, "--plot", "{under_file}.png"], "not a folder"),
@@ -104,6 +118,7 @@ CASES = [
     (["plant"], "required: --bus"),
     (["plant", "--bus", "nosuch:x"], "unknown interface"),
     (["plant", "--bus", "udp_multicast:x"], "udp_multicast"),
+    (["plant", "--bus", "socketcand:127.0.0.1"], "the socketcand interface refuses it"),
     (["plant", "--bus", "remote:ws://10.0.0.1:1/"], "not a loopback address"),
     (["plant", *VB, "--dbc", "/nonexistent.dbc"], "DBC file not found"),
     (["plant", *VB, "--faults", "drop=2"], "fault spec item 'drop=2'"),
@@ -129,7 +144,7 @@ CASES = [
     (["hil", "--seed", "-1"], "--seed must be >= 0"),
     (["hil", "--seed", "x"], "invalid int value"),
     (["hil", "--gains", "0,0,0"], "three finite numbers"),
-    (["hil", "--gains", "1e-300,1,1"], "no finite impedance filter"),
+    (["hil", "--gains", "1e-300,1,1"], "outside [0.01, 20]"),
     (["hil", "--report", "{file}"], "a file of that name exists"),
     (["hil", "--report", "{under_file}"], "cannot create"),
     (["hil", "--faults", "drop=x"], "--faults: fault spec item 'drop=x'"),
