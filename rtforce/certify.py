@@ -3,9 +3,8 @@
 ``rtforce certify`` writes it; ``rtforce gateway`` refuses gains that do not come in one. The file
 holds the gains, the stability gate's verdict, with ``--k-env-range`` the interval certificate
 (``certified_interval``: the gate's verdict for every k_env in [k_lo, k_hi]), what they were
-certified for (the parts of the
-configuration the gate's model depends on: rate, plant model, k_env and its schedule, PI gains, the
-gate's thresholds and solvers) and two SHA-256 hashes:
+certified for (the parts of the configuration the gate's model depends on: rate, plant model,
+the assumed k_env ([model]), PI gains, the gate's thresholds and solvers) and two SHA-256 hashes:
 
 - ``certified_for_hash``: of ``certified_for`` alone. The gateway computes it from its own
   configuration; a different value means "certified for another configuration", and
@@ -30,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from rtforce import __version__
-from rtforce.core.config import Config
+from rtforce.core.config import Config, gains_problem
 from rtforce.core.errors import UsageError
 
 __all__ = [
@@ -53,8 +52,7 @@ GAIN_NAMES = ("mass", "spring", "damper")
 _WHERE = {
     "rate_hz": "[loop] rate_hz",
     "plant_model": "[plant] model",
-    "k_env": "[plant] k_env",
-    "k_env_schedule": "[plant] k_env_schedule",
+    "k_env": "[model] k_env",
     "kp": "[pi] kp",
     "ki": "[pi] ki",
 }
@@ -74,8 +72,7 @@ def certification_conditions(config: Config) -> dict[str, Any]:
     return {
         "rate_hz": config.loop.rate_hz,
         "plant_model": config.plant.model,
-        "k_env": config.plant.k_env,
-        "k_env_schedule": [list(step) for step in config.plant.k_env_schedule],
+        "k_env": config.model.k_env,
         "kp": config.pi.kp,
         "ki": config.pi.ki,
         "gate": {
@@ -84,7 +81,6 @@ def certification_conditions(config: Config) -> dict[str, Any]:
             "lmi_margin": gate.lmi_margin,
             "solver": gate.solver,
             "fallback_solver": gate.fallback_solver,
-            "check_schedule": gate.check_schedule,
         },
     }
 
@@ -136,13 +132,14 @@ class CertifiedGains:
         )
 
 
-def _finite_gains(values: Any, where: str) -> tuple[float, float, float]:
+def _valid_gains(values: Any, where: str) -> tuple[float, float, float]:
     try:
         gains = tuple(float(values[name]) for name in GAIN_NAMES)
     except (KeyError, TypeError, ValueError):
         raise UsageError(f"{where}: needs numbers mass, spring, damper") from None
-    if not all(math.isfinite(g) and g > 0 for g in gains):
-        raise UsageError(f"{where}: mass, spring, damper must be finite and > 0, got {list(gains)}")
+    problem = gains_problem(gains)
+    if problem:
+        raise UsageError(f"{where}: {problem}, got {list(gains)}")
     return gains  # type: ignore[return-value]
 
 
@@ -167,11 +164,11 @@ def gains_from_file(path: str | Path) -> tuple[tuple[float, float, float], str]:
     if not isinstance(data, dict):
         raise UsageError(f"--from {path}: expected a JSON object")
     if data.get("format") == FORMAT:
-        return _finite_gains(data.get("gains"), f"--from {path}: gains"), "certified"
+        return _valid_gains(data.get("gains"), f"--from {path}: gains"), "certified"
     if isinstance(data.get("tune"), dict) and "best" in data["tune"]:
-        return _finite_gains(data["tune"]["best"], f"--from {path}: tune.best"), "hil"
+        return _valid_gains(data["tune"]["best"], f"--from {path}: tune.best"), "hil"
     if "best" in data:
-        return _finite_gains(data["best"], f"--from {path}: best"), "tune"
+        return _valid_gains(data["best"], f"--from {path}: best"), "tune"
     hint = " (a hil report has a 'tune' section only after `rtforce hil --tune`)" if "faults" in data else ""
     raise UsageError(
         f"--from {path}: no gains found: expected a `rtforce tune --json` result ('best'), a "
@@ -245,7 +242,7 @@ def load_certified(path: str | Path) -> CertifiedGains:
         or _sha256(data["certified_for"]) != data["certified_for_hash"]
     ):
         raise UsageError(f"gains {path}: certified_for does not match certified_for_hash; re-certify it")
-    gains = _finite_gains(data["gains"], f"gains {path}: gains")
+    gains = _valid_gains(data["gains"], f"gains {path}: gains")
     verdict = data["verdict"]
     if not isinstance(verdict, dict) or verdict.get("accepted") is not True:
         reason = verdict.get("reason") if isinstance(verdict, dict) else None

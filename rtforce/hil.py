@@ -152,10 +152,10 @@ def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[tuple
 class _PlantWatch(can.Listener):
     """Follows the drive's PlantStatus on the logger's bus (its watchdog, its state)."""
 
-    def __init__(self) -> None:
-        from bus.codec import FrameReceiver
+    def __init__(self, config: Config) -> None:
+        from rtforce.core.bus_auth import node_codec, node_receiver
 
-        self._rx = FrameReceiver(["PlantStatus"])
+        self._rx = node_receiver(config, ["PlantStatus"], node_codec(config))  # SecOC-checked if on
         self._changed = threading.Condition()
         self._seen = 0
         self.status: dict[str, Any] = {}
@@ -187,12 +187,12 @@ class _PlantWatch(can.Listener):
 
 
 @contextlib.contextmanager
-def _bus_log(spec: str, path: Path) -> Iterator[_PlantWatch]:
+def _bus_log(spec: str, path: Path, config: Config) -> Iterator[_PlantWatch]:
     from bus.transport import open_bus
 
+    watch = _PlantWatch(config)  # first: a bad [bus] key_file stops the run before the bus opens
     bus = open_bus(spec)
     writer = FlushingLog(open_bus_log(path, channel=log_channel_name(spec)))
-    watch = _PlantWatch()
     notifier = can.Notifier(bus, [writer, watch], timeout=0.1)
     try:
         yield watch
@@ -248,7 +248,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     with _SignalForwarder() as signals, PartialReport(report_dir / "report.json", known_so_far) as partial:
         with (
             _bus_for(options.bus, progress, config.firmware.hub_priority) as (spec, hub_pid),
-            _bus_log(spec, report_dir / "bus.log") as watch,
+            _bus_log(spec, report_dir / "bus.log", config) as watch,
         ):
             live["bus"] = spec
             watching.append(watch)
@@ -345,7 +345,7 @@ def _run_controller(
 
 
 def _concatenate(segments: list[SegmentResult]) -> dict[str, np.ndarray]:
-    fields = ("reference", "force", "position", "command", "mode", "fresh")
+    fields = ("reference", "force", "position", "command", "mode", "fresh", "k_estimate")
     if not segments:
         return {name: np.zeros(0) for name in fields}
     return {name: np.concatenate([getattr(s, name) for s in segments]) for name in fields}
@@ -396,6 +396,8 @@ def _build_report(
     report["rt_setup"] = controller.rt_setup if controller else {}
     report["injected"] = {"controller": controller.injected if controller else {}}
     report["missed_measurements"] = int(np.count_nonzero(~traces["fresh"].astype(bool))) if samples else 0
+    if len(traces["k_estimate"]):
+        report["k_env_estimate"] = float(traces["k_estimate"][-1])  # the controller's, at the end (N/rad)
     if tune is not None:
         report["tune"] = {
             "particles_evaluated": tune.evaluations,
@@ -514,6 +516,7 @@ def _plot(path: Path, segments: list[SegmentResult], config: Config, report: dic
             traces["reference"],
             np.zeros(1, bool),
             config.loop.ts,
+            traces["k_estimate"][None, :],
         ),
         path,
         title=title,

@@ -41,10 +41,11 @@ TRACE_COLUMNS = (
     "force",
     "position",
     "command",
+    "k_estimate",
     "mode",
     "fresh",
 )
-_TRACE_VALUES = ("reference", "force", "position", "command")
+_TRACE_VALUES = ("reference", "force", "position", "command", "k_estimate")
 
 
 def write_atomic(path: Path, text: str) -> None:

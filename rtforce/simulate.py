@@ -1,5 +1,8 @@
 """Offline simulation: the control laws against the exact discrete plant, many particles at once.
 
+The plant side reads ``[plant]`` (the true spring and its schedule); the controller side reads
+only what :func:`rtforce.system.build_system` packed from ``[model]``.
+
 The inner loop is compiled with numba and calls the same ``controller_step`` the real-time loop
 calls, and the same drive arithmetic the plant emulator uses. Timing follows the system's model:
 the command computed at sample k is applied by the drive over [k+1, k+2].
@@ -16,6 +19,7 @@ candidate keeps its whole window, scored (or penalised when it diverges) as befo
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 
@@ -24,7 +28,7 @@ import numpy as np
 from rtforce.core.drive import drive_voltage, quantize
 from rtforce.core.jit import njit
 from rtforce.core.physics import plant_step
-from rtforce.laws import MODE_SAFE, STATE_SIZE, controller_step, rebase_state
+from rtforce.laws import MODE_SAFE, STATE_SIZE, controller_step, rebase_state, state_estimate
 from rtforce.metrics import tracking_metrics
 from rtforce.reference import reference_samples
 from rtforce.safety_monitor import Fault, SafetyMonitor
@@ -44,7 +48,8 @@ __all__ = [
 
 @dataclass(frozen=True)
 class SwarmTraces:
-    """Per-particle traces, shape (particles, samples); force is what the controller measured."""
+    """Per-particle traces, shape (particles, samples); force is what the controller measured,
+    ``k_estimate`` its stiffness estimate after each sample (N/rad)."""
 
     force: np.ndarray
     command: np.ndarray
@@ -52,6 +57,7 @@ class SwarmTraces:
     reference: np.ndarray
     diverged: np.ndarray
     ts: float
+    k_estimate: np.ndarray
 
 
 @dataclass
@@ -83,6 +89,7 @@ def _simulate_batch(
     force_out: np.ndarray,
     command_out: np.ndarray,
     mode_out: np.ndarray,
+    k_out: np.ndarray,
     diverged: np.ndarray,
 ) -> None:
     """Particles one after another; ``chained`` carries plant and controller state across them.
@@ -107,6 +114,7 @@ def _simulate_batch(
                 force_out[p, k:] = np.nan
                 command_out[p, k:] = np.nan
                 mode_out[p, k:] = -1
+                k_out[p, k:] = np.nan
                 x[:] = 0.0
                 applied = 0.0
                 state[:] = 0.0
@@ -117,6 +125,7 @@ def _simulate_batch(
             force_out[p, k] = force
             command_out[p, k] = u
             mode_out[p, k] = mode
+            k_out[p, k] = state_estimate(state, loop)[0]
             plant_step(ad, bd, x, applied)
             applied = drive_voltage(quantize(u, drive[2]), applied, drive[0], drive[1])
         plant_state[:3] = x
@@ -176,6 +185,7 @@ def simulate_swarm(
         noise = _noise(system, n * count, start_sample).reshape(count, n)
     force, command = np.empty((count, n)), np.empty((count, n))
     mode = np.empty((count, n), dtype=np.int8)
+    k_estimate = np.empty((count, n))
     diverged = np.zeros(count, dtype=np.bool_)
     _simulate_batch(
         imp,
@@ -194,9 +204,10 @@ def simulate_swarm(
         force,
         command,
         mode,
+        k_estimate,
         diverged,
     )
-    return SwarmTraces(force, command, mode, ref[:n], diverged, system.ts)
+    return SwarmTraces(force, command, mode, ref[:n], diverged, system.ts, k_estimate)
 
 
 def swarm_fitness(
@@ -229,7 +240,7 @@ def first_safety_stop(system: ControlSystem, traces: SwarmTraces, row: int = 0) 
     its force is, so the force alone stands for the reading's finiteness.) A diverged particle is
     checked up to its divergence only: past it the simulator records no reading, just its marker."""
     monitor = SafetyMonitor(
-        system.config, force_per_volt=system.force_per_volt, command_step=_wire_command_step()
+        system.config, force_per_volt=system.softest_force_per_volt, command_step=_wire_command_step()
     )
     force, command, reference = traces.force[row], traces.command[row], traces.reference
     simulated = len(force)
@@ -249,7 +260,14 @@ def _stopped_at(traces: SwarmTraces, stop: SafetyStop) -> SwarmTraces:
     command, mode = traces.command[:, :n].copy(), traces.mode[:, :n].copy()
     if stop.fault.holds_reading:  # that cycle: its reading, 0 V, mode safe
         command[:, stop.sample], mode[:, stop.sample] = 0.0, MODE_SAFE
-    return SwarmTraces(traces.force[:, :n], command, mode, traces.reference[:n], traces.diverged, traces.ts)
+    return dataclasses.replace(
+        traces,
+        force=traces.force[:, :n],
+        command=command,
+        mode=mode,
+        reference=traces.reference[:n],
+        k_estimate=traces.k_estimate[:, :n],
+    )
 
 
 def simulate(
@@ -267,4 +285,5 @@ def simulate(
     if stop is not None:
         traces = _stopped_at(traces, stop)
     metrics = {key: value[0] for key, value in tracking_metrics(traces, system.config).items()}
+    metrics["k_env_estimate"] = traces.k_estimate[0, -1]
     return {"metrics": metrics, "traces": traces, "stop": stop}

@@ -50,7 +50,7 @@ class _Collector:
     report: ControllerReport | None = None
 
 
-_SAMPLE_FIELDS = ("reference", "force", "position", "command", "mode", "fresh")
+_SAMPLE_FIELDS = ("reference", "force", "position", "command", "mode", "fresh", "k_estimate")
 
 
 def _joined(pieces: list[SegmentResult]) -> SegmentResult:

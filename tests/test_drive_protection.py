@@ -175,7 +175,7 @@ def _attack_after_safe(wire: _Wire) -> list[float]:
 
 
 def test_the_12_volt_attack_gets_0_volt_within_2_periods_of_the_safe_status() -> None:
-    config = Config().with_values("firmware", force_limit=1e4)
+    config = Config().with_values("firmware", force_limit=800.0)
     report, forces = _run_plant("drive-attack-safe", config, _attack_after_safe)
     protection = report.protection
     assert protection["periods_to_zero_after_disarm"] <= REACTION_LIMIT_PERIODS

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import math
 import random
@@ -141,8 +142,9 @@ def test_a_stuck_reading_is_found_after_stuck_cycles_readings_that_should_have_m
     node.loop.begin(Segment("run", node.loop.gains, 100_000, 0))
     # at 0 N with a 0 N reference the law commands ~0 V: an unchanging reading is no fault
     assert feed(node, [(0.0, True)] * 50) == -1
-    # then the reference is 10 N (the profile's step at 0.1 s): the law pushes, the reading stays
-    node = node_on(spec)
+    # then the reference is 10 N (the profile's step at 0.1 s): the law pushes, the reading stays;
+    # the envelope is the prior alone, so every push counts at that spring's force per volt
+    node = node_on(spec, Config().with_values("model", k_env_range=(999.0, 1001.0)))
     for _ in range(100):
         node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
     stopped = feed(node, [(0.0, True)] * 20)
@@ -150,6 +152,13 @@ def test_a_stuck_reading_is_found_after_stuck_cycles_readings_that_should_have_m
     assert node.stopped.fault == "sensor_fault" and "stuck" in node.stopped.reason
     # the first push shows two cycles after it was sent, then stuck_cycles readings must fail it
     assert stopped <= cycles + 2
+    # with the default envelope a push counts at its softest spring (200 N/rad): the same stuck
+    # sensor is found later, and a soft spring's small steps never read as a stuck one
+    node = node_on(spec)
+    for _ in range(100):
+        node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
+    softest = feed(node, [(0.0, True)] * 200)
+    assert node.stopped.fault == "sensor_fault" and cycles <= softest
     record(
         "force reading stuck while the commands push (exact)",
         reaction="safe state at the stuck_cycles-th reading that a latched command should have moved",
@@ -499,3 +508,49 @@ def test_a_receive_queue_that_overflowed_before_the_start_is_no_loss_of_the_run(
     assert report.fault == "none" and report.cycles == 100
     assert report.frames["lost"] == 0
     assert report.frames["backlog"]["accepted"] >= 2
+
+
+# ------------------------------------------------- a limit beyond the frame
+def _beyond_the_frame() -> Config:
+    """voltage_limit 100 V, bang-bang 50 V: what the loader refuses (the frame carries 30 V),
+    built past it, as a caller constructing a Config by hand could."""
+    config = Config()
+    return dataclasses.replace(
+        config,
+        drive=dataclasses.replace(config.drive, voltage_limit=100.0),
+        hybrid=dataclasses.replace(config.hybrid, bang_bang_voltage=50.0),
+    )
+
+
+def test_a_command_beyond_the_frame_is_clipped_to_the_frames_range(wire):
+    spec, listener = wire
+    node = node_on(spec, _beyond_the_frame())
+    node.io.send_command(50.0, 1)
+    node.io.send_command(-1e9, 2)
+    assert voltages_on(listener) == [(30.0, "bang_bang_up"), (-30.0, "bang_bang_down")]
+
+
+def test_a_command_the_codec_still_refuses_goes_out_as_0_v_safe(wire, monkeypatch):
+    from bus.errors import FrameEncodeError
+
+    spec, listener = wire
+    node = node_on(spec)
+    encode = node.io.codec.encode
+
+    def refuse_nonzero(name, signals, **kwargs):
+        if name == "VoltageCommand" and signals["voltage_cmd"] != 0.0:
+            raise FrameEncodeError("VoltageCommand: refused")
+        return encode(name, signals, **kwargs)
+
+    monkeypatch.setattr(node.io.codec, "encode", refuse_nonzero)
+    node.io.send_command(5.0, 0)
+    assert voltages_on(listener) == [(0.0, "safe")] and node.io.unencodable == 1
+
+
+def test_a_run_with_a_limit_beyond_the_frame_records_its_cycles_and_ends_at_0_v(wire):
+    spec, listener = wire
+    config = _beyond_the_frame().with_values("runtime", lockstep_retry=0.005)
+    report, node, _ = run_lockstep(config, spec, config.gains.initial, duration=0.3)
+    assert report.cycles == node.loop.sample > 0
+    sent = voltages_on(listener)
+    assert all(abs(v) <= 30.0 for v, _ in sent) and sent[-1] == (0.0, "safe")

@@ -6,10 +6,12 @@ own interpreter and GIL, real-time set-up, never cvxpy). The service's states an
 between them are :mod:`rtforce.gateway.lifecycle`'s. No plant emulator: the drive is on the bus.
 
 Start-up, in order, each check printing one line or refusing with one clear message (exit 2):
-configuration, certified gains file (intact, certified for this configuration), bus present and
-up, bit rate, the stability gate re-run on the gains (in a one-shot process, so cvxpy never stays
-in the service), log folder and status file writable, real time (the controller reports what
-:func:`realtime_section` achieved; refused only under ``[gateway] require_rt``).
+configuration, safety (no protection off, no limit beyond the drive's rating, unless
+``--allow-unsafe``: :mod:`rtforce.gateway.unsafe`), certified gains file (intact, certified for
+this configuration), bus present and up, bit rate, the stability gate re-run on the gains (in a
+one-shot process, so cvxpy never stays in the service), log folder and status file writable,
+real time (the controller reports what :func:`realtime_section` achieved; refused only under
+``[gateway] require_rt``).
 
 Running: the controller follows the reference profile with the certified gains and sends its
 heartbeat (ControllerStatus) and telemetry at ``[runtime] heartbeat_hz``; this process logs every
@@ -42,6 +44,7 @@ from bus.errors import BusError
 from bus.transport import BusSpec, open_bus, parse_bus_spec
 from rtforce import __version__
 from rtforce.certify import CertifiedGains, load_certified, recheck
+from rtforce.core.bus_auth import authenticated, node_codec, require_authentication
 from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
 from rtforce.gateway.buslog import RotatingBusLog
@@ -49,6 +52,7 @@ from rtforce.gateway.checks import check_bitrate, check_socketcan_up
 from rtforce.gateway.lifecycle import Lifecycle, State
 from rtforce.gateway.monitor import BusMonitor
 from rtforce.gateway.status import write_status
+from rtforce.gateway.unsafe import unsafe_settings
 from rtforce.gateway.windows import WindowPlanner
 from rtforce.protocol import ControllerReport, Go, NotStarted, Ready, RealtimeSetup, Refused, Stop
 
@@ -133,8 +137,13 @@ class Gateway:
         *,
         dbc: str | None = None,
         progress: Progress | None = None,
+        allow_unsafe: bool = False,
     ) -> None:
+        """``allow_unsafe``: run a configuration :func:`unsafe_settings` objects to (listed in the
+        status file as ``unsafe``) instead of refusing it."""
         self.config = config
+        self.allow_unsafe = allow_unsafe
+        self.unsafe = unsafe_settings(config)
         self.paths = resolve_paths(config, config_path)
         self.dbc = dbc
         self.progress = progress or (lambda line: print(f"rtforce gateway: {line}", flush=True))
@@ -171,6 +180,7 @@ class Gateway:
     def _static_checks(self) -> None:
         """The quick ones: configuration, gains file, bus; opens the service's bus connection."""
         self.spec = self._check_config()
+        self._check_safety()
         self.cert = load_certified(self.paths.gains_file)
         self.cert.check_for(self.config)
         mass, spring, damper = self.cert.gains
@@ -209,7 +219,28 @@ class Gateway:
                 "(socketcan:can0, ...)"
             )
         self._passed("config", f"{where}: valid; bus {spec}, {self.config.loop.rate_hz:g} Hz")
+        self._passed("authentication", self._check_authentication())
         return spec
+
+    def _check_authentication(self) -> str:
+        """``[gateway] require_authentication`` met, and the key file private and readable."""
+        require_authentication(self.config)
+        if not authenticated(self.config):
+            return "none (E2E only)"
+        node_codec(self.config)  # loads the key: ConfigError when missing or not 0600
+        return f"secoc (AES-CMAC, 64-bit freshness, CAN FD), key {self.config.bus.key_file}"
+
+    def _check_safety(self) -> None:
+        """Protections on and limits within the drive's rating, unless --allow-unsafe."""
+        if not self.unsafe:
+            self._passed("safety", "hybrid layer on, limits within the drive's rating, every safety stop on")
+        elif not self.allow_unsafe:
+            raise UsageError(
+                f"unsafe configuration: {'; '.join(self.unsafe)} (--allow-unsafe runs it anyway, "
+                "and the status file lists it)"
+            )
+        else:
+            self._passed("safety", f"UNSAFE, allowed by --allow-unsafe: {'; '.join(self.unsafe)}")
 
     def _check_bus(self, spec: BusSpec) -> can.BusABC:
         gateway = self.config.gateway
@@ -278,6 +309,7 @@ class Gateway:
             "config": str(self.paths.config) if self.paths.config else None,
             "bus": str(self.spec) if self.spec else self.config.gateway.bus,
             "rate_hz": self.config.loop.rate_hz,
+            "unsafe": self.unsafe if self.allow_unsafe else [],
             "cycles": heartbeat["cycle_count"] if heartbeat else 0,
             "gains": None
             if cert is None
@@ -426,7 +458,7 @@ class Gateway:
             count=gateway.log_count,
             channel=self.spec.channel.rsplit("/", 1)[-1] or "can0",
         )
-        monitor = BusMonitor()
+        monitor = BusMonitor(node_codec(self.config))
         return buslog, monitor, can.Notifier(self.bus, [buslog, monitor], timeout=0.1)
 
     def _serve(self, process, link, monitor: BusMonitor, buslog: RotatingBusLog) -> str | None:
