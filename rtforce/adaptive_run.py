@@ -1,0 +1,166 @@
+"""``rtforce simulate --adapt``: the adapter against the offline simulator, windows back to back.
+
+The plant side reads ``[plant]`` (the true spring and its ``k_env_schedule``); the controller
+side, the adapter and its re-tuner read only ``[model]`` and what the loop measured. Windows are
+chained (each starts where the previous one left plant and controller), the stiffness estimate
+carried across them in the controller state. In each window the adapter sees the estimate
+:data:`DETECT_AFTER_S` into it (the profile has loaded the spring by then) and, at its end, the
+estimate, its uncertainty and the window's fitness (:mod:`rtforce.adaptation`).
+
+The re-tuner is the compiled offline PSO (:func:`rtforce.tune.tune_offline`) over a configuration
+whose ``[model] k_env`` is the estimate; inside the tuner, and only there, the simulator's plant is
+that belief too (``[plant] k_env`` = the estimate, no schedule). The certifier is the interval gate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rtforce.adaptation import AdaptationSettings, Adapter
+from rtforce.core.config import Config
+from rtforce.gain_memory import GainMemory
+from rtforce.laws import state_estimate
+from rtforce.metrics import tracking_metrics
+from rtforce.simulate import LoopState, SwarmTraces, k_env_samples, simulate_swarm
+from rtforce.system import build_system
+from rtforce.tune import tune_offline
+
+__all__ = ["DETECT_AFTER_S", "AdaptiveRun", "belief_config", "run_adaptive"]
+
+DETECT_AFTER_S = 0.5  # s into a window at which the adapter first looks at the estimate
+
+Gains = tuple[float, float, float]
+
+
+@dataclass
+class AdaptiveRun:
+    """What ``simulate --adapt`` reports: per window, the events, and the whole trace."""
+
+    windows: list[dict[str, Any]] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    traces: SwarmTraces | None = None
+    k_true: np.ndarray | None = None
+    memory: GainMemory = field(default_factory=GainMemory)
+
+    def to_json(self) -> dict[str, Any]:
+        final = self.windows[-1]["k_estimate"] if self.windows else None
+        return {"k_env_estimate": final, "windows": self.windows, "events": _strict(self.events)}
+
+
+def _strict(value: Any) -> Any:
+    """JSON-ready: non-finite floats become None."""
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict(v) for v in value]
+    if isinstance(value, float | np.floating):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
+def belief_config(config: Config, k_env: float) -> Config:
+    """``config`` as the re-tuner sees the world: the spring is ``k_env`` (N/rad), clipped to the
+    envelope, for the controller's model and for the tuner's simulated plant alike."""
+    lo, hi = config.model.k_env_range
+    k = min(max(float(k_env), lo), hi)
+    return dataclasses.replace(
+        config,
+        plant=dataclasses.replace(config.plant, k_env=k, k_env_schedule=()),
+        model=dataclasses.replace(config.model, k_env=k),
+    )
+
+
+Candidates = list[tuple[Gains, float]]
+
+
+def model_based_retuner(config: Config, seed: int | None = None) -> Callable[[float], Candidates]:
+    """The re-tuner: the offline PSO at the estimated spring; candidates best first, distinct."""
+
+    def retune(k_estimate: float) -> Candidates:
+        result = tune_offline(build_system(belief_config(config, k_estimate)), seed=seed)
+        positions = np.concatenate(result.positions)
+        scores = np.concatenate(result.fitness)
+        order = np.argsort(scores, kind="stable")
+        candidates: Candidates = [(result.best, result.best_fitness)]
+        for index in order:
+            gains = tuple(float(v) for v in positions[index])
+            if all(gains != seen for seen, _ in candidates):
+                candidates.append((gains, float(scores[index])))  # type: ignore[arg-type]
+            if len(candidates) >= 8:
+                break
+        return candidates
+
+    return retune
+
+
+def interval_certifier(config: Config) -> Callable[[Gains, float, float], dict[str, Any]]:
+    """The certifier: the interval gate's verdict JSON for gains over [k_lo, k_hi] N/rad."""
+    from rtforce.stability.gate import StabilityGate
+
+    gate = StabilityGate(config)
+    return lambda gains, k_lo, k_hi: gate.check_interval(*gains, k_lo, k_hi).to_json()
+
+
+def run_adaptive(
+    config: Config,
+    duration: float,
+    *,
+    memory: GainMemory | None = None,
+    settings: AdaptationSettings | None = None,
+    seed: int | None = None,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> AdaptiveRun:
+    """Run whole windows back to back for ``duration`` s (rounded down, at least one window)."""
+    system = build_system(config)
+    settings = settings or AdaptationSettings(envelope=tuple(config.model.k_env_range))  # type: ignore[arg-type]
+    run = AdaptiveRun(memory=memory if memory is not None else GainMemory())
+    retune, certify = model_based_retuner(config, seed), interval_certifier(config)
+    adapter = Adapter(run.memory, retune, certify, None, settings)
+    run.events = adapter.begin(tuple(config.gains.initial), config.model.k_env)  # type: ignore[arg-type]
+    window, samples = config.reference.window, system.window_samples
+    detect = min(round(DETECT_AFTER_S / system.ts), samples - 1)
+    count = max(int(duration / window + 1e-9), 1)
+    state, pieces = LoopState(), []
+    for index in range(count):
+        t_start, gains = index * window, adapter.gains
+        traces = simulate_swarm(system, np.array([gains]), chained=state, start_sample=index * samples)
+        pieces.append(traces)
+        metrics = tracking_metrics(traces, config)
+        fitness = float(metrics["fitness"][0])
+        events = adapter.observe(t_start + DETECT_AFTER_S, float(traces.k_estimate[0, detect]))
+        k_end, variance, _ = state_estimate(state.controller, system.loop)
+        std = math.sqrt(variance) if math.isfinite(variance) and variance >= 0 else math.nan
+        events += adapter.window_finished(t_start + window, float(k_end), std, fitness)
+        record = {
+            "t_start": t_start,
+            "k_true": float(k_env_samples(system, 1, index * samples)[0]),
+            "k_estimate": float(k_end),
+            "gains": list(gains),
+            "fitness": fitness,
+            "max_excursion_beyond_band_after_entry": float(
+                metrics["max_excursion_beyond_band_after_entry"][0]
+            ),
+        }
+        run.windows.append(_strict(record))
+        run.events += events
+        if progress is not None:
+            progress(record)
+    run.traces = _joined(pieces)
+    run.k_true = k_env_samples(system, run.traces.force.shape[1])
+    return run
+
+
+def _joined(pieces: list[SwarmTraces]) -> SwarmTraces:
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(p, name) for p in pieces], axis=-1)
+
+    diverged = np.any([p.diverged for p in pieces], axis=0)
+    return SwarmTraces(
+        cat("force"), cat("command"), cat("mode"), cat("reference"), diverged, pieces[0].ts, cat("k_estimate")
+    )
