@@ -79,24 +79,39 @@ def belief_config(config: Config, k_env: float) -> Config:
 Candidates = list[tuple[Gains, float]]
 
 
+RETUNE_CANDIDATES = 8  # distinct best particles of the PSO re-scored as the loop will run them
+
+
 def model_based_retuner(config: Config, seed: int | None = None) -> Callable[[float], Candidates]:
-    """The re-tuner: the offline PSO at the estimated spring; candidates best first, distinct."""
+    """The re-tuner: the offline PSO at the estimated spring. Its best particles (distinct) are
+    re-scored as the loop runs gains, a window after a window of their own (from rest), and
+    returned best first by that score: a chained PSO score follows another particle's window, so
+    it can favour gains that only do well after someone else's."""
 
     def retune(k_estimate: float) -> Candidates:
-        result = tune_offline(build_system(belief_config(config, k_estimate)), seed=seed)
+        belief = build_system(belief_config(config, k_estimate))
+        result = tune_offline(belief, seed=seed)
         positions = np.concatenate(result.positions)
-        scores = np.concatenate(result.fitness)
-        order = np.argsort(scores, kind="stable")
-        candidates: Candidates = [(result.best, result.best_fitness)]
+        order = np.argsort(np.concatenate(result.fitness), kind="stable")
+        distinct: list[Gains] = [result.best]
         for index in order:
             gains = tuple(float(v) for v in positions[index])
-            if all(gains != seen for seen, _ in candidates):
-                candidates.append((gains, float(scores[index])))  # type: ignore[arg-type]
-            if len(candidates) >= 8:
+            if gains not in distinct:
+                distinct.append(gains)  # type: ignore[arg-type]
+            if len(distinct) >= RETUNE_CANDIDATES:
                 break
-        return candidates
+        scored = [(gains, _repeated_fitness(belief, gains)) for gains in distinct]
+        return sorted(scored, key=lambda item: item[1])
 
     return retune
+
+
+def _repeated_fitness(system, gains: Gains) -> float:
+    """Fitness of the second of two back-to-back windows of ``gains`` from rest."""
+    state = LoopState()
+    simulate_swarm(system, np.array([gains]), chained=state)
+    second = simulate_swarm(system, np.array([gains]), chained=state, start_sample=system.window_samples)
+    return float(tracking_metrics(second, system.config)["fitness"][0])
 
 
 def interval_certifier(config: Config) -> Callable[[Gains, float, float], dict[str, Any]]:

@@ -10,7 +10,7 @@ import numpy as np
 from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
 from rtforce.metrics import beyond_band_after_entry
 
-__all__ = ["plot_comparison", "plot_convergence", "plot_response", "response_title"]
+__all__ = ["plot_adaptation", "plot_comparison", "plot_convergence", "plot_response", "response_title"]
 
 #: (time in s, label): a fault, a stop or a divergence, drawn as a vertical line on the force plot
 PlotEvent = tuple[float, str]
@@ -136,5 +136,69 @@ def plot_convergence(history: Sequence[float], path: str | Path, *, reference: f
     ax.set_ylabel("fitness  w1·ISE + w2·SD")
     ax.set_title("PSO convergence")
     ax.legend()
+    fig.tight_layout()
+    _save(fig, path)
+
+
+_EVENT_STYLE = {  # kind -> colour, line style
+    "change_detected": ("tab:red", (0, (2, 2))),
+    "retuned": ("tab:orange", "-."),
+    "recalled": ("tab:blue", "-."),
+    "gains_applied": ("tab:green", "-"),
+}
+
+
+def plot_adaptation(run, path: str | Path, *, band: float, title: str) -> None:
+    """An adaptive run (:class:`rtforce.adaptive_run.AdaptiveRun`) on one page: force in its band,
+    the stiffness estimate against the truth, the gains per window and each window's fitness,
+    every event marked on all four (change detected, re-tuned, recalled, gains applied)."""
+    plt = _pyplot()
+    traces = run.traces
+    t = np.arange(traces.force.shape[1]) * traces.ts
+    fig, axes = plt.subplots(4, 1, sharex=True, figsize=(12, 10), height_ratios=[2.2, 1.4, 1.4, 1])
+    ax_f, ax_k, ax_g, ax_j = axes
+    ref, force = traces.reference, traces.force[0]
+    ax_f.fill_between(t, ref - band, ref + band, color="tab:green", alpha=0.15, label=f"±{band:g} N band")
+    ax_f.plot(t, ref, "k--", lw=0.8, label="reference")
+    ax_f.plot(t, force, lw=0.8, label="force")
+    ax_f.set_ylabel("force (N)")
+    ax_k.plot(t, run.k_true, "k-", lw=2, alpha=0.35, label="true k_env (plant)")
+    ax_k.plot(t, traces.k_estimate[0], lw=1, color="tab:purple", label="estimate (controller)")
+    for window in run.windows:
+        gains_interval = next(
+            (e["interval"] for e in reversed(run.events)
+             if e["kind"] == "gains_applied" and e["t"] <= window["t_start"] + 1e-9),
+            None,
+        )  # fmt: skip
+        if gains_interval:
+            ax_k.fill_between(
+                [window["t_start"], window["t_start"] + traces.force.shape[1] * traces.ts / len(run.windows)],
+                *gains_interval, color="tab:green", alpha=0.12, lw=0,
+            )  # fmt: skip
+    ax_k.fill_between([], [], [], color="tab:green", alpha=0.12, label="certified interval of the gains")
+    ax_k.set_yscale("log")
+    ax_k.set_ylabel("stiffness (N/rad)")
+    starts = [w["t_start"] for w in run.windows]
+    step = traces.force.shape[1] * traces.ts / max(len(run.windows), 1)
+    edges = [*starts, starts[-1] + step] if starts else []
+    for index, name in enumerate(("M (kg)", "K (N/m)", "B (N s/m)")):
+        values = [w["gains"][index] for w in run.windows]
+        ax_g.stairs(values, edges, lw=1.5, label=name, baseline=None)
+    ax_g.set_yscale("log")
+    ax_g.set_ylabel("gains")
+    fitness = [w["fitness"] if w["fitness"] is not None else np.nan for w in run.windows]
+    ax_j.bar(starts, fitness, width=0.9 * step, align="edge", color="tab:gray", label="fitness per window")
+    ax_j.set_ylabel("fitness")
+    ax_j.set_xlabel("time (s)")
+    seen: set[str] = set()
+    for event in sorted(run.events, key=lambda e: e["kind"] == "change_detected"):  # drawn last
+        colour, style = _EVENT_STYLE.get(event["kind"], ("tab:gray", ":"))
+        for ax in axes:
+            ax.axvline(event["t"], color=colour, ls=style, lw=1.2,
+                       label=event["kind"] if ax is ax_f and event["kind"] not in seen else None)  # fmt: skip
+        seen.add(event["kind"])
+    for ax in axes:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    ax_f.set_title(title, fontsize=10)
     fig.tight_layout()
     _save(fig, path)

@@ -35,7 +35,7 @@ from rtforce.cli.common import add_config_argument, config_from_args, parse_gain
 from rtforce.core.config import gains_problem
 from rtforce.core.errors import UsageError
 
-__all__ = ["register"]
+__all__ = ["read_gain_rows", "register"]
 
 GAIN_COLUMNS = ("mass", "spring", "damper")
 INTERVAL_COLUMNS = ("k_lo", "k_hi")
@@ -118,9 +118,9 @@ def _checked_rows(path: str, interval, config) -> Iterator[tuple]:
     """(M, K, B, interval or None) per CSV row, streamed. A file is read twice, row by row:
     once to check every row before the first verdict, once for the verdicts (stdin, once)."""
     if path != "-":
-        for row in _read_rows(path):
+        for row in read_gain_rows(path):
             _row_interval(row, interval, config, path)
-    return (_row_interval(row, interval, config, path) for row in _read_rows(path))
+    return (_row_interval(row, interval, config, path) for row in read_gain_rows(path))
 
 
 def _row_interval(row, interval, config, name: str):
@@ -172,7 +172,7 @@ def _csv_columns(payload: dict | None) -> list[str]:
     return list(GAIN_COLUMNS) + [key for key in keys if key not in GAIN_COLUMNS]
 
 
-def _read_rows(path: str) -> Iterator[tuple]:
+def read_gain_rows(path: str) -> Iterator[tuple]:
     """The CSV's rows, one at a time (the file is never held whole): (M, K, B, bounds, line).
 
     The file is opened and its header checked now; each row is read and checked when the
