@@ -31,7 +31,7 @@ from rtforce.simulate import LoopState, SwarmTraces, k_env_samples, simulate_swa
 from rtforce.system import build_system
 from rtforce.tune import tune_offline
 
-__all__ = ["DETECT_AFTER_S", "AdaptiveRun", "belief_config", "run_adaptive"]
+__all__ = ["DETECT_AFTER_S", "AdaptiveRun", "belief_config", "repeated_fitness", "run_adaptive"]
 
 DETECT_AFTER_S = 0.5  # s into a window at which the adapter first looks at the estimate
 
@@ -100,13 +100,13 @@ def model_based_retuner(config: Config, seed: int | None = None) -> Callable[[fl
                 distinct.append(gains)  # type: ignore[arg-type]
             if len(distinct) >= RETUNE_CANDIDATES:
                 break
-        scored = [(gains, _repeated_fitness(belief, gains)) for gains in distinct]
+        scored = [(gains, repeated_fitness(belief, gains)) for gains in distinct]
         return sorted(scored, key=lambda item: item[1])
 
     return retune
 
 
-def _repeated_fitness(system, gains: Gains) -> float:
+def repeated_fitness(system, gains: Gains) -> float:
     """Fitness of the second of two back-to-back windows of ``gains`` from rest."""
     state = LoopState()
     simulate_swarm(system, np.array([gains]), chained=state)
