@@ -52,7 +52,10 @@ CASES = [
     ([], "required: COMMAND"),
     (["nosuch"], "invalid choice"),
     # simulate
-    (["simulate"], "required: --gains"),
+    (["simulate"], "one of the arguments --gains --csv --adapt is required"),
+    (["simulate", "--gains", "1,1,1", "--memory", "m.json"], "--memory: only with --adapt"),
+    (["simulate", "--csv", "no-such.csv"], "--csv: no such file: no-such.csv"),
+    (["simulate", "--adapt", "--no-hybrid"], "--no-hybrid: not with --adapt"),
     (["simulate", "--gains", "a,b,c"], "three numbers"),
     (["simulate", "--gains", "1,2"], "three finite numbers > 0"),
     (["simulate", "--gains", "0,1,1"], "three finite numbers > 0"),
