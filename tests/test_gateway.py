@@ -517,3 +517,24 @@ def test_the_defaults_and_the_shipped_gateway_configuration_are_safe():
 
     assert unsafe_settings(Config()) == []
     assert unsafe_settings(load_config(DEPLOY / "etc" / "gateway.toml")) == []
+
+
+# --- the gain memory ([gateway] gain_memory, docs/adaptation.md) --------------------------------
+
+
+def test_gateway_refuses_a_gain_memory_with_an_uncertified_entry(certified, tmp_path, capsys):
+    from rtforce.gain_memory import GainMemory, MemoryEntry, save_memory
+
+    config = _gateway_toml(tmp_path)
+    config.write_text(config.read_text() + 'gain_memory = "memory.json"\n')
+    _copy_certified(certified, tmp_path)
+    certificate = {"accepted": True, "k_lo": 800.0, "k_hi": 1250.0, "p_digest": "sha256:00"}
+    entry = MemoryEntry(800.0, 1250.0, 1000.0, PAPER, 1150.0, certificate)
+    save_memory(GainMemory([entry]), tmp_path / "memory.json")
+    line = _refusal(["gateway", "--config", str(config)], capsys)
+    assert "memory.json" not in line and "no network interface vcan7" in line  # the memory passed
+    data = json.loads((tmp_path / "memory.json").read_text())
+    data["entries"][0]["certificate"]["accepted"] = False
+    (tmp_path / "memory.json").write_text(json.dumps(data))
+    line = _refusal(["gateway", "--config", str(config)], capsys)
+    assert "gain memory" in line and "entry 0" in line and "not accepted" in line

@@ -401,6 +401,11 @@ class GatewayConfig:
     gains_file: str = _spec(
         "gains.json", _nonempty, "certified gains (rtforce certify); relative paths: from the config file"
     )
+    gain_memory: str = _spec(
+        "",
+        None,
+        'gain memory (docs/adaptation.md), checked at start; "" = none; relative: from the config file',
+    )
     log_dir: str = _spec("/var/log/rtforce", _nonempty, "folder of the rotating bus log")
     log_name: str = _spec("bus.log", _log_name, "bus log name; suffix = format (.log = candump -L)")
     log_max_bytes: int = _spec(16 * 2**20, _range(1024), "rotate the bus log at this size (bytes)")

@@ -72,6 +72,7 @@ class GatewayPaths:
     gains_file: Path
     log_dir: Path
     status_file: Path
+    gain_memory: Path | None = None
 
 
 def resolve_paths(config: Config, config_path: str | Path | None) -> GatewayPaths:
@@ -88,6 +89,7 @@ def resolve_paths(config: Config, config_path: str | Path | None) -> GatewayPath
         where(gateway.gains_file),
         where(gateway.log_dir),
         where(gateway.status_file),
+        where(gateway.gain_memory) if gateway.gain_memory else None,
     )
 
 
@@ -189,7 +191,23 @@ class Gateway:
             f"M={mass:g} K={spring:g} B={damper:g} from {self.paths.gains_file}: certificate intact "
             f"({self.cert.hash[:19]}), certified for this configuration",
         )
+        if self.paths.gain_memory is not None:
+            self._check_gain_memory(self.paths.gain_memory)
         self.bus = self._check_bus(self.spec)
+
+    def _check_gain_memory(self, path: Path) -> None:
+        """Every entry of the gain memory certified for its own interval (UsageError otherwise)."""
+        from rtforce.gain_memory import load_memory
+
+        memory = load_memory(path)
+        intervals = ", ".join(f"[{e.k_lo:g}, {e.k_hi:g}]" for e in memory.entries) or "none"
+        prior = memory.recall(self.config.model.k_env)
+        at_prior = "none" if prior is None else "M={:g} K={:g} B={:g}".format(*prior.gains)
+        self._passed(
+            "gain memory",
+            f"{path}: {len(memory.entries)} entries certified over {intervals} N/rad; "
+            f"at the prior k_env {self.config.model.k_env:g}: {at_prior}",
+        )
 
     def _gate_check(self) -> None:
         """The stability gate re-run on the gains, in a one-shot process (cvxpy never stays here)."""
