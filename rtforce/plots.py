@@ -140,6 +140,19 @@ def plot_convergence(history: Sequence[float], path: str | Path, *, reference: f
     _save(fig, path)
 
 
+# text row of each kind's label at the top of the force plot
+_LABEL_ROW = {"change_detected": 0, "retuned": 1, "recalled": 1, "gains_applied": 2}
+
+
+def _event_label(event: dict) -> str:
+    kind = event["kind"]
+    if kind == "change_detected":
+        return f"k ≈ {event['k_estimate']:.0f}: change"
+    if kind in ("retuned", "recalled"):
+        return kind
+    return "applied"
+
+
 _EVENT_STYLE = {  # kind -> colour, line style
     "change_detected": ("tab:red", (0, (2, 2))),
     "retuned": ("tab:orange", "-."),
@@ -148,7 +161,9 @@ _EVENT_STYLE = {  # kind -> colour, line style
 }
 
 
-def plot_adaptation(run, path: str | Path, *, band: float, title: str) -> None:
+def plot_adaptation(
+    run, path: str | Path, *, band: float, title: str, envelope: tuple[float, float] | None = None
+) -> None:
     """An adaptive run (:class:`rtforce.adaptive_run.AdaptiveRun`) on one page: force in its band,
     the stiffness estimate against the truth, the gains per window and each window's fitness,
     every event marked on all four (change detected, re-tuned, recalled, gains applied)."""
@@ -161,6 +176,7 @@ def plot_adaptation(run, path: str | Path, *, band: float, title: str) -> None:
     ax_f.fill_between(t, ref - band, ref + band, color="tab:green", alpha=0.15, label=f"±{band:g} N band")
     ax_f.plot(t, ref, "k--", lw=0.8, label="reference")
     ax_f.plot(t, force, lw=0.8, label="force")
+    ax_f.set_ylim(min(0.0, float(np.min(ref))) - band - 0.5, float(np.max(ref)) + band + 3.5)  # label room
     ax_f.set_ylabel("force (N)")
     ax_k.plot(t, run.k_true, "k-", lw=2, alpha=0.35, label="true k_env (plant)")
     ax_k.plot(t, traces.k_estimate[0], lw=1, color="tab:purple", label="estimate (controller)")
@@ -173,10 +189,12 @@ def plot_adaptation(run, path: str | Path, *, band: float, title: str) -> None:
         if gains_interval:
             ax_k.fill_between(
                 [window["t_start"], window["t_start"] + traces.force.shape[1] * traces.ts / len(run.windows)],
-                *gains_interval, color="tab:green", alpha=0.12, lw=0,
+                *gains_interval, color="tab:green", alpha=0.3, lw=0,
             )  # fmt: skip
-    ax_k.fill_between([], [], [], color="tab:green", alpha=0.12, label="certified interval of the gains")
+    ax_k.fill_between([], [], [], color="tab:green", alpha=0.3, label="certified interval of the gains")
     ax_k.set_yscale("log")
+    if envelope is not None:
+        ax_k.set_ylim(envelope[0] / 1.5, envelope[1] * 1.5)
     ax_k.set_ylabel("stiffness (N/rad)")
     starts = [w["t_start"] for w in run.windows]
     step = traces.force.shape[1] * traces.ts / max(len(run.windows), 1)
@@ -192,7 +210,17 @@ def plot_adaptation(run, path: str | Path, *, band: float, title: str) -> None:
     ax_j.set_xlabel("time (s)")
     seen: set[str] = set()
     for event in sorted(run.events, key=lambda e: e["kind"] == "change_detected"):  # drawn last
-        colour, style = _EVENT_STYLE.get(event["kind"], ("tab:gray", ":"))
+        if event["kind"] not in _EVENT_STYLE or event["t"] <= 0.0:
+            continue
+        colour, style = _EVENT_STYLE[event["kind"]]
+        label = _event_label(event)
+        if label:
+            offset = (2, -4 - 11 * _LABEL_ROW[event["kind"]])
+            ax_f.annotate(
+                label, (event["t"], 1.0), xycoords=("data", "axes fraction"), xytext=offset,
+                textcoords="offset points", ha="left", va="top", fontsize=7.5, color=colour,
+                backgroundcolor="white",
+            )  # fmt: skip
         for ax in axes:
             ax.axvline(event["t"], color=colour, ls=style, lw=1.2,
                        label=event["kind"] if ax is ax_f and event["kind"] not in seen else None)  # fmt: skip

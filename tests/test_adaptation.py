@@ -252,3 +252,22 @@ def test_the_60_s_goal_run(tmp_path):
     payload = run.to_json()
     json.dumps(payload, allow_nan=False)
     assert abs(payload["k_env_estimate"] - 1000.0) < 10.0
+
+
+@pytest.mark.slow
+def test_simulate_adapt_writes_windows_events_and_the_memory_it_recalls_next_time(tmp_path, capsys):
+    from rtforce.cli.main import main
+
+    memory, out = tmp_path / "memory.json", tmp_path / "run.json"
+    argv = ["simulate", "--adapt", "--duration", "4", "--memory", str(memory), "--json", str(out)]
+    assert main(argv) == 0
+    first = json.loads(out.read_text())
+    assert set(first) == {"k_env_estimate", "windows", "events"}
+    assert [w["t_start"] for w in first["windows"]] == [0.0, 2.0]
+    assert set(first["windows"][0]) == {
+        "t_start", "k_true", "k_estimate", "gains", "fitness", "max_excursion_beyond_band_after_entry"
+    }  # fmt: skip
+    assert [e["kind"] for e in first["events"]] == ["certified", "gains_applied"]
+    assert load_memory(memory).recall(1000.0).gains == GAINS_A
+    assert main(argv) == 0
+    assert [e["kind"] for e in json.loads(out.read_text())["events"]] == ["recalled", "gains_applied"]

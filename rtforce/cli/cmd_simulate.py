@@ -147,7 +147,9 @@ def _run_adapt(args: argparse.Namespace) -> int:
             f"sensor noise {config.sensor.force_noise_std:g} N"
         )
         try:
-            plot_adaptation(run, args.plot, band=config.hybrid.band, title=title)
+            plot_adaptation(
+                run, args.plot, band=config.hybrid.band, title=title, envelope=config.model.k_env_range
+            )
         except OSError as err:
             raise UsageError(f"--plot: cannot write {args.plot}: {err.strerror}") from None
     return 0
