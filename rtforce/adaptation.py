@@ -26,15 +26,32 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from rtforce.gain_memory import GainMemory, MemoryEntry
 
-__all__ = ["AdaptationSettings", "Adapter", "Certifier", "Retuner"]
+__all__ = ["AdaptationSettings", "Adapter", "Certifier", "Retuner", "window_estimate"]
 
 Gains = tuple[float, float, float]
 # k_estimate (N/rad) -> candidate gains, best first, each with its model-based fitness
 Retuner = Callable[[float], Sequence[tuple[Gains, float]]]
 # (gains, k_lo, k_hi) -> the interval verdict's JSON (IntervalVerdict.to_json())
 Certifier = Callable[[Gains, float, float], dict[str, Any]]
+
+
+LOADED_FORCE = 2.0  # N; samples at least this loaded carry the stiffness estimate's spread
+SPREAD_SAMPLES = 200  # the last this many loaded samples of a window give the spread
+
+
+def window_estimate(k_estimate: np.ndarray, force: np.ndarray) -> tuple[float, float]:
+    """A finished window's stiffness estimate (its last value, N/rad) and its uncertainty: the
+    standard deviation of the estimate over the window's last loaded samples (NaN if too few).
+    The same measured traces on the offline simulator and on the live loop give the same figures."""
+    k_end = float(k_estimate[-1]) if len(k_estimate) else math.nan
+    loaded = np.asarray(k_estimate)[np.abs(np.asarray(force)) >= LOADED_FORCE][-SPREAD_SAMPLES:]
+    loaded = loaded[np.isfinite(loaded)]
+    std = float(np.std(loaded)) if len(loaded) >= 10 else math.nan
+    return k_end, std
 
 
 @dataclass(frozen=True)

@@ -22,16 +22,23 @@ from typing import Any
 
 import numpy as np
 
-from rtforce.adaptation import AdaptationSettings, Adapter
+from rtforce.adaptation import AdaptationSettings, Adapter, window_estimate
 from rtforce.core.config import Config
 from rtforce.gain_memory import GainMemory
-from rtforce.laws import state_estimate
-from rtforce.metrics import tracking_metrics
+from rtforce.metrics import tracking_metrics, tracking_metrics_of
 from rtforce.simulate import LoopState, SwarmTraces, k_env_samples, simulate_swarm
 from rtforce.system import build_system
 from rtforce.tune import tune_offline
 
-__all__ = ["DETECT_AFTER_S", "AdaptiveRun", "belief_config", "repeated_fitness", "run_adaptive"]
+__all__ = [
+    "DETECT_AFTER_S",
+    "AdaptiveRun",
+    "belief_config",
+    "build_adapter",
+    "repeated_fitness",
+    "run_adaptive",
+    "window_record",
+]
 
 DETECT_AFTER_S = 0.5  # s into a window at which the adapter first looks at the estimate
 
@@ -122,6 +129,56 @@ def interval_certifier(config: Config) -> Callable[[Gains, float, float], dict[s
     return lambda gains, k_lo, k_hi: gate.check_interval(*gains, k_lo, k_hi).to_json()
 
 
+def build_adapter(
+    config: Config,
+    memory: GainMemory,
+    *,
+    settings: AdaptationSettings | None = None,
+    seed: int | None = None,
+) -> tuple[Adapter, list[dict[str, Any]]]:
+    """The adapter with the model-based re-tuner and the interval gate, begun at the prior
+    ``[model] k_env`` with ``[gains] initial``; and its first events."""
+    settings = settings or AdaptationSettings(envelope=tuple(config.model.k_env_range))  # type: ignore[arg-type]
+    retune, certify = model_based_retuner(config, seed), interval_certifier(config)
+    adapter = Adapter(memory, retune, certify, None, settings)
+    events = adapter.begin(tuple(config.gains.initial), config.model.k_env)  # type: ignore[arg-type]
+    return adapter, events
+
+
+def adapt_window(
+    adapter: Adapter,
+    config: Config,
+    index: int,
+    gains: Gains,
+    window: dict[str, np.ndarray],
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Tell ``adapter`` what window ``index`` (run with ``gains``) measured: ``window`` holds its
+    ``force``, ``reference``, ``mode`` and ``k_estimate`` traces. Returns its record (without
+    ``k_true``, which only the plant side knows) and the events. Offline and live loop alike."""
+    ts, length = config.loop.ts, config.reference.window
+    t_start = index * length
+    metrics = tracking_metrics_of(window["force"], window["reference"], window["mode"], ts, config)
+    fitness = float(metrics["fitness"][0])
+    detect = min(round(DETECT_AFTER_S / ts), len(window["k_estimate"]) - 1)
+    events = adapter.observe(t_start + DETECT_AFTER_S, float(window["k_estimate"][detect]))
+    k_end, std = window_estimate(window["k_estimate"], window["force"])
+    events += adapter.window_finished(t_start + length, k_end, std, fitness)
+    record = {
+        "t_start": t_start,
+        "k_estimate": k_end,
+        "k_estimate_std": std,
+        "gains": list(gains),
+        "fitness": fitness,
+        "max_excursion_beyond_band_after_entry": float(metrics["max_excursion_beyond_band_after_entry"][0]),
+    }
+    return record, events
+
+
+def window_record(record: dict[str, Any], k_true: float) -> dict[str, Any]:
+    """A window's JSON record, with the true stiffness at its start in the documented key order."""
+    return _strict({"t_start": record["t_start"], "k_true": k_true, **record})
+
+
 def run_adaptive(
     config: Config,
     duration: float,
@@ -133,36 +190,24 @@ def run_adaptive(
 ) -> AdaptiveRun:
     """Run whole windows back to back for ``duration`` s (rounded down, at least one window)."""
     system = build_system(config)
-    settings = settings or AdaptationSettings(envelope=tuple(config.model.k_env_range))  # type: ignore[arg-type]
     run = AdaptiveRun(memory=memory if memory is not None else GainMemory())
-    retune, certify = model_based_retuner(config, seed), interval_certifier(config)
-    adapter = Adapter(run.memory, retune, certify, None, settings)
-    run.events = adapter.begin(tuple(config.gains.initial), config.model.k_env)  # type: ignore[arg-type]
-    window, samples = config.reference.window, system.window_samples
-    detect = min(round(DETECT_AFTER_S / system.ts), samples - 1)
-    count = max(int(duration / window + 1e-9), 1)
+    adapter, run.events = build_adapter(config, run.memory, settings=settings, seed=seed)
+    samples = system.window_samples
+    count = max(int(duration / config.reference.window + 1e-9), 1)
     state, pieces = LoopState(), []
     for index in range(count):
-        t_start, gains = index * window, adapter.gains
+        gains = adapter.gains
         traces = simulate_swarm(system, np.array([gains]), chained=state, start_sample=index * samples)
         pieces.append(traces)
-        metrics = tracking_metrics(traces, config)
-        fitness = float(metrics["fitness"][0])
-        events = adapter.observe(t_start + DETECT_AFTER_S, float(traces.k_estimate[0, detect]))
-        k_end, variance, _ = state_estimate(state.controller, system.loop)
-        std = math.sqrt(variance) if math.isfinite(variance) and variance >= 0 else math.nan
-        events += adapter.window_finished(t_start + window, float(k_end), std, fitness)
-        record = {
-            "t_start": t_start,
-            "k_true": float(k_env_samples(system, 1, index * samples)[0]),
-            "k_estimate": float(k_end),
-            "gains": list(gains),
-            "fitness": fitness,
-            "max_excursion_beyond_band_after_entry": float(
-                metrics["max_excursion_beyond_band_after_entry"][0]
-            ),
+        window = {
+            "force": traces.force[0],
+            "reference": traces.reference,
+            "mode": traces.mode[0],
+            "k_estimate": traces.k_estimate[0],
         }
-        run.windows.append(_strict(record))
+        record, events = adapt_window(adapter, config, index, gains, window)
+        record = window_record(record, float(k_env_samples(system, 1, index * samples)[0]))
+        run.windows.append(record)
         run.events += events
         if progress is not None:
             progress(record)

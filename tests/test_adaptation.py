@@ -265,7 +265,8 @@ def test_simulate_adapt_writes_windows_events_and_the_memory_it_recalls_next_tim
     assert set(first) == {"k_env_estimate", "windows", "events"}
     assert [w["t_start"] for w in first["windows"]] == [0.0, 2.0]
     assert set(first["windows"][0]) == {
-        "t_start", "k_true", "k_estimate", "gains", "fitness", "max_excursion_beyond_band_after_entry"
+        "t_start", "k_true", "k_estimate", "k_estimate_std", "gains", "fitness",
+        "max_excursion_beyond_band_after_entry",
     }  # fmt: skip
     assert [e["kind"] for e in first["events"]] == ["certified", "gains_applied"]
     assert load_memory(memory).recall(1000.0).gains == GAINS_A
