@@ -35,6 +35,7 @@ __all__ = [
     "AdaptiveRun",
     "belief_config",
     "build_adapter",
+    "json_ready",
     "repeated_fitness",
     "run_adaptive",
     "window_record",
@@ -57,15 +58,15 @@ class AdaptiveRun:
 
     def to_json(self) -> dict[str, Any]:
         final = self.windows[-1]["k_estimate"] if self.windows else None
-        return {"k_env_estimate": final, "windows": self.windows, "events": _strict(self.events)}
+        return {"k_env_estimate": final, "windows": self.windows, "events": json_ready(self.events)}
 
 
-def _strict(value: Any) -> Any:
+def json_ready(value: Any) -> Any:
     """JSON-ready: non-finite floats become None."""
     if isinstance(value, dict):
-        return {k: _strict(v) for k, v in value.items()}
+        return {k: json_ready(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_strict(v) for v in value]
+        return [json_ready(v) for v in value]
     if isinstance(value, float | np.floating):
         return float(value) if math.isfinite(value) else None
     return value
@@ -176,7 +177,7 @@ def adapt_window(
 
 def window_record(record: dict[str, Any], k_true: float) -> dict[str, Any]:
     """A window's JSON record, with the true stiffness at its start in the documented key order."""
-    return _strict({"t_start": record["t_start"], "k_true": k_true, **record})
+    return json_ready({"t_start": record["t_start"], "k_true": k_true, **record})
 
 
 def run_adaptive(

@@ -53,6 +53,7 @@ class HilOptions:
     mode: str = "realtime"
     duration: float = 10.0
     tune: bool = False
+    adapt: bool = False  # the adapter chooses each window's gains (rtforce.adaptation)
     seed: int | None = None
     gains: tuple[float, float, float] | None = None
     report_dir: Path = Path("out")
@@ -222,6 +223,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     plant_rc = 0
     processes: dict[str, int | None] = {"supervisor": os.getpid()}
     segments: list[SegmentResult] = []
+    adaptation: dict[str, Any] = {}
     spec = options.bus
     started = time.monotonic()
     with _SignalForwarder() as signals:
@@ -243,7 +245,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
             try:
                 if signals.name is None:
                     controller_report, controller_rc, tune, segments = _run_controller(
-                        config, options, spec, gains, screen, progress, signals, processes
+                        config, options, spec, gains, screen, progress, signals, processes, adaptation
                     )
                 if controller_report is None and plant.poll() is None:
                     # no safe state from the controller: the drive's watchdog must bring 0 V
@@ -258,6 +260,8 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
         report = _build_report(
             config, options, spec, segments, controller_report, tune, signals.name, plant_rc, controller_rc
         )
+        if adaptation:
+            report.update(_adaptation_report(config, adaptation))
         report["processes"] = processes
         report["wall_s"] = time.monotonic() - started
         _write_outputs(report_dir, report, segments, config)
@@ -273,8 +277,10 @@ def _run_controller(
     progress: Progress,
     signals: _SignalForwarder,
     processes: dict[str, int | None],
+    adaptation: dict[str, Any] | None = None,
 ) -> tuple[ControllerReport | None, int | None, OnlineTuneResult | None, list[SegmentResult]]:
-    """Spawn the controller, supervise it until done or stopped; its report and exit status."""
+    """Spawn the controller, supervise it until done or stopped; its report and exit status.
+    With ``options.adapt`` the adapter's windows and events go into ``adaptation``."""
     ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe()
     dbc = str(options.dbc) if options.dbc else None
@@ -301,6 +307,8 @@ def _run_controller(
     try:
         if options.tune:
             tune = supervisor.run_tune(options.seed, screen)
+        elif options.adapt and adaptation is not None:
+            adaptation.update(_adapt(config, options, supervisor))
         else:
             supervisor.run_fixed(gains, round(options.duration * config.loop.rate_hz))
     except ControllerGone as gone:
@@ -314,6 +322,39 @@ def _run_controller(
         controller.join()
     signals.forward_to(None)
     return report, controller.exitcode, tune, supervisor.collected.segments
+
+
+def _adapt(config: Config, options: HilOptions, supervisor: Supervisor) -> dict[str, Any]:
+    """The adapter on the live loop, windows back to back for ``options.duration`` (whole windows)."""
+    from rtforce.adaptive_run import build_adapter
+    from rtforce.gain_memory import GainMemory
+
+    seed = config.pso.seed if options.seed is None else options.seed
+    adapter, events = build_adapter(config, GainMemory(), seed=seed)
+    windows = max(int(options.duration / config.reference.window + 1e-9), 1)
+    outcome: dict[str, Any] = {"windows": [], "events": events}
+    try:
+        adapted = supervisor.run_adapt(adapter, windows)
+    finally:
+        outcome["memory"] = adapter.memory
+    outcome["windows"] = adapted["windows"]
+    outcome["events"] += adapted["events"]
+    return outcome
+
+
+def _adaptation_report(config: Config, adaptation: dict[str, Any]) -> dict[str, Any]:
+    """report.json's ``windows`` (with the truth the plant emulator used at each start) and ``events``."""
+    from rtforce.adaptive_run import json_ready, window_record
+    from rtforce.simulate import k_env_samples
+    from rtforce.system import build_system
+
+    system = build_system(config)
+    samples = system.window_samples
+    windows = [
+        window_record(record, float(k_env_samples(system, 1, index * samples)[0]))
+        for index, record in enumerate(adaptation["windows"])
+    ]
+    return {"windows": windows, "events": json_ready(adaptation["events"])}
 
 
 def _write_atomic(path: Path, text: str) -> None:

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
+from typing import Any
 
 import numpy as np
 
@@ -146,6 +147,30 @@ class Supervisor:
         config = self.config
         metrics = tracking_metrics_of(result.force, result.reference, result.mode, config.loop.ts, config)
         return float(metrics["fitness"][0])
+
+    def run_adapt(self, adapter: Any, windows: int) -> dict[str, Any]:
+        """Windows back to back on the live loop, the gains of each chosen by ``adapter`` (an
+        :class:`~rtforce.adaptation.Adapter` already begun) from what the loop measured, one
+        window step as ``rtforce simulate --adapt`` takes it (:func:`rtforce.adaptive_run.adapt_window`).
+        The next window is sent only once the adapter has decided: in lockstep the plant waits."""
+        from rtforce.adaptive_run import adapt_window
+
+        samples = round(self.config.reference.window * self.config.loop.rate_hz)
+        records: list[dict[str, Any]] = []
+        events: list[dict[str, Any]] = []
+        for index in range(windows):
+            gains = adapter.gains
+            tag = self._send("evaluate", gains, samples, iteration=index, particle=0)
+            result = self._await_tag(tag)
+            window = {name: getattr(result, name) for name in ("force", "reference", "mode", "k_estimate")}
+            record, decided = adapt_window(adapter, self.config, index, gains, window)
+            records.append(record)
+            events += decided
+            self.progress(
+                f"window {index + 1}/{windows}: k_estimate {record['k_estimate']:.1f} N/rad, "
+                f"fitness {record['fitness']:.6g}" + "".join(f"; {event['kind']}" for event in decided)
+            )
+        return {"windows": records, "events": events}
 
     def run_tune(self, seed: int | None, screen: Screen | None = None) -> OnlineTuneResult:
         """The paper's PSO, each accepted particle evaluated online for one window."""

@@ -33,6 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--tune", action="store_true", help="run the paper's PSO online, one window per particle"
     )
+    parser.add_argument(
+        "--adapt",
+        action="store_true",
+        help="adapt to the environment, windows back to back (docs/adaptation.md)",
+    )
     parser.add_argument("--seed", type=int, help="PSO seed (default: [pso] seed)")
     parser.add_argument("--gains", metavar="M,K,B", help="fixed gains (default: [gains] initial)")
     parser.add_argument("--report", default="out", metavar="DIR", help="report folder (default: out)")
@@ -67,6 +72,8 @@ def _run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     gains = parse_gains(args.gains) if args.gains else None
     check_gains(gains or config.gains.initial, config)
+    if args.adapt and (args.tune or args.gains):
+        raise UsageError("--adapt: not with --tune or --gains (the adapter chooses the gains)")
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     try:
@@ -87,7 +94,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.tune and not args.no_gate:
         screen = _gate_screen(config)
     options = HilOptions(
-        bus=args.bus, mode=args.mode, duration=args.duration, tune=args.tune, seed=args.seed,
+        bus=args.bus, mode=args.mode, duration=args.duration, tune=args.tune, adapt=args.adapt,
+        seed=args.seed,
         gains=gains, report_dir=Path(args.report), dbc=Path(args.dbc) if args.dbc else None,
         faults=args.faults, plant_faults=args.plant_faults,
     )  # fmt: skip
