@@ -144,6 +144,7 @@ CASES = [
     # hil (nothing starts: every check comes first)
     (["hil", "--duration", "-1"], "finite number > 0"),
     (["hil", "--duration", "1e9"], "at most 3600"),
+    (["hil", "--adapt", "--tune"], "--adapt: not with --tune or --gains"),
     (["hil", "--seed", "-1"], "--seed must be >= 0"),
     (["hil", "--seed", "x"], "invalid int value"),
     (["hil", "--gains", "0,0,0"], "three finite numbers"),
