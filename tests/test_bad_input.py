@@ -52,7 +52,10 @@ CASES = [
     ([], "required: COMMAND"),
     (["nosuch"], "invalid choice"),
     # simulate
-    (["simulate"], "required: --gains"),
+    (["simulate"], "one of the arguments --gains --csv --adapt is required"),
+    (["simulate", "--gains", "1,1,1", "--memory", "m.json"], "--memory: only with --adapt"),
+    (["simulate", "--csv", "no-such.csv"], "--csv: no such file: no-such.csv"),
+    (["simulate", "--adapt", "--no-hybrid"], "--no-hybrid: not with --adapt"),
     (["simulate", "--gains", "a,b,c"], "three numbers"),
     (["simulate", "--gains", "1,2"], "three finite numbers > 0"),
     (["simulate", "--gains", "0,1,1"], "three finite numbers > 0"),
@@ -141,6 +144,7 @@ CASES = [
     # hil (nothing starts: every check comes first)
     (["hil", "--duration", "-1"], "finite number > 0"),
     (["hil", "--duration", "1e9"], "at most 3600"),
+    (["hil", "--adapt", "--tune"], "--adapt: not with --tune or --gains"),
     (["hil", "--seed", "-1"], "--seed must be >= 0"),
     (["hil", "--seed", "x"], "invalid int value"),
     (["hil", "--gains", "0,0,0"], "three finite numbers"),
