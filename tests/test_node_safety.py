@@ -152,13 +152,13 @@ def test_a_stuck_reading_is_found_after_stuck_cycles_readings_that_should_have_m
     assert node.stopped.fault == "sensor_fault" and "stuck" in node.stopped.reason
     # the first push shows two cycles after it was sent, then stuck_cycles readings must fail it
     assert stopped <= cycles + 2
-    # with the default envelope a push counts at its softest spring (200 N/rad): the same stuck
-    # sensor is found later, and a soft spring's small steps never read as a stuck one
+    # with the default envelope a push counts at its softest spring (200 N/rad, stuck_motion sized
+    # for it): the same stuck sensor is found as soon, never before stuck_cycles readings
     node = node_on(spec)
     for _ in range(100):
         node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
     softest = feed(node, [(0.0, True)] * 200)
-    assert node.stopped.fault == "sensor_fault" and cycles <= softest
+    assert node.stopped.fault == "sensor_fault" and cycles - 1 <= softest <= cycles + 2
     record(
         "force reading stuck while the commands push (exact)",
         reaction="safe state at the stuck_cycles-th reading that a latched command should have moved",

@@ -348,7 +348,9 @@ class SafetyConfig:
         3, _range(1, 100000), "force reading unchanged for this many fresh cycles while the commands..."
     )
     stuck_motion: float = _spec(
-        0.5, _range(0.0, open_lo=True), "...should have moved it this much (N, nominal plant) -> sensor_fault"
+        0.1,
+        _range(0.0, open_lo=True),
+        "...should have moved it this much (N, at the envelope's softest spring) -> sensor_fault",
     )
     band_excursion: float = _spec(
         0.25,
