@@ -95,8 +95,9 @@ IMP_SIZE = 6
     L_KHI,
     L_R1,
     L_R2,
-) = range(23)
-L_EST = 23  # the stiffness estimator's parameters follow
+    L_HOLD,
+) = range(24)
+L_EST = 24  # the stiffness estimator's parameters follow
 LOOP_SIZE = L_EST + ESTIMATOR_PARAMS
 
 # controller state indices
@@ -141,8 +142,12 @@ def loop_parameters(
     estimator: np.ndarray,
     plant_ad: np.ndarray,
     plant_bd: np.ndarray,
+    hold_law: bool = True,
 ) -> np.ndarray:
     """Pack the loop parameters; ``plant_ad``/``plant_bd`` are the nominal discrete motor model.
+
+    ``hold_law``: while bang-bang acts, hold the adaptive law at the plant (bumpless hand-back);
+    False lets it run on, its integrator tracking the applied command (the paper's pseudo-code).
 
     ``bang_bang_voltage`` None sizes the bang-bang online: one sample moves the force band/2 at
     the layer's stiffness. ``steady_increment_per_volt`` is theta's increment per sample under 1 V
@@ -153,6 +158,7 @@ def loop_parameters(
     loop[L_UMAX] = voltage_limit
     loop[L_TRACK] = ts / tracking_time
     loop[L_HYBRID] = 1.0 if hybrid else 0.0
+    loop[L_HOLD] = 1.0 if hold_law else 0.0
     loop[L_BAND], loop[L_MARGIN] = band, margin
     loop[L_VBB] = -1.0 if bang_bang_voltage is None else min(bang_bang_voltage, voltage_limit)
     loop[L_KLO], loop[L_KHI] = k_range
@@ -335,7 +341,7 @@ def controller_step(
     if not math.isfinite(u):
         return 0.0, MODE_SAFE
 
-    if mode == MODE_ADAPTIVE:
+    if mode == MODE_ADAPTIVE or loop[L_HOLD] < 0.5:
         state[S_X], state[S_V] = x_ref, v_ref
         state[S_INTEG] = pi_update(loop, state[S_INTEG], position_error, u_pi, u)
     else:

@@ -103,5 +103,6 @@ def build_system(config: Config, *, hybrid: bool | None = None) -> ControlSystem
         estimator=estimator,
         plant_ad=plant.ad,
         plant_bd=plant.bd,
+        hold_law=config.hybrid.handover == "hold",
     )
     return ControlSystem(config=config, plant=plant, loop=loop, bang_bang_voltage=vbb)

@@ -247,6 +247,12 @@ class HybridConfig:
     bang_bang_voltage: float | str = _spec(
         "auto", _auto_or_command, 'V of the bang-bang; "auto" = moves the force band/2 per sample'
     )
+    handover: str = _spec(
+        "hold",
+        _choice("hold", "track"),
+        'while bang-bang acts: "hold" the adaptive law at the plant (bumpless hand-back); "track" = '
+        "it runs on, its integrator tracking the applied command (the paper's pseudo-code)",
+    )
 
 
 @dataclass(frozen=True)
