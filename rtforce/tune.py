@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -12,11 +13,14 @@ from rtforce.pso import ParticleSwarm, bounds_of
 from rtforce.simulate import LoopState, swarm_fitness
 from rtforce.system import ControlSystem
 
-__all__ = ["Screen", "TuneResult", "fitness_note", "tune_offline"]
+__all__ = ["Certify", "Screen", "TuneResult", "fitness_note", "tune_offline"]
 
 # A screen takes the swarm's positions (particles x 3) and returns which may be applied; the
 # stability gate is one. A screened-out particle is scored with the configured penalty.
 Screen = Callable[[np.ndarray], np.ndarray]
+# A certify takes one gain set (M, K, B) and returns the gate's verdict (with ``accepted`` and
+# ``to_json()``): solved only for the gains tune_offline is about to return.
+Certify = Callable[[tuple[float, float, float]], Any]
 Progress = Callable[[int, int, float], None]
 
 
@@ -49,6 +53,8 @@ class TuneResult:
     positions: list[np.ndarray] = field(default_factory=list, repr=False)
     fitness: list[np.ndarray] = field(default_factory=list, repr=False)
     evaluation: str = "chained"  # [pso] evaluation: "chained" or "from_rest"
+    certificate: dict | None = None  # the verdict that certified ``best`` (None: not certified)
+    certified_rank: int = 0  # 0: the swarm's best was certified; n: the n-th runner-up was
 
     def to_json(self) -> dict:
         mass, spring, damper = self.best
@@ -61,6 +67,8 @@ class TuneResult:
             "evaluations": self.evaluations,
             "rejected": self.rejected,
             "wall_s": self.wall_s,
+            "certificate": self.certificate,
+            "certified_rank": self.certified_rank,
         }
 
 
@@ -70,6 +78,8 @@ def tune_offline(
     seed: int | None = None,
     screen: Screen | None = None,
     progress: Progress | None = None,
+    certify: Certify | None = None,
+    max_certificates: int = 64,
 ) -> TuneResult:
     """Run the whole PSO offline; ``progress(iteration, iterations, best_fitness)`` per iteration.
 
@@ -77,6 +87,10 @@ def tune_offline(
     the previous one left, exactly as an online learning period without settling; a screened-out
     particle takes no window. With ``"from_rest"`` each particle's window starts from rest
     (online, the supervisor lets the loop settle under the incumbent gains first), as ``simulate``.
+
+    With ``certify``, the result is the best-scoring evaluated particle whose certificate is
+    accepted: the swarm's best first, then the runners-up in order of fitness (at most
+    ``max_certificates`` solves); when none is, ``best`` is the swarm's best and ``certificate`` None.
     """
     pso_config = system.config.pso
     swarm = ParticleSwarm(bounds_of(pso_config), pso_config, seed=seed)
@@ -101,6 +115,29 @@ def tune_offline(
             progress(swarm.iteration, pso_config.iterations, swarm.best_fitness)
     result.best = tuple(float(v) for v in swarm.best_position)
     result.best_fitness = float(swarm.best_fitness)
+    if certify is not None:
+        _certify_best(result, certify, max_certificates, system.config.fitness.penalty)
     result.history = [float(h) for h in swarm.history]
     result.wall_s = time.perf_counter() - start
     return result
+
+
+def _certify_best(result: TuneResult, certify: Certify, limit: int, penalty: float) -> None:
+    """Replace ``result.best`` by the best-scoring evaluated particle that ``certify`` accepts."""
+    positions = np.concatenate(result.positions)
+    scores = np.concatenate(result.fitness)
+    order = np.argsort(scores, kind="stable")  # ties: the first evaluated first
+    tried: set[tuple[float, float, float]] = set()
+    for index in order:
+        if not scores[index] < penalty or len(tried) >= limit:
+            return
+        gains = tuple(float(v) for v in positions[index])
+        if gains in tried:
+            continue
+        tried.add(gains)
+        verdict = certify(gains)
+        if verdict.accepted:
+            result.best, result.best_fitness = gains, float(scores[index])
+            result.certificate = verdict.to_json()
+            result.certified_rank = len(tried) - 1
+            return

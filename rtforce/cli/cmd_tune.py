@@ -18,7 +18,7 @@ from rtforce.core.errors import UsageError
 from rtforce.core.node_io import check_output_file, write_json
 
 if TYPE_CHECKING:
-    from rtforce.tune import Screen
+    from rtforce.tune import Certify, Screen
 
 __all__ = ["register"]
 
@@ -54,13 +54,13 @@ def _run(args: argparse.Namespace) -> int:
     check_output_file(args.json, "--json")
     check_plot_file(args.plot)
     config = config_from_args(args)
-    screen = None if args.no_gate else _gate_screen(config)
+    screen, certify = (None, None) if args.no_gate else _swarm_gate(config)
     announce_compile("tune")
     from rtforce.system import build_system
     from rtforce.tune import tune_offline
 
     system = build_system(config)
-    result = tune_offline(system, seed=args.seed, screen=screen, progress=_progress)
+    result = tune_offline(system, seed=args.seed, screen=screen, certify=certify, progress=_progress)
     payload = result.to_json()
     if args.json:
         write_json(args.json, payload)
@@ -72,6 +72,8 @@ def _run(args: argparse.Namespace) -> int:
             f"{payload['rejected']} rejected by the gate, {payload['wall_s']:.2f} s)"
         )
         print(f"  {payload['fitness_note']} ([pso] evaluation = {payload['evaluation']})")
+        if certify is not None:
+            print(f"  {_certificate_line(result)}")
     if args.plot:
         from rtforce.plots import plot_convergence
 
@@ -79,11 +81,21 @@ def _run(args: argparse.Namespace) -> int:
             plot_convergence(result.history, args.plot)
         except OSError as err:
             raise UsageError(f"--plot: cannot write {args.plot}: {err.strerror}") from None
-    return 0
+    return 0 if certify is None or result.certificate is not None else 1
 
 
-def _gate_screen(config: Config) -> Screen:
-    progress("tune", "loading the stability gate (cvxpy)...")
-    from rtforce.stability import make_gate_screen
+def _certificate_line(result) -> str:
+    if result.certificate is None:
+        return "NOT CERTIFIED: no evaluated gains got a certificate (exit 1)"
+    where = "the swarm's best" if result.certified_rank == 0 else f"runner-up {result.certified_rank}"
+    return (
+        f"certified ({where}): ||S||inf <= {result.certificate['gamma']:.4f}, {result.certificate['reason']}"
+    )
 
-    return make_gate_screen(config)
+
+def _swarm_gate(config: Config) -> tuple[Screen, Certify]:
+    """The vectorised swarm screen now; the certificate (cvxpy) only for the gains returned."""
+    progress("tune", "stability gate: the swarm screened at once, the result certified (cvxpy)")
+    from rtforce.stability.screen import make_swarm_gate
+
+    return make_swarm_gate(config)

@@ -1,0 +1,226 @@
+"""Screening a whole swarm at once: exact discrete-time checks in a few batched numpy calls.
+
+For every candidate (M, K, B) and every stiffness the gate certifies, the 7-state closed loop of
+:mod:`rtforce.stability.model` is built for the whole swarm as one stacked array (n, 7, 7), and one
+batched ``np.linalg.eig`` gives
+
+- the spectral radius, and
+- the sensitivity ``S(z) = 1 + sum_i r_i / (z - lambda_i)`` (residues from the eigenvectors) on a
+  frequency grid: a log grid up to Nyquist plus, per candidate, each pole's angle and that angle
+  +- the pole's distance to the unit circle, where a resonance peaks.
+
+The screen only refuses. Its thresholds are stricter than the certificate's, so that what it lets
+through is certified too (tests/test_stability_screen.py checks that on thousands of candidates):
+
+- spectral radius < ``rho_screen = exp(-sigma_s ts)`` with ``sigma_s`` halfway between the gate's
+  decay rate and the PI zero Ki/Kp (the certificate asks for ``rho = exp(-sigma ts)``);
+- ``max |S|`` on the grid <= ``GAMMA_FACTOR / min_modulus_margin`` (the certificate: ``||S||inf``
+  proved <= ``1 / min_modulus_margin``).
+
+Gains reach a loop only with a certificate: :class:`CertifiedGate` solves it (cvxpy/Clarabel,
+imported on first need) for the gains about to be applied, and keeps every verdict, keyed on the
+exact gains and the stiffness interval. This module itself needs numpy only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from rtforce.core.config import Config
+from rtforce.core.physics import configured_plant
+from rtforce.stability.model import N_STATES
+
+if TYPE_CHECKING:
+    from rtforce.stability.gate import StabilityGate, Verdict
+    from rtforce.stability.interval_gate import IntervalVerdict
+
+__all__ = ["GAMMA_FACTOR", "GRID_POINTS", "CertifiedGate", "SwarmScreen", "make_swarm_gate"]
+
+GAMMA_FACTOR = 0.9  # the screen passes max|S| on its grid <= 0.9 of the certificate's bound
+GRID_POINTS = 48  # log-spaced frequencies from 1e-2 rad/s to Nyquist, besides the poles' own
+
+
+def gate_stiffnesses(config: Config) -> tuple[float, ...]:
+    """The stiffnesses (N/rad) the gate certifies: ``[plant] k_env`` and, with
+    ``[gate] check_schedule``, every value of ``k_env_schedule``."""
+    stiffness = [config.plant.k_env]
+    if config.gate.check_schedule:
+        stiffness += [k for _, k in config.plant.k_env_schedule]
+    return tuple(sorted(set(stiffness)))
+
+
+class SwarmScreen:
+    """``screen(positions) -> bool mask``: which rows (M, K, B) may go on to the certificate."""
+
+    def __init__(self, config: Config, stiffnesses: tuple[float, ...] | None = None) -> None:
+        gate = config.gate
+        self.ts = config.loop.ts
+        self.kp, self.ki = config.pi.kp, config.pi.ki
+        sigma = (gate.decay_rate + self.ki / self.kp) / 2.0
+        self.rho = math.exp(-sigma * self.ts)
+        self.max_gamma = (
+            math.inf if gate.min_modulus_margin == 0.0 else GAMMA_FACTOR / gate.min_modulus_margin
+        )
+        self.plant = configured_plant(config)
+        self.stiffnesses = gate_stiffnesses(config) if stiffnesses is None else tuple(stiffnesses)
+        self.grid = np.logspace(-2.0, math.log10(math.pi / self.ts), GRID_POINTS) * self.ts  # rad/sample
+
+    def __call__(self, positions: np.ndarray) -> np.ndarray:
+        return self.screen(positions)
+
+    def screen(self, positions: np.ndarray) -> np.ndarray:
+        """True where every checked stiffness passes both thresholds; False for invalid gains."""
+        radius, peak = self.measure(positions)
+        return (radius < self.rho) & (peak <= self.max_gamma)
+
+    def measure(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(spectral radius, max |S| on the grid), each the worst over the stiffnesses; inf where
+        the gains are invalid or the loop is unstable (|S| is then not computed)."""
+        positions = np.atleast_2d(np.asarray(positions, dtype=float))
+        radius = np.full(len(positions), np.inf)
+        peak = np.full(len(positions), np.inf)
+        valid = np.all(np.isfinite(positions) & (positions > 0), axis=1)
+        if not valid.any():
+            return radius, peak
+        a0, b = self.open_loops(positions[valid])
+        finite = np.all(np.isfinite(a0), axis=(1, 2))
+        worst_radius = np.where(finite, 0.0, np.inf)
+        worst_peak = np.where(finite, 0.0, np.inf)
+        for k_env in self.stiffnesses:
+            r, s = self._measure_at(a0[finite], b[finite], k_env)
+            worst_radius[finite] = np.maximum(worst_radius[finite], r)
+            worst_peak[finite] = np.maximum(worst_peak[finite], s)
+        radius[valid], peak[valid] = worst_radius, worst_peak
+        return radius, peak
+
+    def open_loops(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(a_open (n, 7, 7), b (n, 7)) of :func:`~rtforce.stability.model.closed_loop`, stacked."""
+        mass, spring, damper = positions.T
+        n = len(positions)
+        aug = np.zeros((n, 3, 3))
+        aug[:, 0, 1] = 1.0
+        aug[:, 1, 0] = -spring / mass
+        aug[:, 1, 1] = -damper / mass
+        aug[:, 1, 2] = 1.0 / mass
+        with np.errstate(all="ignore"):
+            phi = batched_expm(aug * self.ts)
+        a11, a12, a21, a22 = phi[:, 0, 0], phi[:, 0, 1], phi[:, 1, 0], phi[:, 1, 1]
+        b1, b2 = phi[:, 0, 2], phi[:, 1, 2]
+        a_open = np.zeros((n, N_STATES, N_STATES))
+        a_open[:, :3, :3] = self.plant.ad
+        a_open[:, :3, 6] = self.plant.bd
+        a_open[:, 3, 3], a_open[:, 3, 4], a_open[:, 4, 3], a_open[:, 4, 4] = a11, a12, a21, a22
+        ep = np.zeros((n, N_STATES))
+        ep[:, 0], ep[:, 3], ep[:, 4] = -1.0, a11, a12
+        a_open[:, 5] = self.ki * self.ts * ep
+        a_open[:, 5, 5] += 1.0
+        a_open[:, 6] = self.kp * ep
+        a_open[:, 6, 5] += 1.0
+        b = np.zeros((n, N_STATES))
+        b[:, 3], b[:, 4], b[:, 5], b[:, 6] = b1, b2, self.ki * self.ts * b1, self.kp * b1
+        return a_open, b
+
+    def _measure_at(self, a0: np.ndarray, b: np.ndarray, k_env: float) -> tuple[np.ndarray, np.ndarray]:
+        """Spectral radius and max |S| on the grid of ``A = a0 - k b e0'`` for each stacked loop."""
+        a = a0.copy()
+        a[:, :, 0] -= k_env * b
+        poles, vectors = np.linalg.eig(a)
+        radius = np.max(np.abs(poles), axis=1)
+        peak = np.full(len(a), np.inf)
+        stable = radius < 1.0
+        if stable.any():
+            peak[stable] = self._sensitivity_peak(poles[stable], vectors[stable], b[stable], k_env)
+        return radius, peak
+
+    def _sensitivity_peak(self, poles, vectors, b, k_env: float) -> np.ndarray:
+        """max |S(e^{j w})| over the grid and each pole's neighbourhood, S = 1 - k e0'(zI - A)^-1 b."""
+        try:
+            right = np.linalg.solve(vectors, b[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            return np.full(len(poles), np.inf)  # a defective eigenbasis: refuse, the screen may
+        residues = -k_env * vectors[:, 0, :] * right
+        angle = np.abs(np.angle(poles))
+        width = 1.0 - np.abs(poles)
+        own = np.concatenate([angle, angle + width, np.clip(angle - width, 0.0, None)], axis=1)
+        omega = np.concatenate([np.broadcast_to(self.grid, (len(poles), len(self.grid))), own], axis=1)
+        z = np.exp(1j * np.clip(omega, 0.0, math.pi))
+        response = 1.0 + np.sum(residues[:, None, :] / (z[:, :, None] - poles[:, None, :]), axis=2)
+        peak = np.max(np.abs(response), axis=1)
+        return np.where(np.isfinite(peak), peak, np.inf)
+
+
+def batched_expm(m: np.ndarray, order: int = 14) -> np.ndarray:
+    """expm of each stacked matrix (n, k, k): Taylor series after scaling by 2^-s, then s squarings.
+
+    Each row gets its own s (norm of the scaled row <= 1/2, so the order-14 remainder is < 1e-17
+    relative); NaN rows stay NaN. About 20x faster than ``scipy.linalg.expm`` on stacks of 3x3.
+    """
+    norm = np.max(np.sum(np.abs(m), axis=2), axis=1)
+    finite = np.isfinite(norm)
+    squarings = np.zeros(len(m), dtype=int)
+    squarings[finite] = np.maximum(0, np.ceil(np.log2(np.maximum(norm[finite], 1e-300) * 2.0))).astype(int)
+    scaled = m * np.ldexp(1.0, -squarings)[:, None, None]
+    eye = np.broadcast_to(np.eye(m.shape[-1]), m.shape)
+    result, term = eye.copy(), eye.copy()
+    for k in range(1, order + 1):
+        term = term @ scaled / k
+        result = result + term
+    for step in range(int(squarings.max(initial=0))):
+        more = squarings > step
+        result[more] = result[more] @ result[more]
+    result[~finite] = np.nan
+    return result
+
+
+class CertifiedGate:
+    """The swarm screen plus the certificate, solved only for gains about to reach a loop.
+
+    ``screen`` answers for a whole swarm (:class:`SwarmScreen`); :meth:`certify` and
+    :meth:`certify_interval` return the gate's verdict, solved once per (exact gains, stiffness
+    interval) and kept. The :class:`~rtforce.stability.gate.StabilityGate` (and cvxpy) is built on
+    the first certificate.
+    """
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.screen = SwarmScreen(config)
+        self.stiffnesses = self.screen.stiffnesses
+        self._gate: StabilityGate | None = None
+        self._verdicts: dict[tuple, Any] = {}
+        self.solved = 0  # certificates actually solved (cache misses)
+
+    @property
+    def gate(self) -> StabilityGate:
+        if self._gate is None:
+            from rtforce.stability.gate import StabilityGate
+
+            self._gate = StabilityGate(self.config)
+        return self._gate
+
+    def certify(self, gains: tuple[float, float, float]) -> Verdict:
+        """The point verdict of :meth:`StabilityGate.check` at the gate's stiffnesses (cached)."""
+        key = (*(float(g) for g in gains), self.stiffnesses)
+        if key not in self._verdicts:
+            self.solved += 1
+            self._verdicts[key] = self.gate.check(*key[:3], cross_check=False)
+        return self._verdicts[key]
+
+    def certify_interval(
+        self, gains: tuple[float, float, float], k_lo: float, k_hi: float
+    ) -> IntervalVerdict:
+        """The verdict of :meth:`StabilityGate.check_interval` over [k_lo, k_hi] N/rad (cached)."""
+        key = (*(float(g) for g in gains), ("interval", float(k_lo), float(k_hi)))
+        if key not in self._verdicts:
+            self.solved += 1
+            self._verdicts[key] = self.gate.check_interval(*key[:3], k_lo, k_hi)
+        return self._verdicts[key]
+
+
+def make_swarm_gate(config: Config) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[..., Any]]:
+    """(screen, certify) for :func:`rtforce.tune.tune_offline`, gating with ``config``."""
+    gate = CertifiedGate(config)
+    return gate.screen, gate.certify

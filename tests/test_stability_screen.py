@@ -1,0 +1,117 @@
+"""The swarm screen: exact against the per-loop model, and never passing what the certificate refuses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from rtforce.core.config import Config
+from rtforce.stability.gate import StabilityGate
+from rtforce.stability.model import closed_loop
+from rtforce.stability.screen import CertifiedGate, SwarmScreen, batched_expm
+
+LOW = np.array([0.01, 0.01, 1.0])  # the default PSO box (M, K, B)
+HIGH = np.array([20.0, 20.0, 700.0])
+
+
+def _candidates(n: int, seed: int) -> np.ndarray:
+    """Log-uniform in the PSO box: small masses and dampers, where the loop is fastest, are dense."""
+    rng = np.random.default_rng(seed)
+    return np.exp(np.log(LOW) + np.log(HIGH / LOW) * rng.random((n, 3)))
+
+
+def test_batched_expm_matches_scipy() -> None:
+    rng = np.random.default_rng(3)
+    stack = rng.normal(size=(200, 3, 3)) * rng.choice([1e-3, 1.0, 50.0], size=(200, 1, 1))
+    expected = scipy.linalg.expm(stack)
+    assert np.allclose(batched_expm(stack), expected, rtol=1e-11, atol=1e-13)
+
+
+def test_screen_radius_and_sensitivity_match_the_model() -> None:
+    """Same loop, two computations: batched eigen-residues vs one 7x7 solve per frequency (1e-7 rel)."""
+    config = Config()
+    screen = SwarmScreen(config)
+    gate = StabilityGate(config)
+    positions = _candidates(30, seed=5)
+    a0, b = screen.open_loops(positions)
+    for row, (mass, spring, damper) in enumerate(positions):
+        loop = closed_loop(
+            gate.plant, kp=config.pi.kp, ki=config.pi.ki, k_env=config.plant.k_env,
+            mass=mass, spring=spring, damper=damper,
+        )  # fmt: skip
+        a = a0[row].copy()
+        a[:, 0] -= config.plant.k_env * b[row]
+        assert np.allclose(a, loop.a, rtol=1e-12, atol=1e-15)
+        radius, _ = screen.measure(positions[row : row + 1])
+        assert radius[0] == pytest.approx(loop.spectral_radius(), rel=1e-12)
+        if radius[0] < 1.0:
+            poles, vectors = np.linalg.eig(a)
+            peak = screen._sensitivity_peak(poles[None], vectors[None], b[row : row + 1], config.plant.k_env)
+            omega = np.concatenate([screen.grid, np.abs(np.angle(poles))]) / config.loop.ts
+            direct = np.max(np.abs(loop.sensitivity(omega)))
+            assert peak[0] >= direct * (1.0 - 1e-7)  # the screen's grid includes these frequencies
+
+
+def test_invalid_gains_are_refused() -> None:
+    screen = SwarmScreen(Config())
+    positions = np.array([[0.01, 0.1, 9.263], [np.nan, 1.0, 1.0], [-1.0, 1.0, 1.0], [1e-300, 1.0, 1.0]])
+    assert screen.screen(positions).tolist() == [True, False, False, False]
+
+
+def _screen_never_passes_a_refusal(n: int, seed: int, config: Config) -> tuple[int, int]:
+    screen = SwarmScreen(config)
+    gate = StabilityGate(config)
+    positions = _candidates(n, seed)
+    passed = screen.screen(positions)
+    failures = [tuple(p) for p in positions[passed] if not gate.check(*p, cross_check=False).accepted]
+    assert failures == [], f"the screen passed {len(failures)} candidates the certificate refuses"
+    return int(passed.sum()), n
+
+
+def test_screen_is_conservative_on_a_sample() -> None:
+    passed, total = _screen_never_passes_a_refusal(120, seed=11, config=Config())
+    assert 0 < passed < total  # the sample has both answers, so the check is not vacuous
+
+
+@pytest.mark.slow
+def test_screen_is_conservative_on_thousands_of_candidates() -> None:
+    """3000 log-uniform candidates at the default stiffness, 1000 with a stiffness schedule."""
+    passed, _ = _screen_never_passes_a_refusal(3000, seed=12, config=Config())
+    assert passed > 1000
+    scheduled = Config().with_values("plant", k_env_schedule=((0.5, 300.0), (1.0, 4000.0)))
+    _screen_never_passes_a_refusal(1000, seed=13, config=scheduled)
+
+
+def test_screen_refusals_are_mostly_certificate_refusals() -> None:
+    """The screen refuses early; it should not throw away much that would certify (< 10 % here)."""
+    config = Config()
+    screen = SwarmScreen(config)
+    gate = StabilityGate(config)
+    refused = _candidates(400, seed=21)[~screen.screen(_candidates(400, seed=21))][:40]
+    certifiable = sum(gate.check(*p, cross_check=False).accepted for p in refused)
+    assert certifiable <= 0.1 * len(refused)
+
+
+def test_certified_gate_solves_each_certificate_once() -> None:
+    gate = CertifiedGate(Config())
+    first = gate.certify((0.01, 0.1, 9.263))
+    again = gate.certify((0.01, 0.1, 9.263))
+    assert first.accepted and again is first
+    assert gate.solved == 1
+    gate.certify((0.01, 0.1, 9.3))
+    assert gate.solved == 2
+
+
+def test_tune_offline_returns_certified_gains() -> None:
+    from rtforce.system import build_system
+    from rtforce.tune import tune_offline
+
+    config = Config().with_values("pso", particles=8, iterations=3)
+    gate = CertifiedGate(config)
+    result = tune_offline(build_system(config), seed=2, screen=gate.screen, certify=gate.certify)
+    assert result.certificate is not None and result.certificate["accepted"]
+    assert gate.certify(result.best).accepted
+    assert 1 <= gate.solved <= 1 + result.certified_rank
+    evaluated = np.concatenate(result.fitness)
+    assert result.best_fitness in evaluated
