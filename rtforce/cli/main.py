@@ -28,6 +28,7 @@ SUBCOMMANDS = (
     "bench",
     "certify",
     "gateway",
+    "sweep",
 )
 
 
