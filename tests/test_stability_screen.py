@@ -115,3 +115,30 @@ def test_tune_offline_returns_certified_gains() -> None:
     assert 1 <= gate.solved <= 1 + result.certified_rank
     evaluated = np.concatenate(result.fitness)
     assert result.best_fitness in evaluated
+
+
+def _stream_matches_the_gate(n: int, workers: int) -> None:
+    from rtforce.stability.screen_parallel import verdict_stream
+
+    config = Config()
+    gate = StabilityGate(config)
+    positions = _candidates(n, seed=31)
+    rows = [(*p, None) for p in positions[:-1]] + [(*positions[-1], (500.0, 2000.0))]
+    streamed = list(verdict_stream(iter(rows), config, cross_check=False, workers=workers))
+    expected = [gate.check(*p, cross_check=False).to_json() for p in positions[:-1]]
+    expected.append(gate.check_interval(*positions[-1], 500.0, 2000.0).to_json())
+    # the same verdicts in the same order; the bound a solve proves can differ by ~1e-4 between processes
+    assert [(v["mass"], v["accepted"]) for v in streamed] == [(v["mass"], v["accepted"]) for v in expected]
+    for got, want in zip(streamed, expected, strict=True):
+        assert (got["gamma"] is None) == (want["gamma"] is None)
+        if want["gamma"] is not None:
+            assert got["gamma"] == pytest.approx(want["gamma"], rel=1e-3)
+
+
+def test_verdict_stream_in_process_matches_the_gate() -> None:
+    _stream_matches_the_gate(6, workers=1)
+
+
+@pytest.mark.slow
+def test_verdict_stream_on_a_pool_keeps_the_input_order() -> None:
+    _stream_matches_the_gate(100, workers=2)  # 4 chunks on 2 spawned processes

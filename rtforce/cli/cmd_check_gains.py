@@ -56,10 +56,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--no-cross-check", action="store_true", help="skip python-control's margins (faster batches)"
     )
+    parser.add_argument(
+        "--workers", type=int, metavar="N", help="--csv: processes certifying rows (default: every core)"
+    )
     parser.set_defaults(handler=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
     config = config_from_args(args)
     interval = None
     if args.k_env_range is not None:
@@ -75,11 +80,11 @@ def _run(args: argparse.Namespace) -> int:
         rows = [_row_interval(row, interval, config, args.csv) for row in rows]
 
     progress("check-gains", "loading the stability gate (cvxpy)...")
-    from rtforce.stability.gate import StabilityGate
-
-    gate = StabilityGate(config)
     cross_check = not args.no_cross_check
     if gains is not None:
+        from rtforce.stability.gate import StabilityGate
+
+        gate = StabilityGate(config)
         if interval is not None:
             return _single_interval(gate, gains, interval, args.json)
         verdict = gate.check(*gains, cross_check=cross_check)
@@ -89,12 +94,10 @@ def _run(args: argparse.Namespace) -> int:
             _print_verdict(verdict, config.gate.decay_rate)
         return 0 if verdict.accepted else 1
 
+    from rtforce.stability.screen_parallel import verdict_stream
+
     writer = None
-    for mass, spring, damper, row_interval in rows:
-        if row_interval is not None:
-            payload = gate.check_interval(mass, spring, damper, *row_interval).to_json()
-        else:
-            payload = gate.check(mass, spring, damper, cross_check=cross_check).to_json()
+    for payload in verdict_stream(rows, config, cross_check=cross_check, workers=args.workers):
         if args.json:
             sys.stdout.write(json.dumps(payload, allow_nan=False) + "\n")
             continue
