@@ -1,0 +1,78 @@
+"""Campaign throughput: ``rtforce sweep``'s tasks on a pool of 1 and of 2 processes, and on a local Ray.
+
+The grid: 8 environments (stiffness values from 250 to 4000 N/rad) x 4 seeds, the default PSO
+(24 particles x 20 iterations) unless ``--particles``/``--iterations`` say otherwise. Each backend
+runs the same task list; the wall time includes starting the workers (and Ray). Goals (issue 12):
+2 workers >= 1.8 x faster than 1; Ray local within 20 % of the pool of 2. The rows of every
+backend must agree (same gains and fitness per task), which is checked too.
+
+    .venv/bin/python benchmarks/bench_sweep.py [--environments 8] [--seeds 4] [--no-ray]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+import statistics
+import time
+
+import numpy as np
+
+from rtforce.core.config import Config
+from rtforce.sweep import Environment, make_tasks, run_pool, run_ray
+
+
+def _grid(count: int) -> list[Environment]:
+    return [Environment(k, k) for k in np.geomspace(250.0, 4000.0, count)]
+
+
+def _key(rows: list[dict]) -> list[tuple]:
+    return [(r["index"], r["mass"], r["spring"], r["damper"], r["fitness"]) for r in rows]
+
+
+def _timed(run) -> tuple[float, list[dict]]:
+    start = time.perf_counter()
+    rows = run()
+    return time.perf_counter() - start, rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--environments", type=int, default=8)
+    parser.add_argument("--seeds", type=int, default=4)
+    parser.add_argument("--particles", type=int, help="[pso] particles (default: the configuration's)")
+    parser.add_argument("--iterations", type=int, help="[pso] iterations")
+    parser.add_argument("--no-ray", action="store_true", help="skip the Ray measurement")
+    args = parser.parse_args()
+    config = Config()
+    pso = {k: v for k, v in (("particles", args.particles), ("iterations", args.iterations)) if v}
+    if pso:
+        config = config.with_values("pso", **pso)
+    tasks = make_tasks(config, _grid(args.environments), range(1, args.seeds + 1))
+    print(f"load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(
+        f"{len(tasks)} tasks ({args.environments} environments x {args.seeds} seeds), "
+        f"PSO {config.pso.particles} x {config.pso.iterations}"
+    )
+    print(f"data moved per task: {len(pickle.dumps(tasks[0]))} B in (pickled task)", end="")
+    one_s, one = _timed(lambda: run_pool(tasks, 1))
+    print(f", {len(pickle.dumps(one[0]))} B out (one row)")
+    task_s = statistics.median(row["wall_s"] for row in one)
+    print(
+        f"cost per task (1 process): median {task_s:.2f} s inside the worker; wall {one_s / len(tasks):.2f} s"
+    )
+    two_s, two = _timed(lambda: run_pool(tasks, 2))
+    assert _key(two) == _key(one), "the pool of 2 disagrees with the pool of 1"
+    print(f"pool, 1 process:   {one_s:7.1f} s")
+    print(f"pool, 2 processes: {two_s:7.1f} s   speed-up {one_s / two_s:.2f} x (goal >= 1.8 x)")
+    if not args.no_ray:
+        ray_s, on_ray = _timed(lambda: run_ray(tasks, "auto", workers=2))
+        assert _key(on_ray) == _key(one), "Ray disagrees with the pool"
+        print(f"Ray local, 2 CPUs: {ray_s:7.1f} s   {ray_s / two_s:.2f} x the pool of 2 (goal <= 1.2 x)")
+    print("every backend gave the same gains and fitness for every task")
+    print(f"load average at end {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
