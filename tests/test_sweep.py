@@ -143,3 +143,19 @@ def test_cli_sweep_writes_the_campaign(tmp_path) -> None:
     argv = ["sweep", "--k-env", "600,1200", "--seeds", "1", "--workers", "2", "--config", str(config)]
     assert main([*argv, "--out", str(out)]) == 0
     assert {p.name for p in out.iterdir()} == {"sweep.csv", "sweep.json", "gain_memory.json", "sweep.png"}
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--seeds", "0"], "--seeds must be >= 1"),
+        (["--workers", "0"], "--workers must be >= 1"),
+        (["--k-env", "abc"], "--k-env"),
+    ],
+)
+def test_cli_sweep_bad_input(tmp_path, capsys, extra, message) -> None:
+    from rtforce.cli.main import main
+
+    argv = ["sweep", "--k-env", "1000", "--out", str(tmp_path / "out"), *extra]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
