@@ -44,6 +44,7 @@ def main() -> None:
     parser.add_argument("--particles", type=int, help="[pso] particles (default: the configuration's)")
     parser.add_argument("--iterations", type=int, help="[pso] iterations")
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray measurement")
+    parser.add_argument("--repeat", type=int, default=2, help="interleaved runs of every backend (best)")
     args = parser.parse_args()
     config = Config()
     pso = {k: v for k, v in (("particles", args.particles), ("iterations", args.iterations)) if v}
@@ -55,21 +56,32 @@ def main() -> None:
         f"{len(tasks)} tasks ({args.environments} environments x {args.seeds} seeds), "
         f"PSO {config.pso.particles} x {config.pso.iterations}"
     )
-    print(f"data moved per task: {len(pickle.dumps(tasks[0]))} B in (pickled task)", end="")
-    one_s, one = _timed(lambda: run_pool(tasks, 1))
-    print(f", {len(pickle.dumps(one[0]))} B out (one row)")
-    task_s = statistics.median(row["wall_s"] for row in one)
-    print(
-        f"cost per task (1 process): median {task_s:.2f} s inside the worker; wall {one_s / len(tasks):.2f} s"
-    )
-    two_s, two = _timed(lambda: run_pool(tasks, 2))
-    assert _key(two) == _key(one), "the pool of 2 disagrees with the pool of 1"
-    print(f"pool, 1 process:   {one_s:7.1f} s")
-    print(f"pool, 2 processes: {two_s:7.1f} s   speed-up {one_s / two_s:.2f} x (goal >= 1.8 x)")
+    print(f"data moved per task: {len(pickle.dumps(tasks[0]))} B in (pickled task)", end="", flush=True)
+    backends = {
+        "pool, 1 process": lambda: run_pool(tasks, 1),
+        "pool, 2 processes": lambda: run_pool(tasks, 2),
+    }
     if not args.no_ray:
-        ray_s, on_ray = _timed(lambda: run_ray(tasks, "auto", workers=2))
-        assert _key(on_ray) == _key(one), "Ray disagrees with the pool"
-        print(f"Ray local, 2 CPUs: {ray_s:7.1f} s   {ray_s / two_s:.2f} x the pool of 2 (goal <= 1.2 x)")
+        backends["Ray local, 2 CPUs"] = lambda: run_ray(tasks, "auto", workers=2)
+    walls: dict[str, list[float]] = {name: [] for name in backends}
+    reference = None
+    for _ in range(args.repeat):  # interleaved, so that a change of load hits every backend
+        for name, run in backends.items():
+            wall_s, rows = _timed(run)
+            walls[name].append(wall_s)
+            reference = rows if reference is None else reference
+            assert _key(rows) == _key(reference), f"{name} disagrees with the pool of 1"
+    print(f", {len(pickle.dumps(reference[0]))} B out (one row)")
+    task_s = statistics.median(row["wall_s"] for row in reference)
+    print(f"cost per task: median {task_s:.2f} s inside the worker")
+    best = {name: min(values) for name, values in walls.items()}
+    one, two = best["pool, 1 process"], best["pool, 2 processes"]
+    print(f"wall s, best of {args.repeat} interleaved runs (all: {walls})")
+    print(f"pool, 1 process:   {one:7.1f} s")
+    print(f"pool, 2 processes: {two:7.1f} s   speed-up {one / two:.2f} x (goal >= 1.8 x)")
+    if not args.no_ray:
+        ray_s = best["Ray local, 2 CPUs"]
+        print(f"Ray local, 2 CPUs: {ray_s:7.1f} s   {ray_s / two:.2f} x the pool of 2 (goal <= 1.2 x)")
     print("every backend gave the same gains and fitness for every task")
     print(f"load average at end {os.getloadavg()[0]:.2f}")
 

@@ -101,12 +101,15 @@ def certification_cells(
 
     An interval is its own cell. The values split the envelope at the geometric middles between
     neighbours (the first and last cells end as far beyond their value as the nearest middle lies
-    on the other side), clipped to ``envelope``; a lone value, or one whose cell is empty after the
-    clip, gets None: certified at that stiffness only.
+    on the other side), clipped to ``envelope``; a lone value, a value outside the envelope, or
+    one whose cell is empty after the clip, gets None: certified at that stiffness only.
     """
     values = sorted({e.k_lo for e in environments if not e.is_interval})
     edges = {}
     for i, k in enumerate(values):
+        if not envelope[0] <= k <= envelope[1]:
+            edges[k] = None  # outside the envelope: no interval certificate, the value alone
+            continue
         below = math.sqrt(values[i - 1] * k) if i > 0 else None
         above = math.sqrt(k * values[i + 1]) if i + 1 < len(values) else None
         below = below if below is not None else (k * k / above if above is not None else None)

@@ -47,6 +47,7 @@ def test_cells_split_the_envelope_at_geometric_middles() -> None:
     assert cells[2] == pytest.approx((2000.0, 5000.0))  # 8000 clipped
     assert cells[3] == (300.0, 600.0)
     assert certification_cells(parse_environments("1000"), (200.0, 5000.0)) == [None]
+    assert certification_cells(parse_environments("100,1000"), (200.0, 5000.0))[0] is None  # outside
 
 
 def test_an_interval_outside_the_envelope_is_refused() -> None:

@@ -55,12 +55,11 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out: not a folder: {out}")
     environments = parse_environments(args.k_env)
     config = config_from_args(args)
-    tasks = make_tasks(config, environments, range(1, args.seeds + 1))
     workers = args.workers or os.cpu_count() or 1
-    backend = f"Ray ({args.ray})" if args.ray else f"a pool of {min(workers, len(tasks))} processes"
-    progress(
-        "sweep", f"{len(tasks)} tasks ({len(environments)} environments x {args.seeds} seeds) on {backend}"
-    )
+    count = len(environments) * args.seeds
+    backend = f"Ray ({args.ray})" if args.ray else f"a pool of {min(workers, count)} processes"
+    progress("sweep", f"{count} tasks ({len(environments)} environments x {args.seeds} seeds) on {backend}")
+    tasks = make_tasks(config, environments, range(1, args.seeds + 1))
     bar = ProgressBar(len(tasks))
     start = time.perf_counter()
     if args.ray:
