@@ -240,9 +240,13 @@ def _interval_certificate(verdict) -> dict:
 def run_pool(tasks: Sequence[Task], workers: int, progress: Progress | None = None) -> list[dict]:
     """Every task on a local pool of ``workers`` processes (spawned: no state shared with the
     caller); rows in task order."""
+    from rtforce.stability.screen_parallel import single_threaded_children
+
     rows = []
     context = multiprocessing.get_context("spawn")
-    with context.Pool(processes=min(workers, len(tasks)) or 1) as pool:
+    with single_threaded_children():
+        pool = context.Pool(processes=min(workers, len(tasks)) or 1)
+    with pool:
         for row in pool.imap_unordered(run_task, tasks):
             rows.append(row)
             if progress is not None:

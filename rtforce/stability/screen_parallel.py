@@ -8,6 +8,7 @@ memory does not grow with the number of rows (docs/performance.md gives the peak
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import multiprocessing
 import os
@@ -16,14 +17,32 @@ from collections.abc import Iterable, Iterator
 
 from rtforce.core.config import Config
 
-__all__ = ["CHUNK_ROWS", "verdict_stream"]
+__all__ = ["CHUNK_ROWS", "single_threaded_children", "verdict_stream"]
 
 CHUNK_ROWS = 32  # rows per task: ~0.2-1 s of certificates, so the pool's overhead stays < 1 %
 
 Row = tuple[float, float, float, "tuple[float, float] | None"]
 
+_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
 _worker_gate = None  # the StabilityGate of a pool worker
 _worker_cross_check = True
+
+
+@contextlib.contextmanager
+def single_threaded_children() -> Iterator[None]:
+    """Processes started inside inherit one BLAS/OpenMP thread each: one process per core, and
+    7x7 algebra gains nothing from threads, so more would only oversubscribe the cores."""
+    saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+    os.environ.update(dict.fromkeys(_THREAD_VARIABLES, "1"))
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def _start_worker(config: Config, cross_check: bool) -> None:
@@ -69,7 +88,9 @@ def verdict_stream(
             yield from _verdicts(gate, chunk, cross_check)
         return
     context = multiprocessing.get_context("spawn")
-    with context.Pool(workers, initializer=_start_worker, initargs=(config, cross_check)) as pool:
+    with single_threaded_children():
+        pool = context.Pool(workers, initializer=_start_worker, initargs=(config, cross_check))
+    with pool:
         pending: deque = deque()
         for chunk in itertools.chain([first, second], chunks):
             pending.append(pool.apply_async(_worker_chunk, (chunk,)))
