@@ -65,7 +65,7 @@ class ControllerNode:
         self.io = ControllerIO(config, bus, codec or FrameCodec(), self.stats)
         self.monitor = SafetyMonitor(
             config,
-            force_per_volt=self.system.force_per_volt,
+            force_per_volt=self.system.softest_force_per_volt,
             command_step=voltage_command_step(),
         )
         self.period_ns = round(_NS / config.loop.rate_hz)

@@ -17,6 +17,7 @@ def test_defaults_are_the_papers_settings():
     assert (c.pso.inertia_start, c.pso.inertia_end, c.pso.velocity_divisor) == (0.9, 0.6, 2.0)
     assert (c.pso.mass, c.pso.spring, c.pso.damper) == ((0.01, 20.0), (0.01, 20.0), (1.0, 700.0))
     assert (c.pi.kp, c.pi.ki, c.plant.k_env, c.hybrid.band) == (28.5, 7.0, 1000.0, 2.0)
+    assert (c.model.k_env, c.model.k_env_range) == (1000.0, (200.0, 5000.0))
 
 
 @pytest.mark.parametrize("section, key", FIELDS)
@@ -46,6 +47,10 @@ def test_unknown_keys_are_rejected(section):
         ({"reference": {"steps": [[0.0, 1.0], [3.0, 2.0]]}}, "last step time must be < window"),
         ({"plant": {"k_env_schedule": [[1.0, 5.0], [0.5, 6.0]]}}, "increasing"),
         ({"plant": {"model": "eq9"}}, "model: must be one of"),
+        ({"model": {"k_env_range": [5000.0, 200.0]}}, r"\[model\] k_env_range: must be \[low, high\]"),
+        ({"model": {"k_env": 100.0}}, r"\[model\] k_env: must lie in k_env_range \[200, 5000\]"),
+        ({"model": {"k_env_range": [200.0, float("inf")]}}, "k_env_range"),
+        ({"model": {"estimator_memory": 0.0}}, "estimator_memory: must be > 0"),
         ({"gains": {"initial": [0.01, -1, 2]}}, "initial"),
         ({"pso": "not a table"}, "must be a table"),
     ],
@@ -72,3 +77,74 @@ def test_the_shipped_default_file_equals_the_defaults():
     from importlib.resources import files
 
     assert load_config(files("rtforce") / "default.toml") == Config()
+
+
+# ------------------------------------------------------ against the wire
+@pytest.mark.parametrize(
+    "data, fragment",
+    [
+        ({"drive": {"voltage_limit": 100.0}}, "[drive] voltage_limit: must be <= 30.0 (the VoltageCommand"),
+        ({"drive": {"voltage_limit": 1000}}, "carries -30..30 V"),
+        ({"hybrid": {"bang_bang_voltage": 50.0}}, "[hybrid] bang_bang_voltage: must be <= 30.0"),
+        (
+            {"safety": {"force_limit": 900.0}},
+            "force_limit: must be <= 838.8607 (the ForceMeasurement",
+        ),
+        ({"fitness": {"divergence_force": 1e4}}, "[fitness] divergence_force: must be <= 838.8607"),
+        ({"pso": {"damper": [1.0, 900.0]}}, "[pso] damper: must lie within [1, 700]"),
+        ({"pso": {"mass": [0.001, 1.0]}}, "[pso] mass: must lie within [0.01, 20]"),
+        (
+            {"gains": {"initial": [0.01, 0.1, 1e308]}},
+            "[gains] initial: B = 1e+308 is outside [1, 700]",
+        ),
+    ],
+)
+def test_a_limit_its_frame_cannot_carry_is_refused_naming_the_key_and_the_range(data, fragment):
+    with pytest.raises(ConfigError) as caught:
+        parse_config(data)
+    assert fragment in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_the_issue_configuration_is_refused_on_the_voltage_limit():
+    with pytest.raises(ConfigError, match=r"\[drive\] voltage_limit: .*-30\.\.30 V\), got 100"):
+        parse_config({"drive": {"voltage_limit": 100}, "hybrid": {"bang_bang_voltage": 50}})
+
+
+def test_every_limit_the_defaults_allow_fits_its_frame():
+    from bus.frames import signal_facts
+
+    c = Config()
+    command = signal_facts("VoltageCommand", "voltage_cmd")
+    force = signal_facts("ForceMeasurement", "force")
+    assert c.drive.voltage_limit <= command.maximum and -c.drive.voltage_limit >= command.minimum
+    assert c.safety.force_limit <= force.maximum and c.fitness.divergence_force <= force.maximum
+
+
+# ------------------------------------------------------------ the file
+def test_a_bom_is_accepted(tmp_path):
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf[pso]\nparticles = 12\n")
+    assert load_config(path).pso.particles == 12
+
+
+def test_a_fifo_is_refused_at_once(tmp_path):
+    import os
+
+    fifo = tmp_path / "config.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_config(fifo)  # with no writer, a plain open() would block here
+
+
+def test_a_device_is_refused_without_reading_it():
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_config("/dev/zero")
+
+
+def test_a_file_over_the_size_cap_is_refused(tmp_path):
+    from rtforce.core.config import MAX_CONFIG_BYTES
+
+    path = tmp_path / "big.toml"
+    path.write_text("#" * (MAX_CONFIG_BYTES + 1))
+    with pytest.raises(ConfigError, match="larger than 1,048,576 bytes"):
+        load_config(path)

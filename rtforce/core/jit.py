@@ -38,8 +38,10 @@ JITTED_MODULES: tuple[str, ...] = (
     "rtforce.core.drive",
     "rtforce.core.physics",
     "rtforce.laws",
+    "rtforce.metrics",
     "rtforce.safety_monitor",
     "rtforce.simulate",
+    "rtforce.stiffness",
 )
 #: Digest folders kept when a new one is made (the most recently used; about 0.5 MB each).
 KEPT_FOLDERS = 8
