@@ -59,7 +59,7 @@ def _tune_cli(tmp_path, k_env: float, seed: int) -> dict:
     from rtforce.cli.main import main
 
     config = tmp_path / f"k{k_env:g}.toml"
-    config.write_text(f"[plant]\nk_env = {k_env!r}\n\n" + SMALL_PSO)
+    config.write_text(f"[plant]\nk_env = {k_env!r}\n\n[model]\nk_env = {k_env!r}\n\n" + SMALL_PSO)
     out = tmp_path / f"tune-{k_env:g}-{seed}.json"
     assert main(["tune", "--offline", "--seed", str(seed), "--config", str(config), "--json", str(out)]) == 0
     return json.loads(out.read_text())

@@ -45,12 +45,9 @@ GRID_POINTS = 48  # log-spaced frequencies from 1e-2 rad/s to Nyquist, besides t
 
 
 def gate_stiffnesses(config: Config) -> tuple[float, ...]:
-    """The stiffnesses (N/rad) the gate certifies: ``[plant] k_env`` and, with
-    ``[gate] check_schedule``, every value of ``k_env_schedule``."""
-    stiffness = [config.plant.k_env]
-    if config.gate.check_schedule:
-        stiffness += [k for _, k in config.plant.k_env_schedule]
-    return tuple(sorted(set(stiffness)))
+    """The stiffnesses (N/rad) :class:`~rtforce.stability.gate.StabilityGate` certifies: the
+    controller's prior ``[model] k_env``."""
+    return (config.model.k_env,)
 
 
 class SwarmScreen:
