@@ -153,3 +153,20 @@ def test_verdict_stream_in_process_matches_the_gate() -> None:
 @pytest.mark.slow
 def test_verdict_stream_on_a_pool_keeps_the_input_order() -> None:
     _stream_matches_the_gate(100, workers=2)  # 4 chunks on 2 spawned processes
+
+
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_a_bad_row_comes_after_the_verdicts_before_it(workers: int) -> None:
+    from rtforce.core.errors import UsageError
+    from rtforce.stability.screen_parallel import verdict_stream
+
+    def rows():
+        for _ in range(40):  # more than one chunk
+            yield (0.01, 0.1, 9.263, None)
+        raise UsageError("line 42: bad")
+
+    seen = []
+    with pytest.raises(UsageError, match="line 42"):
+        for verdict in verdict_stream(rows(), Config(), cross_check=False, workers=workers):
+            seen.append(verdict)
+    assert len(seen) == 40 and all(v["accepted"] for v in seen)

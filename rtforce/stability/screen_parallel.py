@@ -72,17 +72,22 @@ def verdict_stream(
     """Each row's verdict, in order. ``rows``: (M, K, B, (k_lo, k_hi) or None), already checked.
 
     ``workers`` processes (default: every core); 1, or a stream that fits in one chunk, is
-    answered in this process without a pool.
+    answered in this process without a pool. An error raised by ``rows`` (a bad row) comes after
+    the verdicts of the rows before it.
     """
     workers = workers or os.cpu_count() or 1
     chunks = _chunks(iter(rows), CHUNK_ROWS)
     first = next(chunks, None)
     if first is None:
         return
-    second = next(chunks, None) if workers > 1 else None
-    if second is None:
-        from rtforce.stability.gate import StabilityGate
+    from rtforce.stability.gate import StabilityGate
 
+    try:
+        second = next(chunks, None) if workers > 1 else None
+    except Exception:  # the source raised after the first chunk: answer it here, then the error
+        yield from _verdicts(StabilityGate(config), first, cross_check)
+        raise
+    if second is None:
         gate = StabilityGate(config)
         for chunk in itertools.chain([first], chunks):
             yield from _verdicts(gate, chunk, cross_check)
@@ -92,14 +97,29 @@ def verdict_stream(
         pool = context.Pool(workers, initializer=_start_worker, initargs=(config, cross_check))
     with pool:
         pending: deque = deque()
-        for chunk in itertools.chain([first, second], chunks):
-            pending.append(pool.apply_async(_worker_chunk, (chunk,)))
-            if len(pending) >= 2 * workers:
+        try:
+            for chunk in itertools.chain([first, second], chunks):
+                pending.append(pool.apply_async(_worker_chunk, (chunk,)))
+                if len(pending) >= 2 * workers:
+                    yield from pending.popleft().get()
+        finally:  # also when the source raised: the rows before the bad one keep their verdicts
+            while pending:
                 yield from pending.popleft().get()
-        while pending:
-            yield from pending.popleft().get()
 
 
 def _chunks(rows: Iterator[Row], size: int) -> Iterator[list[Row]]:
-    while chunk := list(itertools.islice(rows, size)):
+    """Lists of ``size`` rows; when the source raises (a bad row), the rows read before it come
+    out first as a last, shorter chunk, then the error."""
+    chunk: list[Row] = []
+    try:
+        for row in rows:
+            chunk.append(row)
+            if len(chunk) == size:
+                yield chunk
+                chunk = []
+    except Exception:
+        if chunk:
+            yield chunk
+        raise
+    if chunk:
         yield chunk
