@@ -27,9 +27,9 @@ from typing import Any
 
 from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
+from rtforce.gain_memory import GainMemory, MemoryEntry, save_memory
 
 __all__ = [
-    "GAIN_MEMORY_FORMAT",
     "Environment",
     "Task",
     "certification_cells",
@@ -43,8 +43,6 @@ __all__ = [
     "write_campaign",
 ]
 
-GAIN_MEMORY_FORMAT = "rtforce.gain_memory"
-GAIN_MEMORY_VERSION = 1
 
 Progress = Callable[[int, int], None]
 
@@ -224,6 +222,8 @@ def _point_certificate(verdict: dict) -> dict:
 def _interval_certificate(verdict) -> dict:
     return {
         "kind": "interval",
+        "accepted": verdict.accepted,
+        "status": verdict.status,
         "k_lo": verdict.k_lo,
         "k_hi": verdict.k_hi,
         "gamma": verdict.gamma,
@@ -291,47 +291,30 @@ def run_ray(
     return sorted(rows, key=lambda row: row["index"])
 
 
-def gain_memory(rows: Sequence[dict], config: Config) -> dict[str, Any]:
-    """Per stiffness interval, the best certified gains of the campaign with their certificate.
+def gain_memory(rows: Sequence[dict]) -> GainMemory:
+    """Per stiffness interval, the best gains of the campaign certified over all of it.
 
-    Format (docs/performance.md, "The gain memory"): ``entries`` sorted by ``k_lo``, each the
-    lowest-fitness row certified over its whole interval; an environment whose interval no seed
-    certified keeps its best point-certified row, with ``k_lo == k_hi``.
+    The memory the adaptive supervisor and the gateway read (rtforce.gain_memory, format in
+    docs/adaptation.md): one entry per certified interval, the lowest-fitness seed's row. A row
+    certified at its stiffness only covers no interval and is not remembered.
     """
     best: dict[tuple[float, float], dict] = {}
     for row in rows:
-        if not row["certified"]:
+        certificate = row["certificate"]
+        if not certificate or certificate.get("kind") != "interval":
             continue
         key = (row["certified_k_lo"], row["certified_k_hi"])
         incumbent = best.get(key)
         if incumbent is None or row["fitness"] < incumbent["fitness"]:
             best[key] = row
-    entries = [
-        {
-            "k_lo": row["certified_k_lo"],
-            "k_hi": row["certified_k_hi"],
-            "tuned_at_k_env": row["k_env"],
-            "seed": row["seed"],
-            "gains": {"mass": row["mass"], "spring": row["spring"], "damper": row["damper"]},
-            "fitness": row["fitness"] if math.isfinite(row["fitness"]) else None,
-            "certificate": row["certificate"],
-        }
-        for _, row in sorted(best.items())
-    ]
-    return {
-        "format": GAIN_MEMORY_FORMAT,
-        "version": GAIN_MEMORY_VERSION,
-        "units": {"k": "N/rad", "mass": "kg", "spring": "N/m", "damper": "N s/m"},
-        "loop_rate_hz": config.loop.rate_hz,
-        "plant_model": config.plant.model,
-        "pi": {"kp": config.pi.kp, "ki": config.pi.ki},
-        "gate": {
-            "decay_rate": config.gate.decay_rate,
-            "min_modulus_margin": config.gate.min_modulus_margin,
-            "lmi_margin": config.gate.lmi_margin,
-        },
-        "entries": entries,
-    }
+    memory = GainMemory()
+    for (k_lo, k_hi), row in sorted(best.items()):
+        entry = MemoryEntry(
+            k_lo, k_hi, row["k_env"], (row["mass"], row["spring"], row["damper"]), row["fitness"],
+            row["certificate"], source=f"rtforce sweep, seed {row['seed']}",
+        )  # fmt: skip
+        memory.remember(entry)
+    return memory
 
 
 TABLE_COLUMNS = (
@@ -358,7 +341,7 @@ def write_campaign(rows: Sequence[dict], config: Config, out: Path, meta: dict[s
                 {key: _cell(row.get(key, gamma if key == "gamma" else None)) for key in TABLE_COLUMNS}
             )
     _write_json(paths["json"], meta | {"rows": list(rows)})
-    _write_json(paths["gain_memory"], gain_memory(rows, config))
+    save_memory(gain_memory(rows), paths["gain_memory"])
     plot_campaign(rows, paths["figure"])
     return paths
 

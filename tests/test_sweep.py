@@ -9,8 +9,8 @@ import pytest
 
 from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
+from rtforce.gain_memory import load_memory
 from rtforce.sweep import (
-    GAIN_MEMORY_FORMAT,
     Environment,
     certification_cells,
     make_tasks,
@@ -103,13 +103,19 @@ def test_campaign_files(tmp_path) -> None:
     table = paths["csv"].read_text().splitlines()
     assert table[0].startswith("k_env,k_lo,k_hi,seed,mass,spring,damper,fitness,certified")
     assert len(table) == 1 + len(rows)
-    memory = json.loads(paths["gain_memory"].read_text())
-    assert memory["format"] == GAIN_MEMORY_FORMAT
-    assert [(e["k_lo"], e["k_hi"], e["seed"]) for e in memory["entries"]] == [
-        (353.0, 707.0, 2),  # the lower fitness of the two seeds
-        (1000.0, 1000.0, 1),  # certified at its stiffness only
+    memory = load_memory(paths["gain_memory"])  # the file the supervisor and the gateway read
+    # the lower fitness of the two seeds; a row certified at its stiffness only covers no interval
+    assert [(e.k_lo, e.k_hi, e.fitness, e.source) for e in memory.entries] == [
+        (353.0, 707.0, 9.0, "rtforce sweep, seed 2")
     ]
+    assert memory.recall(500.0).gains == (2.0, 2.0, 30.0)
     assert json.loads(paths["json"].read_text())["rows"][3]["fitness"] is None
+
+
+def _certificate(interval: tuple[float, float]) -> dict:
+    kind = "interval" if interval[0] < interval[1] else "point"
+    return {"kind": kind, "accepted": True, "status": "certified", "k_lo": interval[0], "k_hi": interval[1],
+            "gamma": 2.0, "p_digest": "ab" * 32}  # fmt: skip
 
 
 def _row(index, k_env, seed, fitness, certified):
@@ -118,7 +124,7 @@ def _row(index, k_env, seed, fitness, certified):
         "index": index, "k_env": k_env, "k_lo": k_env, "k_hi": k_env, "seed": seed,
         "mass": 1.0 + index, "spring": 2.0, "damper": 30.0, "fitness": fitness,
         "certified": certified is not None, "certified_k_lo": lo, "certified_k_hi": hi,
-        "certificate": {"kind": "interval", "gamma": 2.0} if certified else None,
+        "certificate": _certificate(certified) if certified else None,
         "rejected": 0, "wall_s": 0.1, "worker": "test",
     }  # fmt: skip
 
