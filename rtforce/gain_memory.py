@@ -30,27 +30,13 @@ from typing import Any
 
 from rtforce.core.config import gains_problem
 from rtforce.core.errors import UsageError
+from rtforce.stability.verdicts import INTERVAL_VERDICT_KEYS
 
 __all__ = ["FORMAT", "VERSION", "GainMemory", "MemoryEntry", "load_memory", "save_memory"]
 
 FORMAT = "rtforce-gain-memory"
 VERSION = 1
 GAIN_NAMES = ("mass", "spring", "damper")
-CERTIFICATE_KEYS = (
-    "accepted",
-    "status",
-    "reason",
-    "k_lo",
-    "k_hi",
-    "spectral_radius",
-    "rho",
-    "gamma",
-    "modulus_margin",
-    "gain_margin",
-    "phase_margin_deg",
-    "solve_ms",
-    "p_digest",
-)
 
 
 @dataclass(frozen=True)
@@ -76,7 +62,7 @@ class MemoryEntry:
             "k_tuned": self.k_tuned,
             "gains": dict(zip(GAIN_NAMES, self.gains, strict=True)),
             "fitness": self.fitness if math.isfinite(self.fitness) else None,
-            "certificate": {key: self.certificate.get(key) for key in CERTIFICATE_KEYS},
+            "certificate": {key: self.certificate.get(key) for key in INTERVAL_VERDICT_KEYS},
             "source": self.source,
         }
 
@@ -92,7 +78,7 @@ class MemoryEntry:
             float(k_tuned),
             gains,  # type: ignore[arg-type]
             float(fitness),
-            {key: verdict.get(key) for key in CERTIFICATE_KEYS},
+            {key: verdict.get(key) for key in INTERVAL_VERDICT_KEYS},
             source,
         )
         problem = _entry_problem(entry)

@@ -20,7 +20,7 @@ from rtforce.reference import reference_samples
 from rtforce.simulate import simulate_swarm
 from rtforce.stability import StabilityGate, balance, make_gate_screen
 from rtforce.stability.certificates import verify_decay
-from rtforce.stability.gate import VERDICT_KEYS
+from rtforce.stability.verdicts import VERDICT_KEYS
 from rtforce.system import build_system
 
 PAPER_OPTIMUM = (0.01, 0.1, 9.263)

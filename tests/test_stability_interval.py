@@ -7,7 +7,6 @@ import csv
 import io
 import json
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -18,15 +17,13 @@ from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
 from rtforce.stability import StabilityGate, certify_interval, k_env_envelope
 from rtforce.stability.interval import DirectIntervalProblem, IntervalProblem
-from rtforce.stability.interval_gate import (
-    DEFAULT_K_ENV_RANGE,
-    INTERVAL_VERDICT_KEYS,
-    check_interval_bounds,
-)
+from rtforce.stability.interval_gate import check_interval_bounds
 from rtforce.stability.model import affine_loop, balance, closed_loop, in_basis
+from rtforce.stability.verdicts import INTERVAL_VERDICT_KEYS
 from tests.stability_reference import draw_candidates, independent_loop, sweep_radius
 
 PAPER_OPTIMUM = (0.01, 0.1, 9.263)
+ENVELOPE = Config().model.k_env_range  # the default envelope (N/rad)
 WELL_DAMPED = (20.0, 20.0, 700.0)  # stable up to k_env ~ 36,000 N/rad (NOTES.md)
 SWEEP = 200
 
@@ -141,13 +138,13 @@ def test_the_certificate_alone_refuses_an_interval_with_an_unstable_part(gate):
 
 
 def test_a_well_damped_candidate_is_certified_over_the_whole_envelope(gate):
-    verdict = certify_interval(WELL_DAMPED, *DEFAULT_K_ENV_RANGE, gate.config, gate=gate)
+    verdict = certify_interval(WELL_DAMPED, *ENVELOPE, gate.config, gate=gate)
     assert verdict.accepted and verdict.status == "certified"
-    assert (verdict.k_lo, verdict.k_hi) == DEFAULT_K_ENV_RANGE
+    assert (verdict.k_lo, verdict.k_hi) == ENVELOPE
     assert verdict.pieces == ((200.0, 5000.0),)
     assert verdict.p_digest.startswith("sha256:") and len(verdict.p_digest) == 71
     assert 1.0 < verdict.gamma <= 4.0 and verdict.solve_ms > 0
-    again = gate.check_interval(*WELL_DAMPED, *DEFAULT_K_ENV_RANGE)
+    again = gate.check_interval(*WELL_DAMPED, *ENVELOPE)
     assert again.p_digest == verdict.p_digest  # the digest names the matrix: same problem, same P
 
 
@@ -172,7 +169,7 @@ def test_a_lightly_damped_candidate_needs_pieces(gate):
 @pytest.mark.slow
 def test_no_false_accepts_over_a_hundred_random_candidates(gate):
     """The benchmark's goal on a compact sample (benchmarks/bench_interval_gate.py has the 1,000)."""
-    gains, intervals = draw_candidates(100, seed=7, envelope=DEFAULT_K_ENV_RANGE)
+    gains, intervals = draw_candidates(100, seed=7, envelope=ENVELOPE)
     accepted = decaying = refused = 0
     for row, (lo, hi) in zip(gains, intervals, strict=True):
         verdict = gate.check_interval(*row, lo, hi)
@@ -213,15 +210,9 @@ def test_invalid_gains_are_a_refusal_not_an_exception(gate):
         assert not verdict.accepted and verdict.status == "invalid_gains"
 
 
-def test_the_envelope_is_the_model_section_when_there_is_one():
-    assert k_env_envelope(Config()) == tuple(
-        getattr(getattr(Config(), "model", None), "k_env_range", DEFAULT_K_ENV_RANGE)
-    )
-    assert k_env_envelope(SimpleNamespace(model=SimpleNamespace(k_env_range=(100.0, 9000.0)))) == (
-        100.0,
-        9000.0,
-    )
-    assert k_env_envelope(SimpleNamespace()) == DEFAULT_K_ENV_RANGE
+def test_the_envelope_is_the_model_section():
+    assert k_env_envelope(Config()) == (200.0, 5000.0)
+    assert k_env_envelope(Config().with_values("model", k_env_range=(100.0, 9000.0))) == (100.0, 9000.0)
     assert check_interval_bounds(150, 8000, (100.0, 9000.0)) == (150.0, 8000.0)
 
 

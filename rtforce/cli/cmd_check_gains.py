@@ -169,7 +169,7 @@ def _csv_cell(value: object) -> object:
 
 
 def _csv_columns(payload: dict | None) -> list[str]:
-    from rtforce.stability.gate import VERDICT_KEYS
+    from rtforce.stability.verdicts import VERDICT_KEYS
 
     keys = list(payload) if payload is not None else list(VERDICT_KEYS)
     return list(GAIN_COLUMNS) + [key for key in keys if key not in GAIN_COLUMNS]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -29,21 +29,9 @@ from rtforce.core.physics import DiscretePlant, configured_plant
 from rtforce.stability.certificates import CertificateProblem
 from rtforce.stability.margins import certified_margins, classical_margins
 from rtforce.stability.model import balance, closed_loop
+from rtforce.stability.verdicts import VERDICT_KEYS, verdict_json
 
-__all__ = ["VERDICT_KEYS", "StabilityGate", "Verdict", "certify_interval", "make_gate_screen"]
-
-# the keys of the CLI's verdict, in order; Verdict.to_json() has these and a few more
-VERDICT_KEYS = (
-    "accepted",
-    "reason",
-    "spectral_radius",
-    "rho",
-    "gamma",
-    "modulus_margin",
-    "gain_margin",
-    "phase_margin_deg",
-    "solve_ms",
-)
+__all__ = ["StabilityGate", "Verdict", "certify_interval", "make_gate_screen"]
 
 _HINF_MARGIN = 1e-6  # strictness of the bounded-real LMI (its Q is not normalised)
 
@@ -80,15 +68,7 @@ class Verdict:
 
     def to_json(self) -> dict:
         """Strict-JSON-ready: the CLI's keys first; non-finite numbers become None."""
-        raw = asdict(self)
-        ordered = {key: raw.pop(key) for key in VERDICT_KEYS} | raw
-        return {key: _finite_or_none(value) for key, value in ordered.items()}
-
-
-def _finite_or_none(value: object) -> object:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+        return verdict_json(self, VERDICT_KEYS)
 
 
 class StabilityGate:

@@ -7,15 +7,14 @@ as the gate at one stiffness; docs/stability.md, section 11). A pre-filter rejec
 candidate with spectral radius >= rho at one of a few stiffnesses across the interval (no
 certificate can exist then); it never accepts.
 
-The interval must lie in the product's envelope: ``[model] k_env_range`` when the configuration has
-it, else :data:`DEFAULT_K_ENV_RANGE`.
+The interval must lie in the product's envelope, ``[model] k_env_range``.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -30,13 +29,12 @@ from rtforce.stability.interval import (
 )
 from rtforce.stability.margins import certified_margins
 from rtforce.stability.model import AffineLoop, affine_loop, balance, in_basis
+from rtforce.stability.verdicts import INTERVAL_VERDICT_KEYS, verdict_json
 
 if TYPE_CHECKING:
     from rtforce.stability.gate import StabilityGate
 
 __all__ = [
-    "DEFAULT_K_ENV_RANGE",
-    "INTERVAL_VERDICT_KEYS",
     "IntervalGate",
     "IntervalVerdict",
     "check_interval_bounds",
@@ -44,28 +42,12 @@ __all__ = [
     "parse_k_env_range",
 ]
 
-DEFAULT_K_ENV_RANGE = (200.0, 5000.0)  # N/rad: the stiffness the product promises to handle
 PREFILTER_POINTS = 17  # stiffnesses, geometrically spaced over the interval, whose eigenvalues are checked
 # A common P over a wide interval does not exist for lightly damped loops (their modes turn with k):
 # the interval is then halved, each piece with its own P, up to this many pieces
 MAX_PIECES = 8
 GRID_POINTS = 240  # frequencies of the sensitivity pre-filter, log-spaced from 0.01 rad/s to Nyquist
 
-INTERVAL_VERDICT_KEYS = (
-    "accepted",
-    "status",
-    "reason",
-    "k_lo",
-    "k_hi",
-    "spectral_radius",
-    "rho",
-    "gamma",
-    "modulus_margin",
-    "gain_margin",
-    "phase_margin_deg",
-    "solve_ms",
-    "p_digest",
-)
 
 # statuses, one word each for scripts: why a verdict is what it is
 CERTIFIED = "certified"
@@ -112,24 +94,12 @@ class IntervalVerdict:
 
     def to_json(self) -> dict:
         """Strict-JSON-ready: the CLI's keys first; non-finite numbers become None."""
-        raw = asdict(self)
-        ordered = {key: raw.pop(key) for key in INTERVAL_VERDICT_KEYS} | raw
-        return {key: _finite_or_none(value) for key, value in ordered.items()}
-
-
-def _finite_or_none(value: object) -> object:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+        return verdict_json(self, INTERVAL_VERDICT_KEYS)
 
 
 def k_env_envelope(config: Config) -> tuple[float, float]:
-    """The stiffness envelope (N/rad): ``[model] k_env_range`` if configured, else the default."""
-    model = getattr(config, "model", None)
-    bounds = getattr(model, "k_env_range", None)
-    if bounds is None:
-        return DEFAULT_K_ENV_RANGE
-    lo, hi = bounds
+    """The stiffness envelope the product promises (N/rad): ``[model] k_env_range``."""
+    lo, hi = config.model.k_env_range
     return float(lo), float(hi)
 
 

@@ -1,0 +1,56 @@
+"""The gate's verdicts as JSON: their leading keys and the conversion, without any solver.
+
+cvxpy-free, so the gain memory and the gateway read certificates without loading the gate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+from typing import Any
+
+__all__ = ["INTERVAL_VERDICT_KEYS", "VERDICT_KEYS", "finite_or_none", "verdict_json"]
+
+# the keys of the CLI's verdict at one stiffness, in order; Verdict.to_json() has these and a few more
+VERDICT_KEYS = (
+    "accepted",
+    "reason",
+    "spectral_radius",
+    "rho",
+    "gamma",
+    "modulus_margin",
+    "gain_margin",
+    "phase_margin_deg",
+    "solve_ms",
+)
+
+# the keys of a verdict over a stiffness interval, in order (IntervalVerdict.to_json() leads with them)
+INTERVAL_VERDICT_KEYS = (
+    "accepted",
+    "status",
+    "reason",
+    "k_lo",
+    "k_hi",
+    "spectral_radius",
+    "rho",
+    "gamma",
+    "modulus_margin",
+    "gain_margin",
+    "phase_margin_deg",
+    "solve_ms",
+    "p_digest",
+)
+
+
+def finite_or_none(value: object) -> object:
+    """``value``, or None for a non-finite float (strict JSON has no NaN or infinity)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def verdict_json(verdict: Any, leading: tuple[str, ...]) -> dict[str, Any]:
+    """A verdict dataclass as strict-JSON-ready dict: the ``leading`` keys first, then the rest."""
+    raw = asdict(verdict)
+    ordered = {key: raw.pop(key) for key in leading} | raw
+    return {key: finite_or_none(value) for key, value in ordered.items()}
