@@ -180,7 +180,7 @@ class CertificateProblem:
         for solver in self.solvers:
             status = self._run(solver)
             if status in INFEASIBLE:
-                return Certificate(False, math.inf, status, solver, _ms(start), "LMI infeasible")
+                return Certificate(False, math.inf, status, solver, elapsed_ms(start), "LMI infeasible")
             if status != SOLVED:
                 notes.append(f"{solver}: {status}")
                 continue
@@ -192,23 +192,28 @@ class CertificateProblem:
             if not math.isfinite(gamma):
                 notes.append(f"{solver}: sensitivity bound failed the float64 check")
                 continue
-            return Certificate(True, gamma, status, solver, _ms(start))
+            return Certificate(True, gamma, status, solver, elapsed_ms(start))
         return Certificate(
-            False, math.inf, "no certificate", "/".join(self.solvers), _ms(start), "; ".join(notes)
+            False, math.inf, "no certificate", "/".join(self.solvers), elapsed_ms(start), "; ".join(notes)
         )
 
     def _run(self, solver: str) -> str:
-        options = _SOLVER_OPTIONS.get(solver, {})
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                self.problem.solve(solver=solver, **options)
-        except (cp.error.SolverError, ValueError, ArithmeticError) as err:
-            return f"solver error ({type(err).__name__})"
-        return str(self.problem.status)
+        return solve_status(self.problem, solver)
 
 
-def _ms(start: float) -> float:
+def solve_status(problem: cp.Problem, solver: str) -> str:
+    """Solve ``problem`` with ``solver`` (its options here); cvxpy's status, or the solver's error."""
+    options = _SOLVER_OPTIONS.get(solver, {})
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            problem.solve(solver=solver, **options)
+    except (cp.error.SolverError, ValueError, ArithmeticError) as err:
+        return f"solver error ({type(err).__name__})"
+    return str(problem.status)
+
+
+def elapsed_ms(start: float) -> float:
     return (time.perf_counter() - start) * 1e3
 
 

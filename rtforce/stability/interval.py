@@ -30,9 +30,10 @@ import scipy.sparse
 
 from rtforce.stability.certificates import (
     _HINF_ROUNDING,
-    _SOLVER_OPTIONS,
     INFEASIBLE,
     SOLVED,
+    elapsed_ms,
+    solve_status,
     verify_decay,
 )
 from rtforce.stability.model import N_STATES, BalancedLoop
@@ -176,7 +177,7 @@ class IntervalProblem:
             status = self._run(solver)
             if status in INFEASIBLE:
                 return IntervalCertificate(
-                    False, math.inf, status, solver, _ms(start), detail="LMI infeasible"
+                    False, math.inf, status, solver, elapsed_ms(start), detail="LMI infeasible"
                 )
             if status != SOLVED:
                 notes.append(f"{solver}: {status}")
@@ -192,20 +193,18 @@ class IntervalProblem:
             if not math.isfinite(gamma):
                 notes.append(f"{solver}: common sensitivity bound failed the float64 check")
                 continue
-            return IntervalCertificate(True, gamma, status, solver, _ms(start), p)
+            return IntervalCertificate(True, gamma, status, solver, elapsed_ms(start), p)
         return IntervalCertificate(
-            False, math.inf, "no certificate", "/".join(self.solvers), _ms(start), detail="; ".join(notes)
+            False,
+            math.inf,
+            "no certificate",
+            "/".join(self.solvers),
+            elapsed_ms(start),
+            detail="; ".join(notes),
         )
 
     def _run(self, solver: str) -> str:
-        options = _SOLVER_OPTIONS.get(solver, {})
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                self.problem.solve(solver=solver, **options)
-        except (cp.error.SolverError, ValueError, ArithmeticError) as err:
-            return f"solver error ({type(err).__name__})"
-        return str(self.problem.status)
+        return solve_status(self.problem, solver)
 
 
 class DirectIntervalProblem:
@@ -301,28 +300,28 @@ class DirectIntervalProblem:
             ).solve()
         except (ValueError, ArithmeticError, RuntimeError) as err:
             return IntervalCertificate(
-                False, math.inf, f"solver error ({type(err).__name__})", "clarabel", _ms(start)
+                False, math.inf, f"solver error ({type(err).__name__})", "clarabel", elapsed_ms(start)
             )
         status = str(solution.status)
         if status == "PrimalInfeasible":
             return IntervalCertificate(
-                False, math.inf, cp.INFEASIBLE, "clarabel", _ms(start), detail="LMI infeasible"
+                False, math.inf, cp.INFEASIBLE, "clarabel", elapsed_ms(start), detail="LMI infeasible"
             )
         if status != "Solved":
-            return IntervalCertificate(False, math.inf, status, "clarabel", _ms(start), detail=status)
+            return IntervalCertificate(False, math.inf, status, "clarabel", elapsed_ms(start), detail=status)
         x = np.asarray(solution.x)
         p = self._symmetric(x[: self.n_sym])
         q = self._symmetric(x[self.n_sym : 2 * self.n_sym])
         failed = [f for f in (verify_decay(loop.a, p, rho, self.eps) for loop in ends) if f]
         if failed:
             detail = f"common decay certificate failed the float64 check ({failed[0]})"
-            return IntervalCertificate(False, math.inf, "unverified", "clarabel", _ms(start), detail=detail)
+            return IntervalCertificate(
+                False, math.inf, "unverified", "clarabel", elapsed_ms(start), detail=detail
+            )
         gamma = verify_common_hinf(ends, q, p)
         if not math.isfinite(gamma):
             detail = "common sensitivity bound failed the float64 check"
-            return IntervalCertificate(False, math.inf, "unverified", "clarabel", _ms(start), detail=detail)
-        return IntervalCertificate(True, gamma, SOLVED, "clarabel", _ms(start), p)
-
-
-def _ms(start: float) -> float:
-    return (time.perf_counter() - start) * 1e3
+            return IntervalCertificate(
+                False, math.inf, "unverified", "clarabel", elapsed_ms(start), detail=detail
+            )
+        return IntervalCertificate(True, gamma, SOLVED, "clarabel", elapsed_ms(start), p)
