@@ -25,10 +25,10 @@ import numpy as np
 from rtforce.adaptation import AdaptationSettings, Adapter, window_estimate
 from rtforce.core.config import Config
 from rtforce.gain_memory import GainMemory
-from rtforce.metrics import tracking_metrics, tracking_metrics_of
+from rtforce.metrics import tracking_metrics_of
 from rtforce.simulate import LoopState, SwarmTraces, k_env_samples, simulate_swarm
 from rtforce.system import build_system
-from rtforce.tune import tune_offline
+from rtforce.tune import REPEATED_CANDIDATES, repeated_candidates, tune_offline
 
 __all__ = [
     "DETECT_AFTER_S",
@@ -36,7 +36,6 @@ __all__ = [
     "belief_config",
     "build_adapter",
     "json_ready",
-    "repeated_fitness",
     "run_adaptive",
     "window_record",
 ]
@@ -87,39 +86,18 @@ def belief_config(config: Config, k_env: float) -> Config:
 Candidates = list[tuple[Gains, float]]
 
 
-RETUNE_CANDIDATES = 8  # distinct best particles of the PSO re-scored as the loop will run them
-
-
 def model_based_retuner(config: Config, seed: int | None = None) -> Callable[[float], Candidates]:
     """The re-tuner: the offline PSO at the estimated spring. Its best particles (distinct) are
     re-scored as the loop runs gains, a window after a window of their own (from rest), and
-    returned best first by that score: a chained PSO score follows another particle's window, so
-    it can favour gains that only do well after someone else's."""
+    returned best first by that score (:func:`rtforce.tune.repeated_candidates`): a chained PSO
+    score follows another particle's window, so it can favour gains that only do well after
+    someone else's."""
 
     def retune(k_estimate: float) -> Candidates:
         belief = build_system(belief_config(config, k_estimate))
-        result = tune_offline(belief, seed=seed)
-        positions = np.concatenate(result.positions)
-        order = np.argsort(np.concatenate(result.fitness), kind="stable")
-        distinct: list[Gains] = [result.best]
-        for index in order:
-            gains = tuple(float(v) for v in positions[index])
-            if gains not in distinct:
-                distinct.append(gains)  # type: ignore[arg-type]
-            if len(distinct) >= RETUNE_CANDIDATES:
-                break
-        scored = [(gains, repeated_fitness(belief, gains)) for gains in distinct]
-        return sorted(scored, key=lambda item: item[1])
+        return repeated_candidates(belief, tune_offline(belief, seed=seed), REPEATED_CANDIDATES)
 
     return retune
-
-
-def repeated_fitness(system, gains: Gains) -> float:
-    """Fitness of the second of two back-to-back windows of ``gains`` from rest."""
-    state = LoopState()
-    simulate_swarm(system, np.array([gains]), chained=state)
-    second = simulate_swarm(system, np.array([gains]), chained=state, start_sample=system.window_samples)
-    return float(tracking_metrics(second, system.config)["fitness"][0])
 
 
 def interval_certifier(config: Config) -> Callable[[Gains, float, float], dict[str, Any]]:

@@ -9,11 +9,26 @@ from typing import Any
 
 import numpy as np
 
+from rtforce.metrics import tracking_metrics
 from rtforce.pso import ParticleSwarm, bounds_of
-from rtforce.simulate import LoopState, swarm_fitness
+from rtforce.simulate import LoopState, simulate_swarm, swarm_fitness
 from rtforce.system import ControlSystem
 
-__all__ = ["Certify", "Screen", "TuneResult", "fitness_note", "tune_offline"]
+__all__ = [
+    "REPEATED_CANDIDATES",
+    "REPEATED_NOTE",
+    "Certify",
+    "Screen",
+    "TuneResult",
+    "distinct_best",
+    "fitness_note",
+    "repeated_candidates",
+    "repeated_fitness",
+    "score_repeated",
+    "tune_offline",
+]
+
+Gains = tuple[float, float, float]
 
 # A screen takes the swarm's positions (particles x 3) and returns which may be applied; the
 # stability gate is one. A screened-out particle is scored with the configured penalty.
@@ -42,6 +57,14 @@ def fitness_note(evaluation: str) -> str:
     return _FITNESS_NOTES[evaluation]
 
 
+REPEATED_CANDIDATES = 8  # the swarm's best distinct particles re-scored window after window
+REPEATED_NOTE = (
+    "repeated_fitness: the best gains run window after window of their own, as a loop runs fixed "
+    "gains (the second of two windows from rest); best_repeated: the best of the swarm's best "
+    "distinct particles scored that way, the fitness a loop running those gains reproduces"
+)
+
+
 @dataclass
 class TuneResult:
     best: tuple[float, float, float]
@@ -55,6 +78,8 @@ class TuneResult:
     evaluation: str = "chained"  # [pso] evaluation: "chained" or "from_rest"
     certificate: dict | None = None  # the verdict that certified ``best`` (None: not certified)
     certified_rank: int = 0  # 0: the swarm's best was certified; n: the n-th runner-up was
+    repeated_fitness: float | None = None  # ``best`` window after window of its own (score_repeated)
+    best_repeated: dict | None = None  # the best distinct particle by that score (score_repeated)
 
     def to_json(self) -> dict:
         mass, spring, damper = self.best
@@ -69,6 +94,9 @@ class TuneResult:
             "wall_s": self.wall_s,
             "certificate": self.certificate,
             "certified_rank": self.certified_rank,
+            "repeated_fitness": self.repeated_fitness,
+            "best_repeated": self.best_repeated,
+            "repeated_note": REPEATED_NOTE,
         }
 
 
@@ -141,3 +169,64 @@ def _certify_best(result: TuneResult, certify: Certify, limit: int, penalty: flo
             result.certificate = verdict.to_json()
             result.certified_rank = len(tried) - 1
             return
+
+
+def repeated_fitness(system: ControlSystem, gains: Gains) -> float:
+    """Fitness of ``gains`` as a loop running them scores: the second of two back-to-back windows
+    of their own from rest (the first settles the chain; a chained PSO score instead follows another
+    particle's window)."""
+    state = LoopState()
+    simulate_swarm(system, np.array([gains]), chained=state)
+    second = simulate_swarm(system, np.array([gains]), chained=state, start_sample=system.window_samples)
+    return float(tracking_metrics(second, system.config)["fitness"][0])
+
+
+def distinct_best(result: TuneResult, count: int, penalty: float = np.inf) -> list[Gains]:
+    """``result.best``, then the evaluated particles best first by their PSO score (below
+    ``penalty``), without repeats: at most ``count`` gain sets."""
+    positions = np.concatenate(result.positions) if result.positions else np.empty((0, 3))
+    scores = np.concatenate(result.fitness) if result.fitness else np.empty(0)
+    distinct: list[Gains] = [result.best]
+    for index in np.argsort(scores, kind="stable"):
+        if len(distinct) >= count or not scores[index] < penalty:
+            break
+        gains = tuple(float(v) for v in positions[index])
+        if gains not in distinct:
+            distinct.append(gains)  # type: ignore[arg-type]
+    return distinct[:count]
+
+
+def repeated_candidates(
+    system: ControlSystem, result: TuneResult, count: int = REPEATED_CANDIDATES
+) -> list[tuple[Gains, float]]:
+    """The swarm's ``count`` best distinct particles with their :func:`repeated_fitness`, best first
+    by it (ties: the better PSO score first)."""
+    penalty = system.config.fitness.penalty
+    scored = [(gains, repeated_fitness(system, gains)) for gains in distinct_best(result, count, penalty)]
+    return sorted(scored, key=lambda item: item[1])
+
+
+def score_repeated(
+    system: ControlSystem,
+    result: TuneResult,
+    certify: Certify | None = None,
+    count: int = REPEATED_CANDIDATES,
+) -> None:
+    """Set ``result.repeated_fitness`` (``result.best`` scored as a loop runs it) and
+    ``result.best_repeated``: of the swarm's ``count`` best distinct particles, the best by that
+    score (with ``certify``: the best whose certificate is accepted; None if none is)."""
+    candidates = repeated_candidates(system, result, count)
+    result.repeated_fitness = next(fitness for gains, fitness in candidates if gains == result.best)
+    for gains, fitness in candidates:
+        verdict = None if certify is None else certify(gains)
+        if verdict is not None and not verdict.accepted:
+            continue
+        mass, spring, damper = gains
+        result.best_repeated = {
+            "mass": mass,
+            "spring": spring,
+            "damper": damper,
+            "repeated_fitness": fitness,
+            "certificate": None if verdict is None else verdict.to_json(),
+        }
+        return

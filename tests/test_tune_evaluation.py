@@ -56,3 +56,28 @@ def test_windows_from_rest_score_as_simulate_does(tmp_path, capsys):
     assert "windows from rest" in printed
     simulated = _simulated_fitness(tmp_path, capsys, "from_rest", payload["best"])
     assert simulated == pytest.approx(payload["best_fitness"], rel=1e-12)
+
+
+def _run_window_after_window(config_file: Path, best: dict) -> float:
+    """The second of two windows of ``best``'s own, back to back from rest, as a loop runs them."""
+    from rtforce.core.config import load_config
+    from rtforce.simulate import LoopState
+
+    system = build_system(load_config(config_file))
+    gains = np.array([[best["mass"], best["spring"], best["damper"]]])
+    state = LoopState()
+    swarm_fitness(system, gains, chained=state)
+    return float(swarm_fitness(system, gains, chained=state, start_sample=system.window_samples)[0])
+
+
+def test_the_repeated_fitness_is_what_a_loop_running_the_gains_scores(tmp_path, capsys):
+    payload, printed = _tune(tmp_path, capsys, "chained")
+    config_file = tmp_path / "chained.toml"
+    assert payload["repeated_fitness"] == pytest.approx(
+        _run_window_after_window(config_file, payload["best"]), rel=1e-12
+    )
+    best = payload["best_repeated"]
+    assert best["repeated_fitness"] == pytest.approx(_run_window_after_window(config_file, best), rel=1e-12)
+    assert best["repeated_fitness"] <= payload["repeated_fitness"]  # the best gains are among those re-scored
+    assert best["certificate"] is None  # --no-gate
+    assert "repeated fitness" in printed and "best repeated" in printed

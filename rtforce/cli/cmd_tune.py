@@ -57,10 +57,11 @@ def _run(args: argparse.Namespace) -> int:
     screen, certify = (None, None) if args.no_gate else _swarm_gate(config)
     announce_compile("tune")
     from rtforce.system import build_system
-    from rtforce.tune import tune_offline
+    from rtforce.tune import score_repeated, tune_offline
 
     system = build_system(config)
     result = tune_offline(system, seed=args.seed, screen=screen, certify=certify, progress=_progress)
+    score_repeated(system, result, certify)
     payload = result.to_json()
     if args.json:
         write_json(args.json, payload)
@@ -74,6 +75,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  {payload['fitness_note']} ([pso] evaluation = {payload['evaluation']})")
         if certify is not None:
             print(f"  {_certificate_line(result)}")
+        for line in _repeated_lines(payload):
+            print(f"  {line}")
     if args.plot:
         from rtforce.plots import plot_convergence
 
@@ -91,6 +94,24 @@ def _certificate_line(result) -> str:
     return (
         f"certified ({where}): ||S||inf <= {result.certificate['gamma']:.4f}, {result.certificate['reason']}"
     )
+
+
+def _repeated_lines(payload: dict) -> list[str]:
+    """What a loop running the tuned gains scores, one line each for ``best`` and ``best_repeated``."""
+    lines = [
+        f"repeated fitness {payload['repeated_fitness']:.6g}: these gains run window after window of "
+        "their own, as a loop runs fixed gains (best_fitness scores them after another particle's window)"
+    ]
+    best = payload["best_repeated"]
+    if best is None:
+        return [*lines, "best repeated: none of the swarm's best particles was certified"]
+    certified = "" if best["certificate"] is None else ", certified"
+    return [
+        *lines,
+        f"best repeated M={best['mass']:.6g} K={best['spring']:.6g} B={best['damper']:.6g}  fitness "
+        f"{best['repeated_fitness']:.6g}: the best of the swarm's best distinct particles run that way"
+        f"{certified}, the fitness a loop running them reproduces",
+    ]
 
 
 def _swarm_gate(config: Config) -> tuple[Screen, Certify]:
