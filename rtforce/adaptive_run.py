@@ -33,6 +33,7 @@ from rtforce.tune import REPEATED_CANDIDATES, repeated_candidates, tune_offline
 __all__ = [
     "DETECT_AFTER_S",
     "AdaptiveRun",
+    "adaptation_settings",
     "belief_config",
     "build_adapter",
     "json_ready",
@@ -108,6 +109,17 @@ def interval_certifier(config: Config) -> Callable[[Gains, float, float], dict[s
     return lambda gains, k_lo, k_hi: gate.check_interval(*gains, k_lo, k_hi).to_json()
 
 
+def adaptation_settings(config: Config) -> AdaptationSettings:
+    """The adapter's settings from ``[model] k_env_range``, ``[adapt]`` and ``[pso]``."""
+    return AdaptationSettings(
+        envelope=tuple(config.model.k_env_range),  # type: ignore[arg-type]
+        refine_windows=config.adapt.refine_windows,
+        refine_spread=config.adapt.refine_spread,
+        refine_after_recall=config.adapt.refine_after_recall,
+        pso=config.pso,
+    )
+
+
 def build_adapter(
     config: Config,
     memory: GainMemory,
@@ -116,10 +128,12 @@ def build_adapter(
     seed: int | None = None,
 ) -> tuple[Adapter, list[dict[str, Any]]]:
     """The adapter with the model-based re-tuner and the interval gate, begun at the prior
-    ``[model] k_env`` with ``[gains] initial``; and its first events."""
-    settings = settings or AdaptationSettings(envelope=tuple(config.model.k_env_range))  # type: ignore[arg-type]
+    ``[model] k_env`` with ``[gains] initial``; and its first events. Its refining swarms
+    (``[adapt]``) are seeded from ``seed`` (default ``[pso] seed``)."""
+    settings = settings or adaptation_settings(config)
     retune, certify = model_based_retuner(config, seed), interval_certifier(config)
-    adapter = Adapter(memory, retune, certify, None, settings)
+    refine_seed = config.pso.seed if seed is None else seed
+    adapter = Adapter(memory, retune, certify, None, settings, seed=refine_seed)
     events = adapter.begin(tuple(config.gains.initial), config.model.k_env)  # type: ignore[arg-type]
     return adapter, events
 

@@ -210,6 +210,102 @@ def test_gains_never_reach_the_loop_without_an_interval_containing_the_estimate(
         assert adapter.running.covers(k)
 
 
+# --- the online refinement after a re-tune ----------------------------------------------------
+
+
+def refining(windows=3, gate=None, seed=0):
+    """An adapter that re-tunes 3000 N/rad to GAINS_B (applied at 12 s), refining for ``windows``."""
+    settings = AdaptationSettings(refine_windows=windows)
+    gate = gate or FakeGate()
+    adapter = Adapter(GainMemory(), FakeTuner([(GAINS_B, 800.0)]), gate, None, settings, seed=seed)
+    adapter.begin(GAINS_A, 1000.0)
+    adapter.observe(10.5, 3000.0)
+    assert [e["kind"] for e in adapter.window_finished(12.0, 3000.0, 5.0, 1500.0)] == ["gains_applied"]
+    return adapter, gate
+
+
+def test_refinement_starts_after_the_retuned_gains_first_window_with_a_certified_particle():
+    adapter, gate = refining()
+    events = adapter.window_finished(14.0, 3000.0, 5.0, 900.0)  # GAINS_B's window: the incumbent's
+    assert [e["kind"] for e in events] == ["refine_started", "refine_trial"]
+    trial = tuple(events[1]["gains"])
+    assert adapter.gains == trial != GAINS_B
+    assert events[0]["fitness"] == 900.0 and events[0]["windows"] == 3
+    for gain, (low, high) in zip(trial, events[0]["box"], strict=True):
+        assert low <= gain <= high
+    assert gate.calls[-1] == (trial, adapter.running.k_lo, adapter.running.k_hi)  # the running interval
+    assert adapter.running.gains == GAINS_B
+
+
+def test_a_particle_is_adopted_and_remembered_only_when_its_window_beats_the_incumbents():
+    adapter, _ = refining(windows=2)
+    first = tuple(adapter.window_finished(14.0, 3000.0, 5.0, 900.0)[-1]["gains"])
+    events = adapter.window_finished(16.0, 3000.0, 5.0, 950.0)  # worse than 900
+    assert [e["kind"] for e in events] == ["refine_kept", "refine_trial"]
+    assert events[0]["gains"] == list(first) and events[0]["incumbent_fitness"] == 900.0
+    second = tuple(events[1]["gains"])
+    assert adapter.running.gains == GAINS_B and adapter.gains == second
+    events = adapter.window_finished(18.0, 3000.0, 5.0, 850.0)  # better: adopted, windows spent
+    assert [e["kind"] for e in events] == ["refined", "refine_finished"]
+    assert adapter.running.gains == second == adapter.gains
+    assert adapter.memory.recall(3000.0).gains == second and adapter.memory.recall(3000.0).fitness == 850.0
+    assert events[1]["reason"] == "done" and events[1]["fitness"] == 850.0
+    assert adapter.window_finished(20.0, 3000.0, 5.0, 860.0) == []  # the incumbent runs on
+
+
+def test_a_change_during_the_refinement_stops_it():
+    adapter, _ = refining()
+    adapter.window_finished(14.0, 3000.0, 5.0, 900.0)
+    events = adapter.observe(14.5, 500.0)
+    kinds = [e["kind"] for e in events]
+    assert kinds == ["change_detected", "refine_finished", "retuned"]
+    assert events[1]["reason"] == "change_detected"
+    assert adapter.refinement is None
+    assert [e["kind"] for e in adapter.window_finished(16.0, 500.0, 5.0, 2000.0)] == ["gains_applied"]
+
+
+def test_refused_particles_never_reach_the_loop():
+    only_known = lambda gains, k_lo, k_hi: verdict(gains, k_lo, k_hi, accepted=gains in (GAINS_A, GAINS_B))  # noqa: E731
+    adapter, _ = refining(windows=2, gate=only_known)
+    events = adapter.window_finished(14.0, 3000.0, 5.0, 900.0)
+    assert [e["kind"] for e in events] == ["refine_started", "refine_refused"]
+    assert adapter.gains == GAINS_B
+    events = adapter.window_finished(16.0, 3000.0, 5.0, 900.0)
+    assert [e["kind"] for e in events] == ["refine_refused"]
+    assert [e["kind"] for e in adapter.window_finished(18.0, 3000.0, 5.0, 900.0)] == ["refine_finished"]
+    assert adapter.gains == GAINS_B
+
+
+def test_the_refinement_is_deterministic_given_the_seed():
+    def trials(seed):
+        adapter, _ = refining(windows=3, seed=seed)
+        gains = [adapter.window_finished(14.0, 3000.0, 5.0, 900.0)[-1]["gains"]]
+        for t in (16.0, 18.0):
+            gains.append(adapter.window_finished(t, 3000.0, 5.0, 950.0)[-1]["gains"])
+        return gains
+
+    assert trials(3) == trials(3) != trials(4)
+
+
+@pytest.mark.parametrize("after_recall", [False, True])
+def test_recalled_gains_are_refined_only_when_asked(after_recall):
+    settings = AdaptationSettings(refine_windows=2, refine_after_recall=after_recall)
+    memory = GainMemory([entry(GAINS_B, 2400.0, 3750.0, 3000.0)])
+    adapter = Adapter(memory, FakeTuner([]), FakeGate(), None, settings)
+    adapter.begin(GAINS_A, 1000.0)
+    assert adapter.window_finished(2.0, 1000.0, 5.0, 1100.0) == []  # the initial gains: not refined
+    assert [e["kind"] for e in adapter.observe(10.5, 3000.0)] == ["change_detected", "recalled"]
+    assert [e["kind"] for e in adapter.window_finished(12.0, 3000.0, 5.0, 1500.0)] == ["gains_applied"]
+    kinds = [e["kind"] for e in adapter.window_finished(14.0, 3000.0, 5.0, 900.0)]
+    assert kinds == (["refine_started", "refine_trial"] if after_recall else [])
+
+
+def test_no_refinement_when_it_is_off():
+    adapter, _ = refining(windows=0)
+    assert adapter.window_finished(14.0, 3000.0, 5.0, 900.0) == []
+    assert adapter.gains == GAINS_B
+
+
 # --- commands and the goal run ------------------------------------------------------------------
 
 
@@ -248,8 +344,13 @@ def test_the_60_s_goal_run(tmp_path):
     for fig in figures:
         assert fig["detected_after_s"] is not None and fig["detected_after_s"] <= 0.5
         assert fig["applied_by_next_window"] and fig["interval_contains_truth"]
-        assert fig["vs_offline_gains_repeated_pct"] <= 10.0
+        assert fig["vs_offline_best_repeated_pct"] <= 10.0  # the offline optimum a loop reproduces
     assert [f["how"] for f in figures] == [["retuned"], ["retuned"], ["recalled"]]
+    for fig in figures[:2]:  # each re-tune is refined on the loop
+        assert fig["refinement"]["refine_trial"] >= 1
+        assert fig["best_after"] <= fig["first_after"]
+    refined = [e for e in run.events if e["kind"] == "refined"]
+    assert all(e["fitness"] < e["incumbent_fitness"] for e in refined)
     payload = run.to_json()
     json.dumps(payload, allow_nan=False)
     assert abs(payload["k_env_estimate"] - 1000.0) < 10.0

@@ -193,6 +193,19 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class AdaptConfig:
+    """How the adapter refines re-tuned gains on the live loop (docs/adaptation.md)."""
+
+    refine_windows: int = _spec(
+        4, _range(0, 1000), "windows of online PSO after a re-tune, one certified particle each (0: off)"
+    )
+    refine_spread: float = _spec(
+        0.25, _range(0.0, 1.0, open_lo=True), "refining box: each re-tuned gain x (1 -/+ this)"
+    )
+    refine_after_recall: bool = _spec(False, None, "refine recalled gains on the loop too")
+
+
+@dataclass(frozen=True)
 class SensorConfig:
     force_noise_std: float = _spec(
         0.0,
@@ -436,6 +449,7 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    adapt: AdaptConfig = field(default_factory=AdaptConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     drive: DriveConfig = field(default_factory=DriveConfig)
     pi: PiConfig = field(default_factory=PiConfig)
