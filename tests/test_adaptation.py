@@ -379,8 +379,9 @@ def test_simulate_adapt_writes_windows_events_and_the_memory_it_recalls_next_tim
 @pytest.mark.slow
 def test_hil_adapt_in_lockstep_is_simulate_adapt_sample_by_sample(tmp_path):
     """The spring stiffens at a window boundary: the live loop's adapter decides what the
-    simulator's does, and the loop measures what the simulator computes, sample by sample."""
-    from rtforce.adaptive_run import run_adaptive
+    simulator's does (the re-tune, then a refining particle on the loop), and the loop measures
+    what the simulator computes, sample by sample."""
+    from rtforce.adaptive_run import json_ready, run_adaptive
     from rtforce.core.config import load_config
     from tests.hil_support import WIRE_TOML, read_report, read_traces, rtforce
 
@@ -388,13 +389,14 @@ def test_hil_adapt_in_lockstep_is_simulate_adapt_sample_by_sample(tmp_path):
     noisy = WIRE_TOML.replace("[sensor]\n", "[sensor]\nforce_noise_std = 0.02\n")
     config_file.write_text(noisy + "[plant]\nk_env_schedule = [[2.0, 3000.0]]\n")
     out = tmp_path / "run"
-    result = rtforce("hil", "--mode", "lockstep", "--adapt", "--duration", "6", "--bus", "hub",
+    result = rtforce("hil", "--mode", "lockstep", "--adapt", "--duration", "8", "--bus", "hub",
                      "--report", str(out), "--config", str(config_file), timeout=900)  # fmt: skip
     assert result.returncode == 0, result.stderr
     report = read_report(out)
-    offline = run_adaptive(load_config(config_file), 6.0, seed=load_config(config_file).pso.seed)
+    offline = run_adaptive(load_config(config_file), 8.0, seed=load_config(config_file).pso.seed)
     assert [e["kind"] for e in report["events"]] == [e["kind"] for e in offline.events]
-    assert "retuned" in [e["kind"] for e in report["events"]]
+    assert {"retuned", "refine_trial"} <= {e["kind"] for e in report["events"]}
+    assert report["events"] == json_ready(offline.events)
     assert report["windows"] == offline.windows
     traces = read_traces(out)
     tracked = traces["segment"] == "evaluate"
