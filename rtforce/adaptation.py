@@ -148,7 +148,7 @@ class Adapter:
     seed: int = 0  # the refining swarms' seeds: seed, seed + 1, ... in the order they start
     refinement: Refinement | None = None
     refine_next: bool = False  # a re-tune's gains are applied: refine after their first window
-    refinements: int = 0
+    refinements: int = 0  # refining swarms started so far (the next one's seed offset)
 
     @property
     def gains(self) -> Gains:
