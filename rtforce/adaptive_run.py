@@ -25,18 +25,18 @@ import numpy as np
 from rtforce.adaptation import AdaptationSettings, Adapter, window_estimate
 from rtforce.core.config import Config
 from rtforce.gain_memory import GainMemory
-from rtforce.metrics import tracking_metrics, tracking_metrics_of
+from rtforce.metrics import tracking_metrics_of
 from rtforce.simulate import LoopState, SwarmTraces, k_env_samples, simulate_swarm
 from rtforce.system import build_system
-from rtforce.tune import tune_offline
+from rtforce.tune import REPEATED_CANDIDATES, repeated_candidates, tune_offline
 
 __all__ = [
     "DETECT_AFTER_S",
     "AdaptiveRun",
+    "adaptation_settings",
     "belief_config",
     "build_adapter",
     "json_ready",
-    "repeated_fitness",
     "run_adaptive",
     "window_record",
 ]
@@ -87,39 +87,18 @@ def belief_config(config: Config, k_env: float) -> Config:
 Candidates = list[tuple[Gains, float]]
 
 
-RETUNE_CANDIDATES = 8  # distinct best particles of the PSO re-scored as the loop will run them
-
-
 def model_based_retuner(config: Config, seed: int | None = None) -> Callable[[float], Candidates]:
     """The re-tuner: the offline PSO at the estimated spring. Its best particles (distinct) are
     re-scored as the loop runs gains, a window after a window of their own (from rest), and
-    returned best first by that score: a chained PSO score follows another particle's window, so
-    it can favour gains that only do well after someone else's."""
+    returned best first by that score (:func:`rtforce.tune.repeated_candidates`): a chained PSO
+    score follows another particle's window, so it can favour gains that only do well after
+    someone else's."""
 
     def retune(k_estimate: float) -> Candidates:
         belief = build_system(belief_config(config, k_estimate))
-        result = tune_offline(belief, seed=seed)
-        positions = np.concatenate(result.positions)
-        order = np.argsort(np.concatenate(result.fitness), kind="stable")
-        distinct: list[Gains] = [result.best]
-        for index in order:
-            gains = tuple(float(v) for v in positions[index])
-            if gains not in distinct:
-                distinct.append(gains)  # type: ignore[arg-type]
-            if len(distinct) >= RETUNE_CANDIDATES:
-                break
-        scored = [(gains, repeated_fitness(belief, gains)) for gains in distinct]
-        return sorted(scored, key=lambda item: item[1])
+        return repeated_candidates(belief, tune_offline(belief, seed=seed), REPEATED_CANDIDATES)
 
     return retune
-
-
-def repeated_fitness(system, gains: Gains) -> float:
-    """Fitness of the second of two back-to-back windows of ``gains`` from rest."""
-    state = LoopState()
-    simulate_swarm(system, np.array([gains]), chained=state)
-    second = simulate_swarm(system, np.array([gains]), chained=state, start_sample=system.window_samples)
-    return float(tracking_metrics(second, system.config)["fitness"][0])
 
 
 def interval_certifier(config: Config) -> Callable[[Gains, float, float], dict[str, Any]]:
@@ -130,6 +109,17 @@ def interval_certifier(config: Config) -> Callable[[Gains, float, float], dict[s
     return lambda gains, k_lo, k_hi: gate.check_interval(*gains, k_lo, k_hi).to_json()
 
 
+def adaptation_settings(config: Config) -> AdaptationSettings:
+    """The adapter's settings from ``[model] k_env_range``, ``[adapt]`` and ``[pso]``."""
+    return AdaptationSettings(
+        envelope=tuple(config.model.k_env_range),  # type: ignore[arg-type]
+        refine_windows=config.adapt.refine_windows,
+        refine_spread=config.adapt.refine_spread,
+        refine_after_recall=config.adapt.refine_after_recall,
+        pso=config.pso,
+    )
+
+
 def build_adapter(
     config: Config,
     memory: GainMemory,
@@ -138,10 +128,12 @@ def build_adapter(
     seed: int | None = None,
 ) -> tuple[Adapter, list[dict[str, Any]]]:
     """The adapter with the model-based re-tuner and the interval gate, begun at the prior
-    ``[model] k_env`` with ``[gains] initial``; and its first events."""
-    settings = settings or AdaptationSettings(envelope=tuple(config.model.k_env_range))  # type: ignore[arg-type]
+    ``[model] k_env`` with ``[gains] initial``; and its first events. Its refining swarms
+    (``[adapt]``) are seeded from ``seed`` (default ``[pso] seed``)."""
+    settings = settings or adaptation_settings(config)
     retune, certify = model_based_retuner(config, seed), interval_certifier(config)
-    adapter = Adapter(memory, retune, certify, None, settings)
+    refine_seed = config.pso.seed if seed is None else seed
+    adapter = Adapter(memory, retune, certify, None, settings, seed=refine_seed)
     events = adapter.begin(tuple(config.gains.initial), config.model.k_env)  # type: ignore[arg-type]
     return adapter, events
 
