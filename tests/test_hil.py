@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
 
 import can
 import numpy as np
@@ -27,6 +33,20 @@ PAPER = "0.01,0.1,9.263"
 PAPER_GAINS = (0.01, 0.1, 9.263)
 
 
+@contextlib.contextmanager
+def candump_capture(path: Path) -> Iterator[Path]:
+    """``candump -L`` of the vcan channel into ``path`` while the block runs (can-utils' view)."""
+    with path.open("w") as handle:
+        dump = subprocess.Popen(["candump", "-L", VCAN_CHANNEL], stdout=handle)
+        try:
+            time.sleep(0.5)
+            yield path
+            time.sleep(0.5)
+        finally:
+            dump.send_signal(signal.SIGINT)
+            dump.wait(10)
+
+
 @pytest.mark.parametrize("bus", BUSES)
 @pytest.mark.slow
 def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
@@ -34,9 +54,17 @@ def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     config_file.write_text(WIRE_TOML)
     out = tmp_path / "run"
     seconds = 2.0 if bus == "hub" else 0.4  # the CI VM emulates its CPU: keep its run short
-    result = rtforce("hil", "--bus", bus, "--mode", "lockstep", "--gains", PAPER, "--duration", str(seconds),
-                     "--report", str(out), "--config", str(config_file), timeout=900)  # fmt: skip
+    on_socketcan = bus.startswith("socketcan:")
+    with candump_capture(tmp_path / "candump.log") if on_socketcan else contextlib.nullcontext() as capture:
+        result = rtforce("hil", "--bus", bus, "--mode", "lockstep", "--gains", PAPER,
+                         "--duration", str(seconds), "--report", str(out), "--config", str(config_file),
+                         timeout=900)  # fmt: skip
     assert result.returncode == 0, result.stderr
+    if on_socketcan:  # the same run, as can-utils saw it on the wire, decodes with the DBC alone
+        decoded = cantools_decode(capture)
+        assert "Unknown frame id" not in decoded
+        cycles = round(seconds * 1000)
+        assert decoded.count("VoltageCommand(") >= cycles and decoded.count("ForceMeasurement(") >= cycles
     report = read_report(out)
     traces = read_traces(out)
     run = traces["segment"] == "run"

@@ -1,5 +1,5 @@
-"""The system on real SocketCAN (vcan): E2E rejection, candump interoperability, watchdog,
-and a real-time HIL run at a rate the CI VM (software emulation) can keep."""
+"""The system on real SocketCAN (vcan): E2E rejection, watchdog, and a real-time HIL run at a rate
+the CI VM (software emulation) can keep. candump's view of a lockstep run: tests/test_hil.py."""
 
 from __future__ import annotations
 
@@ -59,29 +59,6 @@ def test_frame_with_bad_crc_injected_by_cansend_is_rejected_and_counted(tmp_path
 
     counters = json.loads(report.read_text())["frames"]["rejected"]
     assert counters["crc"] >= 1 and counters["length"] >= 1
-
-
-def test_candump_capture_of_a_run_decodes_with_the_projects_dbc(tmp_path):
-    capture = tmp_path / "candump.log"
-    with capture.open("w") as handle:
-        dump = subprocess.Popen(["candump", "-L", VCAN_CHANNEL], stdout=handle)
-        try:
-            time.sleep(0.5)
-            result = rtforce("hil", "--bus", SPEC, "--mode", "lockstep", "--duration", "0.3",
-                             "--report", str(tmp_path / "run"), timeout=900)  # fmt: skip
-            time.sleep(0.5)
-        finally:
-            dump.send_signal(signal.SIGINT)
-            dump.wait(10)
-    assert result.returncode == 0, result.stderr
-    lines = capture.read_text().splitlines()
-    assert len(lines) > 300
-    decoded = subprocess.run(
-        [sys.executable, "-m", "cantools", "decode", "bus/rtforce.dbc"],
-        stdin=capture.open(), capture_output=True, text=True, check=True,
-    ).stdout  # fmt: skip
-    assert "Unknown frame id" not in decoded
-    assert decoded.count("VoltageCommand(") >= 300 and decoded.count("ForceMeasurement(") >= 300
 
 
 def test_killing_the_controller_trips_the_drive_watchdog_to_0_volts(tmp_path):
