@@ -23,6 +23,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--faults", metavar="SPEC", help="inject bus faults, e.g. tx.drop=0.05,seed=1 (docs/safety.md)"
     )
     parser.add_argument(
+        "--profile-clock",
+        action="store_true",
+        help="[plant] k_env_schedule follows the run's profile clock read from stdin (lines "
+        "'PROFILE_SAMPLE END_SAMPLE', as rtforce hil sends them); default: the emulator's own clock",
+    )
+    parser.add_argument(
         "--parent-pid", type=int, metavar="PID", help="stop (0 V, final status) when this parent process ends"
     )
 
@@ -42,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
         check_output_file(args.report_json, "--report-json")
     bus, codec = open_node_bus(args.bus, args.dbc, args.faults)
     try:
-        report = PlantNode(config, bus, mode=args.mode, codec=codec).run()
+        clock = sys.stdin.fileno() if args.profile_clock else None
+        report = PlantNode(config, bus, mode=args.mode, codec=codec, profile_clock=clock).run()
     finally:
         bus.shutdown()
     if args.report_json:

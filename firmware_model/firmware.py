@@ -10,6 +10,11 @@ then the newest valid command is latched for the next interval, then sample k+1 
 The drive protects itself, as a servo drive does, whoever sends the commands: it follows the
 controller's ControllerStatus (its voltage ceiling when it arms, 0 V latched while it is not
 running) and has its own force limit (docs/safety.md, "The drive protects itself").
+
+The environment's stiffness follows ``k_env_schedule`` (times in s) on the schedule's clock: the
+firmware's own samples, or, after :meth:`DriveFirmware.hold_profile_clock`, the run's profile
+time as :meth:`DriveFirmware.follow_profile` reports it (the experimenter swapping the object
+between trials, unknown to the controller).
 """
 
 from __future__ import annotations
@@ -97,6 +102,8 @@ class DriveFirmware:
         self._ad, self._bd = plant.ad, plant.bd
         self._k_env = k_env
         self._schedule = tuple((round(t / plant.ts), k) for t, k in k_env_schedule)
+        self._profile: tuple[int, int, int] | None = None  # (firmware sample, profile sample, end)
+        self.k_env_changes: list[list[float]] = []  # [firmware sample, schedule sample, k_env (N/rad)]
         self._limit, self._slew, self._command_res = voltage_limit, slew_per_tick, command_resolution
         self._watchdog_periods = watchdog_periods
         if missing_command not in ("zero", "hold"):
@@ -183,11 +190,30 @@ class DriveFirmware:
             "periods_to_zero": self.watchdog_trip_sample - self.last_command_sample if tripped else None,
         }
 
+    def hold_profile_clock(self) -> None:
+        """Put the schedule on the run's profile clock, held at 0 until :meth:`follow_profile`."""
+        self._profile = (self.sample, 0, 0)
+
+    def follow_profile(self, profile_sample: int, end_sample: int) -> None:
+        """The run's profile is at ``profile_sample`` now and runs one sample per tick up to
+        ``end_sample``, where the schedule's clock stops (the rest between windows). The clock
+        never goes back: a report that arrives late moves it forward only."""
+        start = max(profile_sample, self.schedule_sample()) if self._profile is not None else profile_sample
+        self._profile = (self.sample, start, max(start, end_sample))
+
+    def schedule_sample(self) -> int:
+        """The sample of the schedule's clock now: the firmware's own, or the run's profile."""
+        if self._profile is None:
+            return self.sample
+        anchor, start, end = self._profile
+        return min(start + self.sample - anchor, end)
+
     def k_env_now(self) -> float:
-        """Environment stiffness at the current sample (the schedule is in sample times)."""
+        """Environment stiffness (N/rad) at the schedule's clock now (schedule times in samples)."""
         k = self._k_env
+        now = self.schedule_sample()
         for start, value in self._schedule:
-            if self.sample >= start:
+            if now >= start:
                 k = value
         return k
 
@@ -214,7 +240,10 @@ class DriveFirmware:
         """
         plant_step(self._ad, self._bd, self.x, self.applied)
         self.sample += 1
-        if abs(self.k_env_now() * self.x[0]) > self._force_limit and self.state not in _ZERO_VOLT_STATES:
+        k_env = self.k_env_now()
+        if self._schedule and (self.k_env_changes[-1][2] if self.k_env_changes else self._k_env) != k_env:
+            self.k_env_changes.append([self.sample, self.schedule_sample(), k_env])
+        if abs(k_env * self.x[0]) > self._force_limit and self.state not in _ZERO_VOLT_STATES:
             self._latch_zero(DriveState.FORCE_FAULT)
             self.force_trip_sample = self.sample
         self._latch(excused)

@@ -10,11 +10,18 @@
 
 It publishes ForceMeasurement every tick and PlantStatus at ``heartbeat_hz``; SIGTERM/SIGINT
 stop it with 0 V applied and a final 'stopped' status.
+
+``[plant] k_env_schedule`` runs on the emulator's own clock (ticks since it started), unless the
+node is given a profile clock (``profile_clock``: a pipe from whoever runs the experiment, never
+the controller): lines ``PROFILE_SAMPLE END_SAMPLE``, "the run's force-reference profile is at
+this sample now and runs to that one, then rests" (:meth:`DriveFirmware.follow_profile`), read
+without blocking before every tick.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import time
 from dataclasses import dataclass, field
@@ -29,7 +36,7 @@ from rtforce.core.drive import compile_now
 from rtforce.core.physics import configured_plant
 from rtforce.core.runtime import FixedRateScheduler, RtConfig, StallLog, realtime_section
 
-__all__ = ["PlantNode", "PlantReport", "build_firmware"]
+__all__ = ["PlantNode", "PlantReport", "ProfileClock", "build_firmware"]
 
 _NS = 1_000_000_000
 _ANNOUNCE_S = 0.05
@@ -57,6 +64,10 @@ class PlantReport:
     overruns: int = 0
     stalls: list[list[float]] = field(default_factory=list)
     protection: dict = field(default_factory=dict)  # DriveFirmware.protection_report()
+    # the true stiffness's changes: [tick, schedule's clock sample, k_env (N/rad)]; and, with a
+    # profile clock, how many reports it read and the lines it could not parse
+    k_env_changes: list[list[float]] = field(default_factory=list)
+    profile_clock: dict = field(default_factory=dict)
 
 
 def build_firmware(config: Config) -> DriveFirmware:
@@ -79,10 +90,59 @@ def build_firmware(config: Config) -> DriveFirmware:
     )
 
 
+class ProfileClock:
+    """Reads the run's profile clock from a pipe without blocking and hands it to the firmware."""
+
+    def __init__(self, fd: int, firmware: DriveFirmware) -> None:
+        self._fd = fd
+        self._firmware = firmware
+        self._buffer = b""
+        self._open = True
+        self.reports = 0
+        self.bad_lines = 0
+        os.set_blocking(fd, False)
+        firmware.hold_profile_clock()
+
+    def poll(self) -> None:
+        """Apply every complete line that has arrived (a pipe closed: the clock keeps its course)."""
+        if not self._open:
+            return
+        try:
+            data = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return
+        if not data:
+            self._open = False
+            return
+        *lines, self._buffer = (self._buffer + data).split(b"\n")
+        for line in lines:
+            self._apply(line)
+
+    def _apply(self, line: bytes) -> None:
+        try:
+            profile_sample, end_sample = (int(field) for field in line.split())
+        except ValueError:
+            self.bad_lines += 1
+            return
+        self._firmware.follow_profile(profile_sample, end_sample)
+        self.reports += 1
+
+    def to_dict(self) -> dict:
+        return {"reports": self.reports, "bad_lines": self.bad_lines, "at": self._firmware.schedule_sample()}
+
+
 class PlantNode:
     def __init__(
-        self, config: Config, bus: can.BusABC, *, mode: str, codec: FrameCodec | None = None
+        self,
+        config: Config,
+        bus: can.BusABC,
+        *,
+        mode: str,
+        codec: FrameCodec | None = None,
+        profile_clock: int | None = None,
     ) -> None:
+        """``profile_clock``: a readable file descriptor carrying the run's profile clock (see
+        the module); None: the schedule runs on the emulator's own clock."""
         self.config = config
         self.bus = bus
         self.mode = mode
@@ -92,6 +152,7 @@ class PlantNode:
             config, ["VoltageCommand", "ControllerStatus", "ControllerTelemetry"], self.codec
         )
         self.firmware = build_firmware(config)
+        self.profile_clock = None if profile_clock is None else ProfileClock(profile_clock, self.firmware)
         compile_now()
         self.sent = 0
         self.republished = 0
@@ -167,6 +228,8 @@ class PlantNode:
             timing = scheduler.wait_next()
             self.stalls.wake(timing.wake_ns)
             self.overruns += timing.missed
+            if self.profile_clock is not None:
+                self.profile_clock.poll()
             self._publish(self.firmware.tick(excused=timing.missed > 0))
 
     def _run_lockstep(self) -> None:
@@ -182,6 +245,8 @@ class PlantNode:
                 continue
             if self._accept(msg):
                 started = True
+                if self.profile_clock is not None:
+                    self.profile_clock.poll()
                 last = self.firmware.tick()
                 self._publish(last)
             elif started and self._is_repeat(msg):
@@ -217,6 +282,8 @@ class PlantNode:
             self.overruns,
             self.stalls.to_list(),
             self.firmware.protection_report(),
+            self.firmware.k_env_changes,
+            {} if self.profile_clock is None else self.profile_clock.to_dict(),
         )
 
     def _handle_signal(self, signum: int, _frame: object) -> None:

@@ -39,7 +39,7 @@ from rtforce.controller_process import controller_main
 from rtforce.core.config import Config, render_config
 from rtforce.core.errors import UsageError
 from rtforce.metrics import metrics_to_json, tracking_metrics_of
-from rtforce.plant_process import start_plant_process, stop_plant_process
+from rtforce.plant_process import start_plant_process, stop_plant_process, tell_profile_clock
 from rtforce.protocol import ControllerReport, SegmentResult
 from rtforce.run_record import FlushingLog, PartialReport, TraceStream, samples_from_traces, write_atomic
 from rtforce.supervisor import ControllerGone, OnlineTuneResult, Supervisor
@@ -148,6 +148,41 @@ def _bus_for(spec: str, progress: Progress, hub_priority: int) -> Iterator[tuple
     with Hub(fifo_priority=hub_priority) as hub:
         progress(f"python-can-remote hub on {hub.url} (pid {hub.pid})")  # the token: for the user's tools
         yield hub.spec, hub.pid
+
+
+class _ProfileClock:
+    """Tells a real-time plant emulator where the run's force-reference profile is, so that its
+    ``[plant] k_env_schedule`` runs on the run's clock: the profile advances in the run and
+    evaluate segments only (their samples, back to back) and stops in the rests between them.
+    Each piece the controller streams of such a segment says how far into it the loop is; the
+    plant hears it over its private pipe, never over the bus (the controller learns nothing)."""
+
+    def __init__(self, plant: Any) -> None:
+        self._plant = plant
+        self._tag = -1
+        self._start = 0  # profile sample at which the current segment began
+        self._done = 0  # its samples the controller has handed over
+        self._elapsed = 0  # profile samples of the segments finished
+
+    def heard(self, result: SegmentResult) -> None:
+        segment = result.segment
+        if segment.kind not in ("run", "evaluate"):
+            return
+        if segment.tag != self._tag:
+            self._tag, self._start, self._done = segment.tag, self._elapsed, 0
+        self._done += len(result.force)
+        if result.final:
+            self._elapsed = self._start + self._done
+        tell_profile_clock(self._plant, self._start + self._done, self._start + segment.samples)
+
+    def chained(self, first: Callable[[SegmentResult], None]) -> Callable[[SegmentResult], None]:
+        """A result callback that calls ``first``, then :meth:`heard`."""
+
+        def both(result: SegmentResult) -> None:
+            first(result)
+            self.heard(result)
+
+        return both
 
 
 class _PlantWatch(can.Listener):
@@ -263,13 +298,16 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
                 report_json=report_dir / "plant.json",
                 dbc=options.dbc,
                 faults=options.plant_faults,
+                profile_clock=options.mode == "realtime",  # in lockstep its own clock is the profile's
             )
             processes["plant"] = plant.pid
+            clock = _ProfileClock(plant) if options.mode == "realtime" else None
             try:
                 if signals.name is None:
                     controller_report, controller_rc, tune, segments = _run_controller(
-                        config, options, spec, gains, screen, progress, signals, processes, traces, adaptation
-                    )
+                        config, options, spec, gains, screen, progress, signals, processes, traces,
+                        adaptation, clock,
+                    )  # fmt: skip
                 if controller_report is None and plant.poll() is None:
                     # no safe state from the controller: the drive's watchdog must bring 0 V
                     wait = (
@@ -305,9 +343,11 @@ def _run_controller(
     processes: dict[str, int | None],
     traces: TraceStream,
     adaptation: dict[str, Any] | None = None,
+    clock: _ProfileClock | None = None,
 ) -> tuple[ControllerReport | None, int | None, OnlineTuneResult | None, list[SegmentResult]]:
     """Spawn the controller, supervise it until done or stopped; its report and exit status.
-    With ``options.adapt`` the adapter's windows and events go into ``adaptation``."""
+    With ``options.adapt`` the adapter's windows and events go into ``adaptation``; ``clock``
+    hears every result (the plant's profile clock)."""
     ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe()
     dbc = str(options.dbc) if options.dbc else None
@@ -330,13 +370,14 @@ def _run_controller(
     child.close()
     processes["controller"] = controller.pid
     signals.forward_to(controller.pid, ready)
-    supervisor = Supervisor(config, parent, progress=progress, on_result=traces.write, keep_samples=False)
+    on_result = traces.write if clock is None else clock.chained(traces.write)
+    supervisor = Supervisor(config, parent, progress=progress, on_result=on_result, keep_samples=False)
     tune = None
     try:
         if options.tune:
             tune = supervisor.run_tune(options.seed, screen)
         elif options.adapt and adaptation is not None:
-            adaptation.update(_adapt(config, options, supervisor))
+            _adapt(config, options, supervisor, adaptation)
         else:
             supervisor.run_fixed(gains, round(options.duration * config.loop.rate_hz))
     except ControllerGone as gone:
@@ -352,22 +393,21 @@ def _run_controller(
     return report, controller.exitcode, tune, supervisor.collected.segments
 
 
-def _adapt(config: Config, options: HilOptions, supervisor: Supervisor) -> dict[str, Any]:
-    """The adapter on the live loop, windows back to back for ``options.duration`` (whole windows)."""
+def _adapt(config: Config, options: HilOptions, supervisor: Supervisor, outcome: dict[str, Any]) -> None:
+    """The adapter on the live loop, windows back to back for ``options.duration`` (whole windows);
+    its windows, events and memory go into ``outcome``, also those before a stop."""
     from rtforce.adaptive_run import build_adapter
     from rtforce.gain_memory import GainMemory
 
     seed = config.pso.seed if options.seed is None else options.seed
     adapter, events = build_adapter(config, GainMemory(), seed=seed)
     windows = max(int(options.duration / config.reference.window + 1e-9), 1)
-    outcome: dict[str, Any] = {"windows": [], "events": events}
     try:
-        adapted = supervisor.run_adapt(adapter, windows)
+        supervisor.run_adapt(adapter, windows)
     finally:
         outcome["memory"] = adapter.memory
-    outcome["windows"] = adapted["windows"]
-    outcome["events"] += adapted["events"]
-    return outcome
+        outcome["windows"] = supervisor.adapted["windows"]
+        outcome["events"] = events + supervisor.adapted["events"]
 
 
 def _adaptation_report(config: Config, adaptation: dict[str, Any]) -> dict[str, Any]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -93,6 +94,7 @@ class Supervisor:
         self.collected = _Collector()
         self._tag = 0
         self._pieces: list[SegmentResult] = []  # of the segment still running
+        self.adapted: dict[str, list[dict[str, Any]]] = {"windows": [], "events": []}  # run_adapt's
         self._piece_samples = 0  # their samples (the pieces may be kept without them)
 
     # --------------------------------------------------------------- link
@@ -173,22 +175,45 @@ class Supervisor:
         metrics = tracking_metrics_of(result.force, result.reference, result.mode, config.loop.ts, config)
         return float(metrics["fitness"][0])
 
+    def _while_receiving(self, work: Callable[[], Any]) -> Any:
+        """``work()``, on a worker thread while this one keeps reading the link: in real time the
+        controller streams its rest meanwhile, and a full pipe would block its loop."""
+        outcome: dict[str, Any] = {}
+
+        def run() -> None:
+            try:
+                outcome["value"] = work()
+            except BaseException as err:  # handed to the caller below
+                outcome["error"] = err
+
+        worker = threading.Thread(target=run, name="rtforce-adapter", daemon=True)
+        worker.start()
+        while worker.is_alive():
+            self._receive(timeout=0.05)
+        if "error" in outcome:
+            raise outcome["error"]
+        return outcome["value"]
+
     def run_adapt(self, adapter: Any, windows: int) -> dict[str, Any]:
         """Windows back to back on the live loop, the gains of each chosen by ``adapter`` (an
         :class:`~rtforce.adaptation.Adapter` already begun) from what the loop measured, one
         window step as ``rtforce simulate --adapt`` takes it (:func:`rtforce.adaptive_run.adapt_window`).
-        The next window is sent only once the adapter has decided: in lockstep the plant waits."""
+        The next window is sent only once the adapter has decided: in lockstep the plant waits.
+        ``self.adapted`` holds the windows and events so far, also when the controller stops."""
         from rtforce.adaptive_run import adapt_window
 
         samples = round(self.config.reference.window * self.config.loop.rate_hz)
         records: list[dict[str, Any]] = []
         events: list[dict[str, Any]] = []
+        self.adapted = {"windows": records, "events": events}
         for index in range(windows):
             gains = adapter.gains
             tag = self._send("evaluate", gains, samples, iteration=index, particle=0)
             result = self._await_tag(tag)
             window = {name: getattr(result, name) for name in ("force", "reference", "mode", "k_estimate")}
-            record, decided = adapt_window(adapter, self.config, index, gains, window)
+            record, decided = self._while_receiving(
+                lambda: adapt_window(adapter, self.config, index, gains, window)  # noqa: B023
+            )
             records.append(record)
             events += decided
             self.progress(
