@@ -155,7 +155,9 @@ class _ProfileClock:
     ``[plant] k_env_schedule`` runs on the run's clock: the profile advances in the run and
     evaluate segments only (their samples, back to back) and stops in the rests between them.
     Each piece the controller streams of such a segment says how far into it the loop is; the
-    plant hears it over its private pipe, never over the bus (the controller learns nothing)."""
+    plant hears it over its private pipe, never over the bus (the controller learns nothing).
+    The plant's clock runs on between reports at its own rate, so it can run ahead of a loop
+    that misses cycles, by at most those missed since the report (a piece per 0.5 s)."""
 
     def __init__(self, plant: Any) -> None:
         self._plant = plant
@@ -171,9 +173,13 @@ class _ProfileClock:
         if segment.tag != self._tag:
             self._tag, self._start, self._done = segment.tag, self._elapsed, 0
         self._done += len(result.force)
+        at = self._start + self._done
         if result.final:
-            self._elapsed = self._start + self._done
-        tell_profile_clock(self._plant, self._start + self._done, self._start + segment.samples)
+            self._elapsed = at
+        # the plant runs on at its own rate between reports, but reaches the segment's end only
+        # once the controller has: a change at a window boundary comes in the rest after it
+        end = at if result.final else self._start + segment.samples - 1
+        tell_profile_clock(self._plant, at, end)
 
     def chained(self, first: Callable[[SegmentResult], None]) -> Callable[[SegmentResult], None]:
         """A result callback that calls ``first``, then :meth:`heard`."""

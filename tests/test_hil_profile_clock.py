@@ -118,4 +118,5 @@ def test_hil_tells_the_plant_the_profile_time_from_the_run_and_evaluate_segments
     ]
     for result in results:
         clock.heard(result)
-    assert told == [(500, WINDOW), (WINDOW, WINDOW), (WINDOW + 600, 2 * WINDOW)]
+    # the end of a segment only with its final result: a boundary change waits for the loop
+    assert told == [(500, WINDOW - 1), (WINDOW, WINDOW), (WINDOW + 600, 2 * WINDOW - 1)]
