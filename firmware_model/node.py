@@ -128,6 +128,7 @@ class ProfileClock:
         self.reports += 1
 
     def to_dict(self) -> dict:
+        """For the node's report: reports applied, lines refused, the clock's sample now."""
         return {"reports": self.reports, "bad_lines": self.bad_lines, "at": self._firmware.schedule_sample()}
 
 

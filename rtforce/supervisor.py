@@ -94,8 +94,8 @@ class Supervisor:
         self.collected = _Collector()
         self._tag = 0
         self._pieces: list[SegmentResult] = []  # of the segment still running
-        self.adapted: dict[str, list[dict[str, Any]]] = {"windows": [], "events": []}  # run_adapt's
         self._piece_samples = 0  # their samples (the pieces may be kept without them)
+        self.adapted: dict[str, list[dict[str, Any]]] = {"windows": [], "events": []}  # run_adapt's
 
     # --------------------------------------------------------------- link
     def _send(self, kind: str, gains: tuple[float, float, float], samples: int, **where: int) -> int:
@@ -183,7 +183,7 @@ class Supervisor:
         def run() -> None:
             try:
                 outcome["value"] = work()
-            except BaseException as err:  # handed to the caller below
+            except Exception as err:  # raised again below, in the caller's thread
                 outcome["error"] = err
 
         worker = threading.Thread(target=run, name="rtforce-adapter", daemon=True)
