@@ -87,9 +87,12 @@ class PlantNode:
         self.bus = bus
         self.mode = mode
         self.codec = node_codec(config, codec)  # authenticated under [bus] authentication
-        # the controller's status arms or disarms the drive; its telemetry is checked and counted
+        # the controller's status arms or disarms the drive; its telemetry and stiffness estimate
+        # are checked and counted
         self.rx = node_receiver(
-            config, ["VoltageCommand", "ControllerStatus", "ControllerTelemetry"], self.codec
+            config,
+            ["VoltageCommand", "ControllerStatus", "ControllerTelemetry", "ControllerEstimate"],
+            self.codec,
         )
         self.firmware = build_firmware(config)
         compile_now()

@@ -27,7 +27,7 @@ from rtforce.core.config import Config
 from rtforce.core.runtime import LoopStatistics
 from rtforce.laws import MODE_NAMES, MODE_SAFE
 
-__all__ = ["ControllerIO", "declared_voltage_ceiling", "voltage_command_step"]
+__all__ = ["ControllerIO", "declared_voltage_ceiling", "estimate_signals", "voltage_command_step"]
 
 _NS = 1_000_000_000
 _SAFE_REPEATS = 3
@@ -57,6 +57,22 @@ def declared_voltage_ceiling(voltage_limit: float) -> float:
     facts = signal_facts("ControllerStatus", "voltage_ceiling")
     steps = math.ceil(voltage_limit / facts.scale - 1e-9)
     return min(max(steps * facts.scale, facts.minimum), facts.maximum)
+
+
+def estimate_signals(k_env: float, variance: float, trusted: bool) -> dict[str, Any]:
+    """The ControllerEstimate frame's signals for a stiffness estimate (N/rad, its variance in
+    (N/rad)^2): each value clipped to its signal's range; an infinite (or non-finite) variance,
+    an estimate not confirmed, goes out as the std signal's maximum, which the DBC reads as
+    unknown."""
+    k_facts = signal_facts("ControllerEstimate", "k_env")
+    std_facts = signal_facts("ControllerEstimate", "k_env_std")
+    std = math.sqrt(variance) if math.isfinite(variance) and variance >= 0.0 else std_facts.maximum
+    k_env = k_env if math.isfinite(k_env) else k_facts.maximum
+    return {
+        "trusted": int(bool(trusted)),
+        "k_env": min(max(k_env, k_facts.minimum), k_facts.maximum),
+        "k_env_std": min(max(std, std_facts.minimum), std_facts.maximum),
+    }
 
 
 class ControllerIO:
@@ -193,17 +209,22 @@ class ControllerIO:
             self.bus.send(self.last_command_msg)
             self.resent += 1
 
-    def send_status(self, state: str, fault: str, cycle: int, telemetry: dict[str, Any]) -> None:
-        """The heartbeat (ControllerStatus) and the telemetry frame."""
+    def send_status(
+        self, state: str, fault: str, cycle: int, telemetry: dict[str, Any], estimate: dict[str, Any]
+    ) -> None:
+        """The telemetry frame, the stiffness estimate (ControllerEstimate, signals from
+        :func:`estimate_signals`) and the heartbeat (ControllerStatus), last: a listener that sees
+        the final heartbeat (safe, stopped) has seen every frame the controller sent."""
         status = {
             "state": state,
             "fault_code": _STATUS_FAULT[fault],
             "cycle_count": cycle % 2**32,
             "voltage_ceiling": self._voltage_ceiling,
         }
-        self.bus.send(self.codec.encode("ControllerStatus", status))
         self.bus.send(self.codec.encode("ControllerTelemetry", telemetry))
-        self.sent += 2
+        self.bus.send(self.codec.encode("ControllerEstimate", estimate))
+        self.bus.send(self.codec.encode("ControllerStatus", status))
+        self.sent += 3
 
     def send_safe_commands(self) -> None:
         """0 V, mode safe, a few times over (a lost frame must not leave the drive powered)."""

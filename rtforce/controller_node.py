@@ -22,11 +22,11 @@ import can
 
 from bus.codec import FrameCodec
 from rtforce.control_loop import ControlLoop
-from rtforce.controller_io import ControllerIO, voltage_command_step
+from rtforce.controller_io import ControllerIO, estimate_signals, voltage_command_step
 from rtforce.controller_process import rt_config_of
 from rtforce.core.config import Config
 from rtforce.core.runtime import LoopStatistics, StallLog, realtime_section
-from rtforce.laws import MODE_NAMES, MODE_SAFE
+from rtforce.laws import MODE_NAMES, MODE_SAFE, state_estimate
 from rtforce.protocol import ControllerReport, Segment, Stop
 from rtforce.safety_monitor import SafetyMonitor, Stopped
 from rtforce.system import build_system
@@ -157,7 +157,8 @@ class ControllerNode:
             "pso_iteration": max(segment.iteration, 0) % 64 if segment else 0,
             "pso_particle": max(segment.particle, 0) % 64 if segment else 0,
         }
-        self.io.send_status(state, fault, self.loop.sample, telemetry)
+        estimate = estimate_signals(*state_estimate(self.loop.state, self.system.loop))
+        self.io.send_status(state, fault, self.loop.sample, telemetry, estimate)
 
     # ------------------------------------------------------------------ plan
     def _poll_link(self, block: bool = False) -> None:

@@ -53,8 +53,9 @@ SAMPLES: dict[str, dict[str, object]] = {
         "pso_iteration": 12,
         "pso_particle": 34,
     },
+    "ControllerEstimate": {"trusted": 1, "k_env": 2999.87, "k_env_std": 4.56},
 }
-PROTECTED = ["VoltageCommand", "ForceMeasurement", "ControllerStatus", "PlantStatus"]
+PROTECTED = ["VoltageCommand", "ForceMeasurement", "ControllerStatus", "PlantStatus", "ControllerEstimate"]
 ALL_MESSAGES = list(SAMPLES)
 
 EMPTY_REJECTED = {"crc": 0, "stale": 0, "length": 0, "unknown_id": 0, "decode": 0}
@@ -91,6 +92,7 @@ def test_dbc_defines_the_required_frame_set(shared_codec: FrameCodec) -> None:
         "VoltageCommand": (0x100, "Controller"),
         "ForceMeasurement": (0x110, "Plant"),
         "ControllerTelemetry": (0x300, "Controller"),
+        "ControllerEstimate": (0x310, "Controller"),
         "ControllerStatus": (0x700, "Controller"),
         "PlantStatus": (0x710, "Plant"),
     }
@@ -125,7 +127,7 @@ def test_dbc_enumerations(shared_codec: FrameCodec) -> None:
 
 def test_e2e_protection_read_from_the_dbc(shared_codec: FrameCodec) -> None:
     bases = {"VoltageCommand": 0x10, "ForceMeasurement": 0x30, "ControllerStatus": 0x50,
-             "PlantStatus": 0x70}  # fmt: skip
+             "PlantStatus": 0x70, "ControllerEstimate": 0x90}  # fmt: skip
     for name, base in bases.items():
         protection = shared_codec.protection(name)
         assert protection is not None

@@ -24,6 +24,7 @@ SAMPLES: dict[str, dict[str, object]] = {
         "voltage_ceiling": 12.0,
     },
     "PlantStatus": {"state": "running", "watchdog_tripped": 0, "applied_voltage": 1.5, "fault_code": "none"},
+    "ControllerEstimate": {"trusted": 0, "k_env": 1234.56, "k_env_std": 167772.15},
 }
 
 

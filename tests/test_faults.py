@@ -236,7 +236,9 @@ def test_duplicates_are_rejected_as_stale(pair):
 
 
 # ------------------------------------------------------- bad frames
-@pytest.mark.parametrize("name", ["VoltageCommand", "ForceMeasurement", "PlantStatus", "ControllerStatus"])
+@pytest.mark.parametrize(
+    "name", ["VoltageCommand", "ForceMeasurement", "PlantStatus", "ControllerStatus", "ControllerEstimate"]
+)
 def test_every_corrupted_byte_is_caught_by_the_crc(pair, name):
     sender, wrap = pair
     codec = FrameCodec()
@@ -255,6 +257,7 @@ def test_every_corrupted_byte_is_caught_by_the_crc(pair, name):
             "cycle_count": 7,
             "voltage_ceiling": 12.0,
         },
+        "ControllerEstimate": {"trusted": 1, "k_env": 1000.25, "k_env_std": 2.5},
     }
     bus = wrap("rx.corrupt=0.3,seed=11")
     send_all(sender, [codec.encode(name, samples[name]) for _ in range(2000)])

@@ -3,7 +3,7 @@
 A python-can listener on the gateway's own bus connection (beside the controller's). It checks
 every frame as a receiver would (E2E counter and CRC: :class:`bus.codec.FrameReceiver`), counts
 them per message, and keeps the last ControllerStatus (the heartbeat), ControllerTelemetry,
-PlantStatus and VoltageCommand. The status file is built from :meth:`BusMonitor.snapshot`.
+ControllerEstimate, PlantStatus and VoltageCommand. The status file is built from :meth:`BusMonitor.snapshot`.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from bus.secoc import receiver_for
 
 __all__ = ["CONTROLLER_MESSAGES", "MESSAGES", "BusMonitor"]
 
-MESSAGES = ("VoltageCommand", "ForceMeasurement", "ControllerStatus", "ControllerTelemetry", "PlantStatus")
-CONTROLLER_MESSAGES = ("VoltageCommand", "ControllerStatus", "ControllerTelemetry")
+CONTROLLER_MESSAGES = ("VoltageCommand", "ControllerStatus", "ControllerTelemetry", "ControllerEstimate")
+MESSAGES = (*CONTROLLER_MESSAGES, "ForceMeasurement", "PlantStatus")
 
 
 def _plain(value: Any) -> Any:
@@ -73,7 +73,7 @@ class BusMonitor(can.Listener):
         return out
 
     def snapshot(self) -> dict[str, Any]:
-        """JSON-ready: counters and the last heartbeat, telemetry, drive status and command."""
+        """JSON-ready: counters and the last heartbeat, telemetry, estimate, drive status and command."""
         now = time.monotonic()
         with self._lock:
             stats = self._rx.stats
@@ -90,6 +90,7 @@ class BusMonitor(can.Listener):
                 "telemetry": self._signals(
                     "ControllerTelemetry", now, ("mass", "spring", "damper", "controller_mode")
                 ),
+                "estimate": self._signals("ControllerEstimate", now, ("k_env", "k_env_std", "trusted")),
                 "drive": self._signals(
                     "PlantStatus", now, ("state", "watchdog_tripped", "fault_code", "applied_voltage")
                 ),

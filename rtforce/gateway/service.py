@@ -339,6 +339,7 @@ class Gateway:
             },
             "heartbeat": heartbeat,
             "telemetry": seen.get("telemetry"),
+            "estimate": seen.get("estimate"),
             "drive": seen.get("drive"),
             "last_command": seen.get("last_command"),
             "frames": seen.get("frames"),
