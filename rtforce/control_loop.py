@@ -8,6 +8,7 @@ bookkeeping of the segment (window) being run. Nothing here allocates per cycle.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -52,6 +53,7 @@ class ControlLoop:
         self._mode = np.zeros(n, dtype=np.int8)
         self._fresh = np.zeros(n, dtype=bool)
         self._k_estimate = np.zeros(n)
+        self._k_estimate_std = np.zeros(n)
 
     @property
     def reference_now(self) -> float:
@@ -106,7 +108,8 @@ class ControlLoop:
         self._command[i] = u
         self._mode[i] = mode
         self._fresh[i] = fresh
-        self._k_estimate[i] = state_estimate(self.state, self.system.loop)[0]
+        k_estimate, variance, _ = state_estimate(self.state, self.system.loop)
+        self._k_estimate[i], self._k_estimate_std[i] = k_estimate, math.sqrt(variance)
         self.last_command, self.last_mode = u, mode
         self.index = i + 1
         self.sample += 1
@@ -131,6 +134,7 @@ class ControlLoop:
             fresh=self._fresh[start:end].copy(),
             final=final,
             k_estimate=self._k_estimate[start:end].copy(),
+            k_estimate_std=self._k_estimate_std[start:end].copy(),
         )
 
     def piece(self) -> SegmentResult:

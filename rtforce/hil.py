@@ -386,7 +386,7 @@ def _adaptation_report(config: Config, adaptation: dict[str, Any]) -> dict[str, 
 
 
 def _concatenate(segments: list[SegmentResult]) -> dict[str, np.ndarray]:
-    fields = ("reference", "force", "position", "command", "mode", "fresh", "k_estimate")
+    fields = ("reference", "force", "position", "command", "mode", "fresh", "k_estimate", "k_estimate_std")
     if not segments:
         return {name: np.zeros(0) for name in fields}
     return {name: np.concatenate([getattr(s, name) for s in segments]) for name in fields}
@@ -558,9 +558,11 @@ def _plot(path: Path, segments: list[SegmentResult], config: Config, report: dic
             np.zeros(1, bool),
             config.loop.ts,
             traces["k_estimate"][None, :],
+            traces["k_estimate_std"][None, :],
         ),
         path,
         title=title,
         band=config.hybrid.band,
         events=events,
+        model=config.model,
     )

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP
+from rtforce.laws import MODE_BANG_DOWN, MODE_BANG_UP, UPPER_SIGMAS
 from rtforce.metrics import beyond_band_after_entry
+
+if TYPE_CHECKING:
+    from rtforce.core.config import ModelConfig
 
 __all__ = ["plot_adaptation", "plot_comparison", "plot_convergence", "plot_response", "response_title"]
 
@@ -58,12 +62,15 @@ def plot_response(
     band: float,
     row: int = 0,
     events: Sequence[PlotEvent] = (),
+    model: ModelConfig | None = None,
 ) -> None:
-    """Force vs reference with the band, the voltage command, where bang-bang acted, the band
-    excursions (beyond the band after entering it for a reference value) and ``events``."""
+    """Force vs reference with the band, the band excursions (beyond the band after entering it
+    for a reference value) and ``events``; below it the controller's stiffness estimate (see
+    :func:`_draw_estimate`; ``model`` adds the prior, the envelope and when the estimate settled);
+    then the voltage command and where bang-bang acted."""
     plt = _pyplot()
     t = np.arange(traces.force.shape[1]) * traces.ts
-    fig, (ax_f, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(11, 6.5), height_ratios=[2, 1])
+    fig, (ax_f, ax_k, ax_u) = plt.subplots(3, 1, sharex=True, figsize=(11, 8.5), height_ratios=[2, 1.2, 1])
     ref = traces.reference
     force = traces.force[row]
     ax_f.fill_between(t, ref - band, ref + band, color="tab:green", alpha=0.15, label=f"±{band:g} N band")
@@ -77,7 +84,7 @@ def plot_response(
         )  # fmt: skip
         ax_f.plot(t[excursion], force[excursion], ".", ms=3, color="tab:red", label="band excursion")
     for time_s, label in events:
-        for ax in (ax_f, ax_u):
+        for ax in (ax_f, ax_k, ax_u):
             ax.axvline(time_s, color="tab:purple", lw=1.2, ls=":")
         left = time_s > 0.5 * t[-1]  # the label stays inside the axes
         ax_f.annotate(
@@ -88,6 +95,9 @@ def plot_response(
     ax_f.set_ylabel("force (N)")
     ax_f.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     ax_f.set_title(title, fontsize=10)
+    _draw_estimate(
+        ax_k, t, _recorded(traces.k_estimate, row, t), _recorded(traces.k_estimate_std, row, t), model
+    )
     ax_u.plot(t, traces.command[row], lw=0.8, label="command")
     bang = (traces.mode[row] == MODE_BANG_UP) | (traces.mode[row] == MODE_BANG_DOWN)
     ax_u.plot(t[bang], traces.command[row][bang], ".", ms=2, color="tab:red", label="bang-bang")
@@ -96,6 +106,57 @@ def plot_response(
     ax_u.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
     _save(fig, path)
+
+
+def _recorded(values: np.ndarray | None, row: int, t: np.ndarray) -> np.ndarray | None:
+    """Row ``row`` of a per-sample record, None where the run did not record it."""
+    if values is None or values.ndim != 2 or values.shape[1] != len(t):
+        return None
+    return values[row]
+
+
+def _settled_at(t: np.ndarray, k: np.ndarray, std: np.ndarray, trust_rel_std: float) -> float | None:
+    """The first time (s) the estimate's standard deviation is within ``trust_rel_std`` of it."""
+    with np.errstate(invalid="ignore"):
+        settled = np.flatnonzero(np.isfinite(std) & (std <= trust_rel_std * np.abs(k)))
+    return float(t[settled[0]]) if settled.size else None
+
+
+def _draw_estimate(
+    ax, t: np.ndarray, k: np.ndarray | None, std: np.ndarray | None, model: ModelConfig | None
+) -> None:
+    """The stiffness estimate (N/rad, log scale) with its ±UPPER_SIGMAS band where the estimate
+    is confirmed (the layer's bound is its top), the prior and the envelope ``[model]`` gives,
+    and a mark where the estimate first settled (std within ``trust_rel_std`` of it)."""
+    ax.set_ylabel("stiffness (N/rad)")
+    if k is None:
+        ax.text(0.5, 0.5, "no stiffness estimate recorded", transform=ax.transAxes, ha="center")
+        return
+    if std is not None:
+        finite = np.isfinite(std) & np.isfinite(k)
+        spread = UPPER_SIGMAS * np.where(finite, std, 0.0)
+        ax.fill_between(
+            t, np.maximum(k - spread, 1e-3), k + spread, where=finite, color="tab:purple", alpha=0.2,
+            lw=0, label=f"±{UPPER_SIGMAS:g} std",
+        )  # fmt: skip
+    ax.plot(t, k, lw=1.2, color="tab:purple", label="estimate")
+    if model is not None or np.any(k > 0):
+        ax.set_yscale("log")
+    if model is not None:
+        low, high = model.k_env_range
+        ax.axhline(model.k_env, color="k", ls="--", lw=0.8, label=f"prior {model.k_env:g}")
+        for bound in (low, high):
+            ax.axhline(bound, color="tab:gray", ls=":", lw=1.0)
+        ax.plot([], [], color="tab:gray", ls=":", lw=1.0, label=f"envelope [{low:g}, {high:g}]")
+        ax.set_ylim(low / 1.5, high * 1.5)
+        settled = _settled_at(t, k, std, model.trust_rel_std) if std is not None else None
+        if settled is not None:
+            ax.axvline(settled, color="tab:purple", lw=1.0, ls="-.")
+            ax.annotate(
+                f"settled at {settled:.3g} s", (settled, 0.0), xycoords=("data", "axes fraction"),
+                xytext=(4, 4), textcoords="offset points", fontsize=8, color="tab:purple",
+            )  # fmt: skip
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
 
 
 def plot_comparison(

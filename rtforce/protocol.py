@@ -73,6 +73,8 @@ class SegmentResult:
     final: bool = True
     # the controller's stiffness estimate after each cycle (N/rad)
     k_estimate: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # its standard deviation (N/rad; inf while the estimate is not confirmed)
+    k_estimate_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True)

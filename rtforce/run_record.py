@@ -42,10 +42,11 @@ TRACE_COLUMNS = (
     "position",
     "command",
     "k_estimate",
+    "k_estimate_std",
     "mode",
     "fresh",
 )
-_TRACE_VALUES = ("reference", "force", "position", "command", "k_estimate")
+_TRACE_VALUES = ("reference", "force", "position", "command", "k_estimate", "k_estimate_std")
 
 
 def write_atomic(path: Path, text: str) -> None:

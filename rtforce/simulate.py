@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,7 +50,8 @@ __all__ = [
 @dataclass(frozen=True)
 class SwarmTraces:
     """Per-particle traces, shape (particles, samples); force is what the controller measured,
-    ``k_estimate`` its stiffness estimate after each sample (N/rad)."""
+    ``k_estimate`` its stiffness estimate after each sample (N/rad), ``k_estimate_std`` that
+    estimate's standard deviation (N/rad, inf while it is not confirmed; None: not recorded)."""
 
     force: np.ndarray
     command: np.ndarray
@@ -58,6 +60,7 @@ class SwarmTraces:
     diverged: np.ndarray
     ts: float
     k_estimate: np.ndarray
+    k_estimate_std: np.ndarray | None = None
 
 
 @dataclass
@@ -90,6 +93,7 @@ def _simulate_batch(
     command_out: np.ndarray,
     mode_out: np.ndarray,
     k_out: np.ndarray,
+    k_std_out: np.ndarray,
     diverged: np.ndarray,
 ) -> None:
     """Particles one after another; ``chained`` carries plant and controller state across them.
@@ -115,6 +119,7 @@ def _simulate_batch(
                 command_out[p, k:] = np.nan
                 mode_out[p, k:] = -1
                 k_out[p, k:] = np.nan
+                k_std_out[p, k:] = np.nan
                 x[:] = 0.0
                 applied = 0.0
                 state[:] = 0.0
@@ -125,7 +130,9 @@ def _simulate_batch(
             force_out[p, k] = force
             command_out[p, k] = u
             mode_out[p, k] = mode
-            k_out[p, k] = state_estimate(state, loop)[0]
+            k_estimate, variance, _ = state_estimate(state, loop)
+            k_out[p, k] = k_estimate
+            k_std_out[p, k] = math.sqrt(variance)
             plant_step(ad, bd, x, applied)
             applied = drive_voltage(quantize(u, drive[2]), applied, drive[0], drive[1])
         plant_state[:3] = x
@@ -185,7 +192,7 @@ def simulate_swarm(
         noise = _noise(system, n * count, start_sample).reshape(count, n)
     force, command = np.empty((count, n)), np.empty((count, n))
     mode = np.empty((count, n), dtype=np.int8)
-    k_estimate = np.empty((count, n))
+    k_estimate, k_estimate_std = np.empty((count, n)), np.empty((count, n))
     diverged = np.zeros(count, dtype=np.bool_)
     _simulate_batch(
         imp,
@@ -205,9 +212,10 @@ def simulate_swarm(
         command,
         mode,
         k_estimate,
+        k_estimate_std,
         diverged,
     )
-    return SwarmTraces(force, command, mode, ref[:n], diverged, system.ts, k_estimate)
+    return SwarmTraces(force, command, mode, ref[:n], diverged, system.ts, k_estimate, k_estimate_std)
 
 
 def swarm_fitness(
@@ -267,6 +275,7 @@ def _stopped_at(traces: SwarmTraces, stop: SafetyStop) -> SwarmTraces:
         mode=mode,
         reference=traces.reference[:n],
         k_estimate=traces.k_estimate[:, :n],
+        k_estimate_std=None if traces.k_estimate_std is None else traces.k_estimate_std[:, :n],
     )
 
 

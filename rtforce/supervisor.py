@@ -51,7 +51,16 @@ class _Collector:
     report: ControllerReport | None = None
 
 
-_SAMPLE_FIELDS = ("reference", "force", "position", "command", "mode", "fresh", "k_estimate")
+_SAMPLE_FIELDS = (
+    "reference",
+    "force",
+    "position",
+    "command",
+    "mode",
+    "fresh",
+    "k_estimate",
+    "k_estimate_std",
+)
 
 
 def _joined(pieces: list[SegmentResult]) -> SegmentResult:

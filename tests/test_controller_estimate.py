@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import itertools
 import math
 
@@ -149,3 +150,7 @@ def test_a_lockstep_runs_bus_log_decodes_to_estimates_near_the_true_spring(tmp_p
     assert len(trusted) >= len(decoded) - 2
     np.testing.assert_allclose(trusted, 2500.0, rtol=0.01)
     assert decoded[-1]["k_env"] == pytest.approx(read_report(out)["k_env_estimate"], abs=STEP)
+    with (out / "traces.csv").open() as handle:  # the std is recorded per cycle too
+        std = np.array([float(row["k_estimate_std"]) for row in csv.DictReader(handle)])
+    assert np.isinf(std[0]) and 0.0 < std[-1] < 0.01 * 2500.0
+    assert (out / "force.png").stat().st_size > 0  # with the estimate's panel: tests/test_run_labels.py

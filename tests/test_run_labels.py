@@ -63,6 +63,33 @@ def test_a_held_band_marks_no_excursion(drawn):
     assert "band excursion" not in [line.get_label() for line in drawn[0].axes[0].get_lines()]
 
 
+def test_the_force_plot_shows_the_stiffness_estimate_on_a_panel_of_its_own(drawn):
+    reference = np.full(1000, 5.0)
+    k = np.where(np.arange(1000) < 100, 1000.0, 2500.0)
+    std = np.where(np.arange(1000) < 100, np.inf, np.where(np.arange(1000) < 300, 100.0, 10.0))
+    zeros = np.zeros(1000)
+    traces = SwarmTraces(
+        reference[None], zeros[None], zeros[None].astype(int), reference, np.zeros(1, bool), TS,
+        k[None], std[None],
+    )  # fmt: skip
+    model = Config().model  # prior 1000, envelope [200, 5000], trusted within 1 %
+    plots.plot_response(traces, "unused.png", title="T", band=2.0, events=[(0.9, "stopped: x")], model=model)
+    ax_force, ax_k, _ = drawn[0].axes
+    assert [ax.get_ylabel() for ax in drawn[0].axes] == ["force (N)", "stiffness (N/rad)", "voltage (V)"]
+    assert ax_force.get_title() == "T"  # the title and the marks stay
+    assert ax_k.get_shared_x_axes().joined(ax_force, ax_k)  # time-aligned with the force
+    estimate = next(line for line in ax_k.get_lines() if line.get_label() == "estimate")
+    np.testing.assert_array_equal(estimate.get_ydata(), k)
+    labels = [text.get_text() for text in ax_k.get_legend().get_texts()]
+    assert labels == ["±3 std", "estimate", "prior 1000", "envelope [200, 5000]"]
+    band = next(c for c in ax_k.collections if c.get_label() == "±3 std")
+    vertices = band.get_paths()[0].vertices
+    assert vertices[:, 0].min() == pytest.approx(0.1) and vertices[:, 1].max() == pytest.approx(2800.0)
+    assert [text.get_text() for text in ax_k.texts] == ["settled at 0.3 s"]  # 10 is 0.4 % of 2500
+    for ax in drawn[0].axes:  # the stop is marked on every panel
+        assert any(list(line.get_xdata()) == [0.9, 0.9] for line in ax.get_lines())
+
+
 def _segment_result(samples: int) -> SegmentResult:
     reference = np.where(np.arange(samples) < 100, 0.0, 10.0)
     return SegmentResult(
@@ -107,6 +134,10 @@ def test_simulate_titles_its_plot_and_marks_a_divergence(tmp_path: Path, drawn, 
     assert "M, K, B = 0.01, 0.01, 1" in title and "offline, hybrid off" in title
     assert "fitness 1e+09 (the penalty: diverged at" in title
     assert any(text.get_text() == "diverged: |F| > 100 N" for text in ax_force.texts)
+    ax_k = drawn[0].axes[1]
+    assert ax_k.get_ylabel() == "stiffness (N/rad)" and ax_k.get_ylim() == pytest.approx(
+        (200 / 1.5, 5000 * 1.5)
+    )
 
 
 def test_simulate_marks_a_safety_stop_and_labels_its_fitness_partial(tmp_path: Path, drawn, capsys):

@@ -23,6 +23,7 @@ def _result(kind: str, tag: int, start: int, n: int, *, final: bool = True, seed
         position=rng.normal(size=n),
         command=rng.normal(size=n),
         k_estimate=rng.normal(size=n),
+        k_estimate_std=np.where(rng.random(n) > 0.2, rng.random(n), np.inf),  # inf: not confirmed
         mode=rng.integers(0, 4, size=n).astype(np.int8),
         fresh=rng.random(n) > 0.1,
         final=final,
@@ -46,7 +47,16 @@ def test_streamed_traces_read_back_bit_for_bit_per_segment(tmp_path: Path) -> No
     kept = [without_samples(p) for p in (pieces[0], *pieces[2:])]  # the run's pieces joined: one
     filled = samples_from_traces(tmp_path / "traces.csv", kept)
     run = filled[0]
-    for name in ("reference", "force", "position", "command", "k_estimate", "mode", "fresh"):
+    for name in (
+        "reference",
+        "force",
+        "position",
+        "command",
+        "k_estimate",
+        "k_estimate_std",
+        "mode",
+        "fresh",
+    ):
         expected = np.concatenate([getattr(pieces[0], name), getattr(pieces[1], name)])
         np.testing.assert_array_equal(getattr(run, name), expected)
         for got, original in zip(filled[1:], pieces[2:], strict=True):

@@ -210,7 +210,7 @@ def _plot(
         note=note,
     )
     try:
-        plot_response(traces, path, title=title, band=config.hybrid.band, events=events)
+        plot_response(traces, path, title=title, band=config.hybrid.band, events=events, model=config.model)
     except OSError as err:
         raise UsageError(f"--plot: cannot write {path}: {err.strerror}") from None
 
