@@ -59,6 +59,7 @@ class HilOptions:
     duration: float = 10.0
     tune: bool = False
     adapt: bool = False  # the adapter chooses each window's gains (rtforce.adaptation)
+    memory: Path | None = None  # with adapt: the gain memory file, read before, rewritten after
     seed: int | None = None
     gains: tuple[float, float, float] | None = None
     report_dir: Path = Path("out")
@@ -291,6 +292,10 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
         report["processes"] = processes
         report["wall_s"] = time.monotonic() - started
         _write_outputs(report_dir, report, segments, config)
+    if options.memory is not None and "memory" in adaptation:
+        from rtforce.gain_memory import save_memory
+
+        save_memory(adaptation["memory"], options.memory)
     return report
 
 
@@ -336,7 +341,7 @@ def _run_controller(
         if options.tune:
             tune = supervisor.run_tune(options.seed, screen)
         elif options.adapt and adaptation is not None:
-            adaptation.update(_adapt(config, options, supervisor))
+            _adapt(config, options, supervisor, adaptation)
         else:
             supervisor.run_fixed(gains, round(options.duration * config.loop.rate_hz))
     except ControllerGone as gone:
@@ -352,22 +357,21 @@ def _run_controller(
     return report, controller.exitcode, tune, supervisor.collected.segments
 
 
-def _adapt(config: Config, options: HilOptions, supervisor: Supervisor) -> dict[str, Any]:
-    """The adapter on the live loop, windows back to back for ``options.duration`` (whole windows)."""
+def _adapt(config: Config, options: HilOptions, supervisor: Supervisor, outcome: dict[str, Any]) -> None:
+    """The adapter on the live loop, windows back to back for ``options.duration`` (whole windows),
+    starting from the gain memory in ``options.memory`` (if any); its windows, events and memory
+    go into ``outcome`` (the memory, with what it learnt, even when the run stops early)."""
     from rtforce.adaptive_run import build_adapter
-    from rtforce.gain_memory import GainMemory
+    from rtforce.gain_memory import GainMemory, load_memory
 
     seed = config.pso.seed if options.seed is None else options.seed
-    adapter, events = build_adapter(config, GainMemory(), seed=seed)
+    memory = load_memory(options.memory) if options.memory is not None else GainMemory()
+    adapter, events = build_adapter(config, memory, seed=seed)
     windows = max(int(options.duration / config.reference.window + 1e-9), 1)
-    outcome: dict[str, Any] = {"windows": [], "events": events}
-    try:
-        adapted = supervisor.run_adapt(adapter, windows)
-    finally:
-        outcome["memory"] = adapter.memory
+    outcome.update(windows=[], events=events, memory=adapter.memory)
+    adapted = supervisor.run_adapt(adapter, windows)
     outcome["windows"] = adapted["windows"]
-    outcome["events"] += adapted["events"]
-    return outcome
+    outcome["events"] = events + adapted["events"]
 
 
 def _adaptation_report(config: Config, adaptation: dict[str, Any]) -> dict[str, Any]:

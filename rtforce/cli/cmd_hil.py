@@ -38,6 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="adapt to the environment, windows back to back (docs/adaptation.md)",
     )
+    parser.add_argument("--memory", metavar="FILE", help="--adapt: gain memory JSON, read and rewritten")
     parser.add_argument("--seed", type=int, help="PSO seed (default: [pso] seed)")
     parser.add_argument("--gains", metavar="M,K,B", help="fixed gains (default: [gains] initial)")
     parser.add_argument("--report", default="out", metavar="DIR", help="report folder (default: out)")
@@ -74,6 +75,8 @@ def _run(args: argparse.Namespace) -> int:
     check_gains(gains or config.gains.initial, config)
     if args.adapt and (args.tune or args.gains):
         raise UsageError("--adapt: not with --tune or --gains (the adapter chooses the gains)")
+    if args.memory:
+        _check_memory(args.memory, adapt=args.adapt)
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     try:
@@ -95,7 +98,7 @@ def _run(args: argparse.Namespace) -> int:
         screen = _gate_screen(config)
     options = HilOptions(
         bus=args.bus, mode=args.mode, duration=args.duration, tune=args.tune, adapt=args.adapt,
-        seed=args.seed,
+        memory=Path(args.memory) if args.memory else None, seed=args.seed,
         gains=gains, report_dir=Path(args.report), dbc=Path(args.dbc) if args.dbc else None,
         faults=args.faults, plant_faults=args.plant_faults,
     )  # fmt: skip
@@ -105,6 +108,18 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from err
     _summary(report, Path(args.report))
     return exit_code(report)
+
+
+def _check_memory(path: str, *, adapt: bool) -> None:
+    """``--memory``: only with ``--adapt``, a file that can be written, and (if it exists) a valid
+    gain memory, refused in one line before any process starts."""
+    from rtforce.core.node_io import check_output_file
+    from rtforce.gain_memory import load_memory
+
+    if not adapt:
+        raise UsageError("--memory: only with --adapt")
+    check_output_file(path, "--memory")
+    load_memory(path)
 
 
 def exit_code(report: dict) -> int:
