@@ -47,6 +47,7 @@ from rtforce.certify import CertifiedGains, load_certified, recheck
 from rtforce.core.bus_auth import authenticated, node_codec, require_authentication
 from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
+from rtforce.gain_memory import GainMemory
 from rtforce.gateway.buslog import RotatingBusLog
 from rtforce.gateway.checks import check_bitrate, check_socketcan_up
 from rtforce.gateway.lifecycle import Lifecycle, State
@@ -152,6 +153,7 @@ class Gateway:
         self.checks: list[dict[str, str]] = []
         self.spec: BusSpec | None = None
         self.cert: CertifiedGains | None = None
+        self.memory: GainMemory | None = None  # [gateway] gain_memory, read by the start-up check
         self.bus: can.BusABC | None = None
         self.lifecycle = Lifecycle()
         self._started = time.monotonic()
@@ -199,7 +201,7 @@ class Gateway:
         """Every entry of the gain memory certified for its own interval (UsageError otherwise)."""
         from rtforce.gain_memory import load_memory
 
-        memory = load_memory(path)
+        memory = self.memory = load_memory(path)
         intervals = ", ".join(f"[{e.k_lo:g}, {e.k_hi:g}]" for e in memory.entries) or "none"
         prior = memory.recall(self.config.model.k_env)
         at_prior = "none" if prior is None else "M={:g} K={:g} B={:g}".format(*prior.gains)
@@ -487,7 +489,9 @@ class Gateway:
         rt_deadline = time.monotonic() + _RT_TIMEOUT_S
         stop_since = last_signal = None
         supervisor = (
-            WindowPlanner(self.config, self.cert.gains, link) if self.config.gateway.supervisor else None
+            WindowPlanner(self.config, self.cert.gains, link, self.memory)
+            if self.config.gateway.supervisor
+            else None
         )
         if supervisor is not None:
             supervisor.fill()

@@ -1,0 +1,113 @@
+"""The gateway's supervisor recalls certified gains from its gain memory (no processes here):
+the windows it plans, given the windows the loop measured."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtforce.core.config import Config
+from rtforce.gain_memory import GainMemory, MemoryEntry
+from rtforce.gateway.windows import WindowPlanner
+from rtforce.protocol import Segment, SegmentResult
+
+FILE_GAINS = (0.01, 0.1, 9.263)  # the gains file's, certified at the prior 1000 N/rad
+SOFT = (0.02, 0.2, 12.0)
+STIFF = (0.01, 7.6, 21.6)
+
+
+def _entry(gains, k_lo: float, k_hi: float, k_tuned: float) -> MemoryEntry:
+    mass, spring, damper = gains
+    verdict = {
+        "accepted": True, "status": "certified", "reason": "test", "k_lo": k_lo, "k_hi": k_hi,
+        "mass": mass, "spring": spring, "damper": damper, "spectral_radius": 0.99, "rho": 0.9999,
+        "gamma": 2.0, "modulus_margin": 0.5, "gain_margin": 2.0, "phase_margin_deg": 30.0,
+        "solve_ms": 1.0, "p_digest": "sha256:00",
+    }  # fmt: skip
+    return MemoryEntry.from_verdict(verdict, k_tuned, 900.0)
+
+
+class _Link:
+    """The controller's end of the pipe: keeps the segments sent."""
+
+    def __init__(self) -> None:
+        self.sent: list[Segment] = []
+
+    def send(self, message: Segment) -> None:
+        self.sent.append(message)
+
+
+def _planner(memory: GainMemory | None) -> tuple[WindowPlanner, _Link]:
+    link = _Link()
+    planner = WindowPlanner(Config(), FILE_GAINS, link, memory)
+    planner.fill()
+    return planner, link
+
+
+def _measured(planner: WindowPlanner, segment: Segment, k_env: float) -> SegmentResult:
+    """A whole window of ``segment`` on a spring of ``k_env`` N/rad, as the controller hands it over."""
+    n = segment.samples
+    reference = np.full(n, 10.0)
+    start = (segment.tag - 1) * n
+    return SegmentResult(
+        segment, start, reference, reference.copy(), reference / k_env, np.zeros(n), np.zeros(n, np.int8),
+        np.ones(n, bool), k_estimate=np.full(n, k_env), k_estimate_std=np.full(n, 0.5),
+    )  # fmt: skip
+
+
+def _run_windows(planner: WindowPlanner, link: _Link, springs: list[float]) -> list[tuple]:
+    """Hand over one measured window per spring (oldest queued first); the gains of every window sent."""
+    for index, k_env in enumerate(springs):
+        planner.scored(_measured(planner, link.sent[index], k_env))
+    return [segment.gains for segment in link.sent]
+
+
+def test_without_a_memory_the_gains_never_change():
+    planner, link = _planner(None)
+    assert _run_windows(planner, link, [1000.0, 3000.0, 3000.0]) == [FILE_GAINS] * 5
+    assert "events" not in planner.summary
+
+
+def test_a_stiffer_spring_recalls_its_certified_gains_from_the_next_window_planned():
+    memory = GainMemory()
+    memory.remember(_entry(STIFF, 2625.0, 3375.0, 3000.0))
+    planner, link = _planner(memory)
+    gains = _run_windows(planner, link, [1000.0, 3000.0, 3000.0, 3000.0])
+    # windows 1 and 2 were queued with the file's gains; 3 was planned after window 1 (1000: no
+    # entry, the file's gains stay); 4, planned after window 2 measured 3000, runs the entry's
+    assert gains == [FILE_GAINS, FILE_GAINS, FILE_GAINS, STIFF, STIFF, STIFF]
+    assert [e["kind"] for e in planner.events] == ["change_detected", "recalled", "gains_applied"]
+    detected, recalled, applied = planner.events
+    assert detected["window"] == 2 and detected["k_estimate"] == 3000.0 and detected["interval"] is None
+    assert recalled["gains"] == list(STIFF) and recalled["interval"] == [2625.0, 3375.0]
+    assert applied == {
+        "window": 4,
+        "kind": "gains_applied",
+        "gains": list(STIFF),
+        "interval": [2625.0, 3375.0],
+    }
+    assert planner.summary["gains"] == list(STIFF)
+    sent = link.sent[3]
+    assert sent.impedance == WindowPlanner(Config(), STIFF, _Link()).impedance  # coefficients of its gains
+
+
+def test_a_return_recalls_the_entry_of_that_environment_and_an_unknown_one_keeps_the_gains():
+    memory = GainMemory()
+    memory.remember(_entry(STIFF, 2625.0, 3375.0, 3000.0))
+    memory.remember(_entry(SOFT, 750.0, 1250.0, 1000.0))
+    planner, link = _planner(memory)
+    gains = _run_windows(planner, link, [1000.0, 1000.0, 3000.0, 3000.0, 8000.0, 8000.0, 1000.0])
+    # each window's estimate chooses the gains of the window planned after it, two ahead; 1000 is
+    # in SOFT's certified interval (the file's gains are certified at the prior point only)
+    assert gains[:6] == [FILE_GAINS, FILE_GAINS, SOFT, SOFT, STIFF, STIFF]
+    assert gains[6:8] == [STIFF, STIFF]  # 8000 N/rad: no entry covers it, the running gains stay
+    assert gains[8] == SOFT  # back to 1000: recalled
+    applied = [e["window"] for e in planner.events if e["kind"] == "gains_applied"]
+    assert applied == [3, 5, 9]
+
+
+def test_an_estimate_inside_the_running_interval_changes_nothing():
+    memory = GainMemory()
+    memory.remember(_entry(SOFT, 750.0, 1250.0, 1000.0))
+    planner, link = _planner(memory)
+    _run_windows(planner, link, [1000.0, 1100.0, 900.0, 1200.0])
+    assert [e["kind"] for e in planner.events] == ["change_detected", "recalled", "gains_applied"]
