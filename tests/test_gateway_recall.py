@@ -3,10 +3,19 @@ the windows it plans, given the windows the loop measured."""
 
 from __future__ import annotations
 
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from rtforce.core.config import Config
-from rtforce.gain_memory import GainMemory, MemoryEntry
+from rtforce.gain_memory import GainMemory, MemoryEntry, save_memory
 from rtforce.gateway.windows import WindowPlanner
 from rtforce.protocol import Segment, SegmentResult
 
@@ -111,3 +120,90 @@ def test_an_estimate_inside_the_running_interval_changes_nothing():
     planner, link = _planner(memory)
     _run_windows(planner, link, [1000.0, 1100.0, 900.0, 1200.0])
     assert [e["kind"] for e in planner.events] == ["change_detected", "recalled", "gains_applied"]
+
+
+# --- end to end: the gateway service against the plant emulator, over the hub ------------------
+
+_GATEWAY_TOML = """[loop]
+rate_hz = 200.0
+[plant]
+k_env = 3000.0
+[gateway]
+bus = "{spec}"
+bitrate = 500000
+gains_file = "gains.json"
+gain_memory = "memory.json"
+log_dir = "logs"
+status_file = "run/status.json"
+status_interval = 0.2
+supervisor = true
+"""
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "rtforce.cli.main", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def _memory_for(config: Path, gains: str, k_lo: float, k_hi: float, path: Path) -> None:
+    """A gain memory of one entry: ``gains`` with the interval gate's verdict over [k_lo, k_hi]."""
+    result = _cli("check-gains", "--gains", gains, "--k-env-range", f"{k_lo},{k_hi}", "--config", str(config),
+                  "--json")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    memory = GainMemory()
+    memory.remember(MemoryEntry.from_verdict(json.loads(result.stdout), 3000.0, math.nan, source="test"))
+    save_memory(memory, path)
+
+
+def _status(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+
+
+@pytest.mark.slow
+def test_the_gateway_runs_the_gains_it_recalls_for_the_spring_it_measures(tmp_path):
+    """The spring is 3000 N/rad, the prior 1000; the gains file holds B = 50 (certified at the
+    prior), the memory B = 80 certified over [2500, 3500]: the loop ends up running B = 80."""
+    from bus.hub import Hub
+
+    with Hub(fifo_priority=85) as hub:
+        config = tmp_path / "gateway.toml"
+        config.write_text(_GATEWAY_TOML.format(spec=hub.spec))
+        certified = _cli("certify", "--gains", "0.01,0.1,50", "--config", str(config), "--out",
+                         str(tmp_path / "gains.json"))  # fmt: skip
+        assert certified.returncode == 0, certified.stderr
+        _memory_for(config, "0.01,0.1,80", 2500.0, 3500.0, tmp_path / "memory.json")
+        plant = subprocess.Popen([sys.executable, "-m", "firmware_model", "--bus", hub.spec, "--config",
+                                  str(config)], stdin=subprocess.DEVNULL)  # fmt: skip
+        gateway = subprocess.Popen(
+            [sys.executable, "-m", "rtforce.cli.main", "gateway", "--config", str(config)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+        status_file, status = tmp_path / "run" / "status.json", None
+        try:
+            deadline = time.monotonic() + 300.0
+            while gateway.poll() is None and time.monotonic() < deadline:
+                status = _status(status_file)
+                if status and (status.get("telemetry") or {}).get("damper") == 80.0:
+                    break
+                time.sleep(0.2)
+        finally:
+            for process in (gateway, plant):
+                if process.poll() is None:
+                    process.send_signal(signal.SIGTERM)
+                    process.wait(60)
+        out, err = gateway.communicate()
+    assert status is not None, err
+    if status["state"] != "running":  # a stall of this shared host may stop it first: say so
+        pytest.fail(f"the gateway stopped before the recall: {status.get('exit')}; {err[-2000:]}")
+    assert "gain memory: " in out and "entries certified over [2500, 3500]" in out
+    supervisor = status["supervisor"]
+    assert [e["kind"] for e in supervisor["events"]] == ["change_detected", "recalled", "gains_applied"]
+    assert supervisor["events"][1]["k_estimate"] == pytest.approx(3000.0, rel=0.01)
+    assert supervisor["gains"] == [0.01, 0.1, 80.0] and status["telemetry"]["damper"] == 80.0
+    assert status["estimate"]["trusted"] == 1 and status["estimate"]["k_env"] == pytest.approx(
+        3000.0, rel=0.01
+    )
