@@ -16,7 +16,7 @@ import pytest
 
 from rtforce.core.config import Config
 from rtforce.gain_memory import GainMemory, MemoryEntry, save_memory
-from rtforce.gateway.windows import WindowPlanner
+from rtforce.gateway.windows import EVENTS_KEPT, WindowPlanner
 from rtforce.protocol import Segment, SegmentResult
 
 FILE_GAINS = (0.01, 0.1, 9.263)  # the gains file's, certified at the prior 1000 N/rad
@@ -112,6 +112,16 @@ def test_a_return_recalls_the_entry_of_that_environment_and_an_unknown_one_keeps
     assert gains[8] == SOFT  # back to 1000: recalled
     applied = [e["window"] for e in planner.events if e["kind"] == "gains_applied"]
     assert applied == [3, 5, 9]
+
+
+def test_the_status_keeps_only_the_most_recent_events():
+    memory = GainMemory()
+    memory.remember(_entry(STIFF, 2625.0, 3375.0, 3000.0))
+    memory.remember(_entry(SOFT, 750.0, 1250.0, 1000.0))
+    planner, link = _planner(memory)
+    _run_windows(planner, link, [1000.0, 1000.0, 3000.0, 3000.0] * 20)  # 40 switches, 3 events each
+    assert len(planner.events) == EVENTS_KEPT and planner.summary["events"] is planner.events
+    assert planner.events[-1]["kind"] == "gains_applied"
 
 
 def test_an_estimate_inside_the_running_interval_changes_nothing():

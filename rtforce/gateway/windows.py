@@ -23,7 +23,9 @@ from typing import Any
 from rtforce.core.config import Config
 from rtforce.gain_memory import GainMemory, MemoryEntry
 
-__all__ = ["WindowPlanner"]
+__all__ = ["EVENTS_KEPT", "WindowPlanner"]
+
+EVENTS_KEPT = 60  # the status file lists the most recent recall events (a gateway runs for months)
 
 
 class WindowPlanner:
@@ -111,6 +113,7 @@ class WindowPlanner:
         self.events.append({**base, "kind": "recalled", "gains": list(entry.gains),
                             "interval": [entry.k_lo, entry.k_hi], "k_tuned": entry.k_tuned})  # fmt: skip
         self._recalled = entry
+        del self.events[:-EVENTS_KEPT]
 
     def _apply_recalled(self) -> None:
         """The recalled entry's gains from the window about to be planned (``self.tag``) on."""
@@ -120,4 +123,5 @@ class WindowPlanner:
         self._use_gains(entry.gains)
         self.events.append({"window": self.tag, "kind": "gains_applied", "gains": list(self.gains),
                             "interval": [entry.k_lo, entry.k_hi]})  # fmt: skip
+        del self.events[:-EVENTS_KEPT]
         self.summary = {**self.summary, "gains": list(self.gains)}
