@@ -59,6 +59,7 @@ class HilOptions:
     duration: float = 10.0
     tune: bool = False
     adapt: bool = False  # the adapter chooses each window's gains (rtforce.adaptation)
+    memory: Path | None = None  # with adapt: the gain memory file, read before, rewritten after
     seed: int | None = None
     gains: tuple[float, float, float] | None = None
     report_dir: Path = Path("out")
@@ -335,6 +336,10 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
         report["processes"] = processes
         report["wall_s"] = time.monotonic() - started
         _write_outputs(report_dir, report, segments, config)
+    if options.memory is not None and "memory" in adaptation:
+        from rtforce.gain_memory import save_memory
+
+        save_memory(adaptation["memory"], options.memory)
     return report
 
 
@@ -400,13 +405,15 @@ def _run_controller(
 
 
 def _adapt(config: Config, options: HilOptions, supervisor: Supervisor, outcome: dict[str, Any]) -> None:
-    """The adapter on the live loop, windows back to back for ``options.duration`` (whole windows);
-    its windows, events and memory go into ``outcome``, also those before a stop."""
+    """The adapter on the live loop, windows back to back for ``options.duration`` (whole windows),
+    starting from the gain memory in ``options.memory`` (if any); its windows, events and memory
+    go into ``outcome`` (the memory, with what it learnt, even when the run stops early)."""
     from rtforce.adaptive_run import build_adapter
-    from rtforce.gain_memory import GainMemory
+    from rtforce.gain_memory import GainMemory, load_memory
 
     seed = config.pso.seed if options.seed is None else options.seed
-    adapter, events = build_adapter(config, GainMemory(), seed=seed)
+    memory = load_memory(options.memory) if options.memory is not None else GainMemory()
+    adapter, events = build_adapter(config, memory, seed=seed)
     windows = max(int(options.duration / config.reference.window + 1e-9), 1)
     try:
         supervisor.run_adapt(adapter, windows)
@@ -432,7 +439,7 @@ def _adaptation_report(config: Config, adaptation: dict[str, Any]) -> dict[str, 
 
 
 def _concatenate(segments: list[SegmentResult]) -> dict[str, np.ndarray]:
-    fields = ("reference", "force", "position", "command", "mode", "fresh", "k_estimate")
+    fields = ("reference", "force", "position", "command", "mode", "fresh", "k_estimate", "k_estimate_std")
     if not segments:
         return {name: np.zeros(0) for name in fields}
     return {name: np.concatenate([getattr(s, name) for s in segments]) for name in fields}
@@ -604,9 +611,11 @@ def _plot(path: Path, segments: list[SegmentResult], config: Config, report: dic
             np.zeros(1, bool),
             config.loop.ts,
             traces["k_estimate"][None, :],
+            traces["k_estimate_std"][None, :],
         ),
         path,
         title=title,
         band=config.hybrid.band,
         events=events,
+        model=config.model,
     )
