@@ -36,7 +36,7 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
-from bus.frames import value_names
+from rtforce.core.dbc_facts import value_names
 from rtforce.core.jit import njit
 from rtforce.stiffness import ESTIMATOR_PARAMS, ESTIMATOR_SIZE, stiffness_estimate, stiffness_update
 

@@ -229,7 +229,7 @@ class SafetyStop:
 
 @functools.cache
 def _wire_command_step() -> float:
-    from bus.frames import signal_facts
+    from rtforce.core.dbc_facts import signal_facts
 
     return signal_facts("VoltageCommand", "voltage_cmd").scale
 

@@ -8,6 +8,8 @@ the exit code. User errors (:class:`rtforce.core.errors.UsageError`) print one l
 from __future__ import annotations
 
 import argparse
+import atexit
+import gc
 import importlib
 import sys
 from collections.abc import Sequence
@@ -15,7 +17,7 @@ from collections.abc import Sequence
 from rtforce import __version__
 from rtforce.core.errors import UsageError
 
-__all__ = ["main"]
+__all__ = ["main", "run"]
 
 SUBCOMMANDS = (
     "simulate",
@@ -62,5 +64,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":
+def run() -> None:
+    """The ``rtforce`` process: :func:`main`, then exit without the interpreter's last collections.
+
+    At exit python collects every cycle left and so destroys numba's compiled libraries one by
+    one (about 0.3 s of CPU after a simulation, a third of a warm ``rtforce simulate``); the
+    process is ending, so the objects alive then are frozen out of those collections (after
+    every other exit handler: files and pools are closed as before) and the system frees them.
+    """
+    atexit.register(gc.freeze)  # registered first, runs last
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    run()

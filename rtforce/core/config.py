@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from bus.frames import SignalFacts, signal_facts
+from rtforce.core.dbc_facts import SignalFacts, signal_facts
 from rtforce.core.errors import ConfigError
 
 __all__ = [

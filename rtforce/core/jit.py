@@ -189,6 +189,7 @@ def _numba_classes() -> Any:
         _CacheLocator,
         _SourceFileBackedLocatorMixin,
     )
+    from numba.core.runtime import rtsys
 
     class FolderLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
         """numba's locator for a source file, with the cache under ``folder``."""
@@ -236,8 +237,16 @@ def _numba_classes() -> Any:
             )
 
         def load_overload(self, sig: Any, target_context: Any) -> Any:
+            """The cached code for ``sig``, or None (a miss: the dispatcher compiles).
+
+            numba's own ``load_overload`` first refreshes the target context: it imports and
+            installs every typing and lowering registry (with scipy.linalg, for numba's BLAS
+            check), about 0.3 s of a warm start, which only a compile uses (numba's compiler
+            refreshes the context itself). Loaded code needs only numba's runtime (NRT).
+            """
             try:
-                return super().load_overload(sig, target_context)
+                rtsys.initialize(target_context)
+                return self._load_overload(sig, target_context)
             except Exception as err:  # an unreadable entry (truncated, foreign) is a miss: compile
                 warnings.warn(
                     f"numba cache: cannot load {self._function_name}: {err!r}", RuntimeWarning, stacklevel=2
