@@ -11,6 +11,7 @@ import argparse
 import atexit
 import gc
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -18,6 +19,11 @@ from rtforce import __version__
 from rtforce.core.errors import UsageError
 
 __all__ = ["main", "run"]
+
+#: One BLAS/OpenMP thread unless the environment says otherwise: rtforce's matrices are 3x3 to 7x7,
+#: where threads gain nothing and, on a busy host, wait for cores (480 scipy expm of 3x3, a tune's
+#: impedance filters: 1.9 s wall with OpenBLAS' default threads, 0.04 s with one, 2 loaded cores).
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 SUBCOMMANDS = (
     "simulate",
@@ -65,13 +71,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def run() -> None:
-    """The ``rtforce`` process: :func:`main`, then exit without the interpreter's last collections.
+    """The ``rtforce`` process: one BLAS thread (:data:`BLAS_THREAD_VARIABLES`, set before numpy
+    loads), :func:`main`, then exit without the interpreter's last collections.
 
-    At exit python collects every cycle left and so destroys numba's compiled libraries one by
-    one (about 0.3 s of CPU after a simulation, a third of a warm ``rtforce simulate``); the
-    process is ending, so the objects alive then are frozen out of those collections (after
-    every other exit handler: files and pools are closed as before) and the system frees them.
+    At exit python collects every object left, numba's compiled code among them: 0.15 to 0.3 s
+    of CPU after a simulation (a fifth to a third of a warm ``rtforce simulate``). The process
+    is ending, so the objects alive then are frozen out of those collections, after every other
+    exit handler (files and pools are closed as before), and the system frees them.
     """
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
     atexit.register(gc.freeze)  # registered first, runs last
     sys.exit(main())
 
