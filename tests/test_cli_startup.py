@@ -81,3 +81,38 @@ def test_a_long_command_says_what_it_does_before_any_heavy_import(argv, tmp_path
 def test_tuning_without_the_gate_imports_no_cvxpy():
     argv = ["tune", "--offline", "--no-gate", "--json", os.devnull]
     assert _imported(IMPORTED_AFTER, argv) == ["numba", "scipy.linalg"]
+
+
+# What run() leaves for main(): the BLAS thread variables as main() sees them.
+THREADS_SEEN_BY_MAIN = """
+import json, os
+from rtforce.cli import main
+
+def seen():
+    print(json.dumps({name: os.environ.get(name) for name in main.BLAS_THREAD_VARIABLES}))
+    return 0
+
+main.main = seen
+main.run()
+"""
+
+
+@pytest.mark.slow
+def test_the_process_runs_one_blas_thread_unless_told_otherwise():
+    env = {key: value for key, value in os.environ.items() if "NUM_THREADS" not in key}
+    env = {**env, "PYTHONPATH": str(ROOT)}
+    outcomes = []
+    for extra in ({}, {"OPENBLAS_NUM_THREADS": "4"}):
+        done = subprocess.run(
+            [sys.executable, "-c", THREADS_SEEN_BY_MAIN],
+            cwd=ROOT,
+            env={**env, **extra},
+            capture_output=True,
+            text=True,
+            timeout=TIMEOUT_S,
+            check=True,
+        )
+        outcomes.append(json.loads(done.stdout))
+    default, told = outcomes
+    assert default == {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    assert told["OPENBLAS_NUM_THREADS"] == "4"

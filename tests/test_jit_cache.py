@@ -303,3 +303,36 @@ def test_jitted_functions_read_project_globals_only_from_listed_modules(module_n
             origin = imported[name]
             if origin.split(".")[0] in PROJECT_PACKAGES:
                 assert origin in jit.JITTED_MODULES, f"{function.__name__} reads {name} from {origin}"
+
+
+# Loads the simulator from the cache, then compiles a new function that needs numba's registries.
+LOAD_THEN_COMPILE = """
+import json, sys
+import numba, numpy as np
+from rtforce.core.config import load_config
+from rtforce.simulate import _simulate_batch, simulate
+from rtforce.system import build_system
+
+simulate(build_system(load_config(None)), (0.01, 0.1, 9.263))
+registries = [name for name in ("numba.np.arraymath", "numba.np.linalg", "numba.typed.typeddict")
+              if name in sys.modules]
+
+@numba.njit
+def fresh(a):
+    return np.linalg.norm(a @ a)
+
+print(json.dumps({"hits": sum(_simulate_batch.stats.cache_hits.values()), "registries": registries,
+                  "fresh": fresh(np.eye(3))}))
+"""
+
+
+@pytest.mark.slow
+def test_a_warm_load_installs_no_registries_and_a_later_compile_still_works(tmp_path):
+    """Loaded code needs numba's runtime only; a compile after it refreshes the context itself."""
+    env = _environment(tmp_path)
+    cold = json.loads(_run_python(LOAD_THEN_COMPILE, env))
+    warm = json.loads(_run_python(LOAD_THEN_COMPILE, env))
+    assert (cold["hits"], warm["hits"]) == (0, 1)
+    assert cold["registries"]  # the negative control: a compile installs them
+    assert warm["registries"] == []
+    assert warm["fresh"] == pytest.approx(3**0.5, rel=1e-15)
