@@ -19,6 +19,7 @@ from rtforce.cli.common import (
     announce_compile,
     check_gains,
     check_plot_file,
+    collection_paused,
     config_from_args,
     duration,
     parse_gains,
@@ -55,16 +56,17 @@ def _run(args: argparse.Namespace) -> int:
         return _run_adapt(args)
     gains = parse_gains(args.gains)
     config = config_from_args(args)
-    check_gains(gains, config)
-    check_output_file(args.json, "--json")
-    check_plot_file(args.plot)
-    announce_compile("simulate", quiet_when_compiled=True)
-    from rtforce.metrics import metrics_to_json
-    from rtforce.simulate import simulate
-    from rtforce.system import build_system
+    with collection_paused():  # the start: imports, the loads; one run of at most an hour's samples
+        check_gains(gains, config)
+        check_output_file(args.json, "--json")
+        check_plot_file(args.plot)
+        announce_compile("simulate", quiet_when_compiled=True)
+        from rtforce.metrics import metrics_to_json
+        from rtforce.simulate import simulate
+        from rtforce.system import build_system
 
-    system = build_system(config, hybrid=False if args.no_hybrid else None)
-    result = simulate(system, gains, args.duration)
+        system = build_system(config, hybrid=False if args.no_hybrid else None)
+        result = simulate(system, gains, args.duration)
     metrics = {**metrics_to_json(result["metrics"]), **_safety_stop_json(result["stop"])}
     hybrid = not args.no_hybrid and config.hybrid.enabled
     if args.json:

@@ -10,6 +10,7 @@ from rtforce.cli.common import (
     add_config_argument,
     announce_compile,
     check_plot_file,
+    collection_paused,
     config_from_args,
     progress,
 )
@@ -54,12 +55,13 @@ def _run(args: argparse.Namespace) -> int:
     check_output_file(args.json, "--json")
     check_plot_file(args.plot)
     config = config_from_args(args)
-    screen, certify = (None, None) if args.no_gate else _swarm_gate(config)
-    announce_compile("tune")
-    from rtforce.system import build_system
-    from rtforce.tune import tune_offline
+    with collection_paused():  # the start: imports (cvxpy's the largest)
+        screen, certify = (None, None) if args.no_gate else _swarm_gate(config)
+        announce_compile("tune")
+        from rtforce.system import build_system
+        from rtforce.tune import tune_offline
 
-    system = build_system(config)
+        system = build_system(config)
     result = tune_offline(system, seed=args.seed, screen=screen, certify=certify, progress=_progress)
     payload = result.to_json()
     if args.json:

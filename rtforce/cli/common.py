@@ -6,8 +6,11 @@ A node's bus and the output files and folders are checked and opened by :mod:`rt
 from __future__ import annotations
 
 import argparse
+import contextlib
+import gc
 import math
 import sys
+from collections.abc import Iterator
 
 from rtforce.core.config import Config, gains_problem, load_config
 from rtforce.core.errors import UsageError
@@ -19,6 +22,7 @@ __all__ = [
     "announce_compile",
     "check_gains",
     "check_plot_file",
+    "collection_paused",
     "config_from_args",
     "duration",
     "parse_gains",
@@ -85,6 +89,24 @@ def announce_compile(command: str, *, quiet_when_compiled: bool = False) -> None
         progress(command, "compiling the control laws (a few seconds; cached for the next runs)...")
     else:
         progress(command, "compiling the control laws (a few seconds; the compile cache is off)...")
+
+
+@contextlib.contextmanager
+def collection_paused() -> Iterator[None]:
+    """Garbage collection off inside, on again after (when it was on before).
+
+    For a command's start: imports and the compiled laws' loads make objects that live to the
+    end, so the collections python runs meanwhile free nothing (0.06 to 0.14 s of CPU of a warm
+    ``rtforce simulate`` on a loaded 2-core host).
+    """
+    if not gc.isenabled():
+        yield
+        return
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
 
 
 def add_config_argument(parser: argparse.ArgumentParser) -> None:
