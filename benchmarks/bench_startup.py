@@ -1,4 +1,4 @@
-"""Start-up of the commands: wall time cold (empty compile cache) and warm, and the first progress line.
+"""Start-up of the commands: wall and CPU cold (empty compile cache) and warm, and the first progress line.
 
 Each command runs as its own process, as a user runs it: ``python -m rtforce.cli.main ...``.
 Cold is the first run with an empty compile cache (a fresh ``NUMBA_CACHE_DIR``), warm the runs
@@ -6,12 +6,17 @@ after it (median). The floor is a process that only imports numba and scipy.lina
 every command that simulates needs. Goals (issue 12): simulate <= 0.6 s warm; tune --offline
 (gate on) <= 1.0 s warm and <= 5 s cold; the first progress line within 1 s.
 
-    .venv/bin/python benchmarks/bench_startup.py [--repeat 3]
+CPU time (user + system of the child) is what the goals mean on a quiet machine: on a loaded one
+the wall time also counts the waits for a core. The breakdown then says where a warm
+``simulate``'s CPU goes, phase by phase, in one process (the median of ``--repeat`` processes).
+
+    .venv/bin/python benchmarks/bench_startup.py [--repeat 3] [--no-breakdown]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import statistics
@@ -35,6 +40,47 @@ GOALS_S = {  # (warm, cold) goals of issue 12
 }
 FIRST_LINE_GOAL_S = 1.0
 FLOOR = [sys.executable, "-c", "import numba, scipy.linalg"]
+# A warm `rtforce simulate`, phase by phase in one process (CPU s): prints one JSON object.
+BREAKDOWN = f"""
+import gc, json, os, sys, time
+for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(name, "1")
+phases, last = {{}}, 0.0
+def mark(name):
+    global last
+    now = time.process_time()
+    phases[name] = now - last
+    last = now
+mark("python start")
+gc.disable()
+import numpy
+mark("import numpy")
+import numba
+mark("import numba")
+import scipy.linalg
+mark("import scipy.linalg")
+from rtforce.cli.main import _build_parser
+_build_parser()
+from rtforce.core.config import load_config
+config = load_config(None)
+mark("command line and configuration")
+from rtforce.simulate import simulate
+from rtforce.system import build_system
+system = build_system(config)
+mark("rtforce modules, the system")
+from numba.core.registry import cpu_target
+from numba.core.runtime import rtsys
+rtsys.initialize(cpu_target.target_context)
+mark("numba runtime (NRT) start")
+simulate(system, ({GAINS}))
+LOADS, RUN = "compiled laws loaded (first run less the second)", "the run (a 2 s window, monitor, metrics)"
+mark(LOADS)
+simulate(system, ({GAINS}))
+mark(RUN)
+phases[LOADS] -= phases[RUN]
+gc.freeze()
+print(json.dumps(phases))
+"""
 
 
 @dataclass(frozen=True)
@@ -42,6 +88,20 @@ class Run:
     wall_s: float
     cpu_s: float  # user + system CPU time of the process: near its wall time on an idle machine
     first_line_s: float | None  # None: the command printed nothing on stderr
+
+
+def _breakdown(repeat: int, cache: Path) -> dict[str, float]:
+    """The median CPU per phase of ``repeat`` warm processes (the cache filled by a first one)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(cache)}
+    env.pop("RTFORCE_NUMBA_CACHE", None)
+    runs = []
+    for _ in range(repeat + 1):
+        done = subprocess.run(
+            [sys.executable, "-c", BREAKDOWN], cwd=ROOT, env=env, capture_output=True, text=True, check=True
+        )
+        runs.append(json.loads(done.stdout))
+    warm = runs[1:]
+    return {name: statistics.median(run[name] for run in warm) for name in warm[0]}
 
 
 def _run(command: list[str], cache: Path) -> Run:
@@ -92,6 +152,9 @@ def _median(runs: list[Run], field: str) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3, help="warm runs per command (median)")
+    parser.add_argument(
+        "--no-breakdown", action="store_true", help="skip the phase-by-phase CPU of a warm simulate"
+    )
     args = parser.parse_args()
     print(f"load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory() as folder:
@@ -104,6 +167,7 @@ def main() -> None:
     header = (
         "command",
         "run",
+        "load",
         "wall",
         "cpu",
         "1st line",
@@ -126,7 +190,8 @@ def main() -> None:
                 _against(wall, goal),
                 _against(cpu, goal),
             )
-            rows.append((name, run, f"{wall:.2f}", f"{cpu:.2f}", _first_line(runs), *ratios))
+            load = f"{os.getloadavg()[0]:.1f}"
+            rows.append((name, run, load, f"{wall:.2f}", f"{cpu:.2f}", _first_line(runs), *ratios))
         warm_cpu[label] = _median(warm, "cpu_s")
     widths = [max(len(str(row[i])) for row in (header, *rows)) for i in range(len(header))]
     for row in (header, *rows):
@@ -137,7 +202,19 @@ def main() -> None:
         f"{1 - ungated / gated:.0%} of it"
     )
     print(f"first progress line goal: {FIRST_LINE_GOAL_S:g} s (simulate prints one only when it compiles)")
+    if not args.no_breakdown:
+        _print_breakdown(args.repeat)
     print(f"load average at end {os.getloadavg()[0]:.2f}")
+
+
+def _print_breakdown(repeat: int) -> None:
+    with tempfile.TemporaryDirectory(prefix="rtforce-bench-cache-") as folder:
+        phases = _breakdown(repeat, Path(folder))
+    total = sum(phases.values())
+    print(f"warm simulate, CPU by phase in one process (median of {repeat}; s):")
+    for name, seconds in phases.items():
+        print(f"  {name:52s} {seconds:6.3f}  {seconds / total:4.0%}")
+    print(f"  {'total (the process exits in about 0.01 s more)':52s} {total:6.3f}")
 
 
 if __name__ == "__main__":
