@@ -39,7 +39,10 @@ GOALS_S = {  # (warm, cold) goals of issue 12
     "tune --offline (gate on)": (1.0, 5.0),
 }
 FIRST_LINE_GOAL_S = 1.0
-FLOOR = [sys.executable, "-c", "import numba, scipy.linalg"]
+# numba and scipy.linalg (every command that simulates needs them) imported as rtforce's start
+# imports them: one BLAS thread, collection paused, the objects frozen out of the exit's collections.
+FLOOR = [sys.executable, "-c", "import gc; gc.disable(); import numba, scipy.linalg; gc.freeze()"]
+FLOOR_ENV = dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1")
 # A warm `rtforce simulate`, phase by phase in one process (CPU s): prints one JSON object.
 BREAKDOWN = f"""
 import gc, json, os, sys, time
@@ -104,8 +107,8 @@ def _breakdown(repeat: int, cache: Path) -> dict[str, float]:
     return {name: statistics.median(run[name] for run in warm) for name in warm[0]}
 
 
-def _run(command: list[str], cache: Path) -> Run:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(cache)}
+def _run(command: list[str], cache: Path, extra_env: dict[str, str] | None = None) -> Run:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(cache), **(extra_env or {})}
     env.pop("RTFORCE_NUMBA_CACHE", None)
     cpu_before = _children_cpu_s()
     start = time.perf_counter()
@@ -158,7 +161,7 @@ def main() -> None:
     args = parser.parse_args()
     print(f"load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory() as folder:
-        floor = [_run(FLOOR, Path(folder)) for _ in range(args.repeat)]
+        floor = [_run(FLOOR, Path(folder), FLOOR_ENV) for _ in range(args.repeat)]
     floor_wall, floor_cpu = _median(floor, "wall_s"), _median(floor, "cpu_s")
     print(
         f"floor (a process importing numba and scipy.linalg): wall {floor_wall:.2f} s, cpu {floor_cpu:.2f} s"

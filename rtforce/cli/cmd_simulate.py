@@ -56,11 +56,11 @@ def _run(args: argparse.Namespace) -> int:
         return _run_adapt(args)
     gains = parse_gains(args.gains)
     config = config_from_args(args)
+    check_output_file(args.json, "--json")
+    check_plot_file(args.plot)
+    announce_compile("simulate", quiet_when_compiled=True)  # before check_gains imports the laws
     with collection_paused():  # the start: imports, the loads; one run of at most an hour's samples
         check_gains(gains, config)
-        check_output_file(args.json, "--json")
-        check_plot_file(args.plot)
-        announce_compile("simulate", quiet_when_compiled=True)
         from rtforce.metrics import metrics_to_json
         from rtforce.simulate import simulate
         from rtforce.system import build_system
@@ -87,9 +87,9 @@ def _run_csv(args: argparse.Namespace) -> int:
         raise UsageError("--plot: not with --csv")
     check_output_file(args.json, "--json")
     rows = [row[:3] for row in read_gain_rows(args.csv)]  # the whole file checked before the first run
+    announce_compile("simulate", quiet_when_compiled=True)  # before check_gains imports the laws
     for gains in rows:
         check_gains(gains, config, "--csv")
-    announce_compile("simulate", quiet_when_compiled=True)
     from rtforce.metrics import metrics_to_json
     from rtforce.simulate import simulate
     from rtforce.system import build_system
