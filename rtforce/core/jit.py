@@ -241,7 +241,7 @@ def _numba_classes() -> Any:
 
             numba's own ``load_overload`` first refreshes the target context: it imports and
             installs every typing and lowering registry (with scipy.linalg, for numba's BLAS
-            check), about 0.3 s of a warm start, which only a compile uses (numba's compiler
+            check), about 0.15 s of a warm start, which only a compile uses (numba's compiler
             refreshes the context itself). Loaded code needs only numba's runtime (NRT).
             """
             try:
