@@ -11,7 +11,15 @@ import dataclasses
 
 import numpy as np
 
-from rtforce.laws import MODE_SAFE, controller_step, hold_step, new_state, rebase_state, state_estimate
+from rtforce.laws import (
+    MODE_SAFE,
+    controller_step,
+    correct_in_flight,
+    hold_step,
+    new_state,
+    rebase_state,
+    state_estimate,
+)
 from rtforce.protocol import Segment, SegmentResult
 from rtforce.reference import reference_samples
 from rtforce.system import ControlSystem
@@ -85,14 +93,29 @@ class ControlLoop:
         """Nothing planned: hold 0 N with the current gains (recorded as a 'hold' segment)."""
         self.begin(Segment("hold", self.gains, HOLD_CHUNK, self._hold_tag))
 
-    def cycle(self, force: float, position: float, fresh: bool, act: bool = True) -> tuple[float, int]:
+    def cycle(
+        self, force: float, position: float, fresh: bool, in_flight: float | None = None
+    ) -> tuple[float, int]:
         """One control cycle. Without a fresh measurement: 0 V, which holds the force still.
-        ``act=False``: the fresh measurement is recorded, but the cycle holds (0 V) all the same
-        (see :meth:`hold_fresh`)."""
+        ``in_flight`` (V): what the drive applies over the interval from this measurement when
+        that is not the last command (latched late, or the drive's missing-command policy); the
+        law predicts from it (:func:`rtforce.laws.correct_in_flight`)."""
+        return self._step(force, position, fresh, fresh, in_flight)
+
+    def hold_fresh(self, force: float, position: float) -> tuple[float, int]:
+        """A fresh measurement that the law must not act on (the cycle that declares a fault):
+        recorded, and 0 V as for a missing one."""
+        return self._step(force, position, True, False, None)
+
+    def _step(
+        self, force: float, position: float, fresh: bool, act: bool, in_flight: float | None
+    ) -> tuple[float, int]:
         i = self.index
         if fresh:
             self.last_force, self.last_position = force, position
-        if fresh and act:
+        if act:
+            if in_flight is not None:
+                correct_in_flight(self.state, in_flight)
             if self._rebase_pending:
                 rebase_state(self.state, position)
                 self._rebase_pending = False
@@ -111,11 +134,6 @@ class ControlLoop:
         self.index = i + 1
         self.sample += 1
         return u, mode
-
-    def hold_fresh(self, force: float, position: float) -> tuple[float, int]:
-        """A fresh measurement that the law must not act on (the drive did not apply the last
-        command in time, so the prediction is off): recorded, and 0 V as for a missing one."""
-        return self.cycle(force, position, True, act=False)
 
     def _result(self, segment: Segment, end: int, final: bool) -> SegmentResult:
         start = self._handed

@@ -1,9 +1,9 @@
 """One controller run: the I/O, the safety monitor and the control law, cycle by cycle.
 
 Each cycle (libfranka's order): the newest valid force frame from :class:`ControllerIO`, the
-:class:`SafetyMonitor`'s verdict on it, the :class:`ControlLoop`'s step (or 0 V when the
-monitor says the last command was applied late), the command out through the I/O's safety
-filter. A fault ends the run in the safe state: 0 V commanded, status safe (docs/safety.md);
+:class:`SafetyMonitor`'s verdict on it, the :class:`ControlLoop`'s step (predicting from what the
+drive applied when the monitor says the last command was late), the command out through the
+I/O's safety filter. A fault ends the run in the safe state: 0 V commanded, status safe (docs/safety.md);
 the report names the fault and carries the last cycles before it. The supervisor's plan comes
 over ``link`` (:class:`rtforce.protocol.Segment` in, :class:`SegmentResult` out); without a link
 the node runs the reference profile with fixed gains. :mod:`rtforce.drivers` paces the cycles,
@@ -80,9 +80,10 @@ class ControllerNode:
 
     def _warm_up(self) -> None:
         """Compile the law (numba) before the first deadline, not inside it."""
-        from rtforce.laws import controller_step, hold_step, new_state, rebase_state
+        from rtforce.laws import controller_step, correct_in_flight, hold_step, new_state, rebase_state
 
         state = new_state()
+        correct_in_flight(state, 0.0)
         controller_step(state, self.loop.imp, self.system.loop, 0.0, 0.0, 0.0, 0.0)
         rebase_state(state, 0.0)
         hold_step(state, self.system.loop)
@@ -96,16 +97,19 @@ class ControllerNode:
         io, loop = self.io, self.loop
         fresh = frame is not None
         force = position = 0.0
-        latched = False
+        latched, applied_counter = False, -1
         if fresh:
             force, position = float(frame.signals["force"]), float(frame.signals["position"])
             latched = io.is_latched(frame)
-        fault = self.monitor.check(
+            applied_counter = int(frame.signals["applied_command_counter"])
+        monitor = self.monitor
+        fault = monitor.check(
             fresh,
             force,
             position,
             loop.reference_now,
             latched,
+            applied_counter=applied_counter,
             excused=excused,
             plant_watchdog=io.plant_watchdog,
         )
@@ -114,13 +118,10 @@ class ControllerNode:
                 loop.hold_fresh(force, position)
             raise Stopped.of(fault)
         step_start = time.monotonic_ns()
-        if self.monitor.act:
-            u, law_mode = loop.cycle(force, position, fresh)
-        else:
-            u, law_mode = loop.hold_fresh(force, position)
+        # a late command: the law predicts from what the drive applies, and acts all the same
+        u, law_mode = loop.cycle(force, position, fresh, monitor.applied_voltage if monitor.late else None)
         self.stats.record_exec_ns(time.monotonic_ns() - step_start)  # the control step alone
-        io.send_command(u, law_mode)
-        self.monitor.commanded(u)
+        monitor.commanded(u, io.send_command(u, law_mode))
         if loop.sample % self._heartbeat_every == 0:
             self._send_heartbeat("running")
 
@@ -237,7 +238,11 @@ class ControllerNode:
             exit_reason=reason,
             fault=fault,
             cycles=self.loop.sample,
-            frames=self.io.frame_counts(late_commands=self.monitor.late_commands, rephased=self.rephased),
+            frames=self.io.frame_counts(
+                late_commands=self.monitor.late_commands,
+                late_applied=self.monitor.late_applied,
+                rephased=self.rephased,
+            ),
             loop=self.stats.to_dict(),
             rt_setup=setup.to_dict(),
             last_cycles=last_cycles if fault != "none" else [],

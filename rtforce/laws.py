@@ -12,7 +12,9 @@ Timing model (the same in simulation, lockstep and real time): the command compu
 sample taken at k is applied by the drive over [k+1, k+2] (one-sample transport delay). The
 hybrid layer therefore judges a candidate command by the force error it predicts at k+2, using
 the nominal motor model driven by the commands already sent: it acts before the band edge, not
-after it.
+after it. Where the drive applied something else over [k, k+1] (a command latched late, or the
+missing-command policy's 0 V), the runtime says so first (:func:`correct_in_flight`): a late
+command costs prediction accuracy, not the cycle.
 
 The spring the layer protects is not assumed: every fresh measurement updates an online
 stiffness estimate (:mod:`rtforce.stiffness`). The layer's prediction and its bang-bang magnitude
@@ -50,6 +52,7 @@ __all__ = [
     "MODE_SAFE",
     "STATE_SIZE",
     "controller_step",
+    "correct_in_flight",
     "hold_step",
     "impedance_coefficients",
     "impedance_step",
@@ -304,6 +307,18 @@ def hold_step(state: np.ndarray, loop: np.ndarray) -> tuple[float, int]:
     state[S_Z1], state[S_Z2] = z1_next, z2_next
     state[S_INFLIGHT] = 0.0
     return 0.0, MODE_SAFE
+
+
+@njit
+def correct_in_flight(state: np.ndarray, voltage: float) -> None:
+    """Replace the command the predictor assumes over [k, k+1] by what the drive applies (V).
+
+    A fresh reading at k reports the command the drive latched at its tick (the frame's
+    ``applied_command_counter``); when that is not the last command sent (it came late, or none
+    came and ``[firmware] missing_command`` applied), the next :func:`controller_step` must
+    predict from what really acts, so the hybrid layer judges e(k+2) on the applied voltage.
+    """
+    state[S_INFLIGHT] = voltage
 
 
 @njit

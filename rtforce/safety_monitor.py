@@ -17,9 +17,14 @@ The checks, in the order they run (docs/safety.md):
   a fresh frame;
 - ``plant_watchdog``: the drive reported its command watchdog tripped.
 
-A fresh reading that shows the last command was not latched in time, where the drive then
-applied something else than it (``[firmware] missing_command``), is no fault: the cycle holds
-0 V instead of acting on a prediction that no longer holds (:attr:`SafetyMonitor.act`).
+A fresh reading that shows the last command was not latched in time is no fault either. The
+monitor keeps the voltages it was told were sent, by E2E counter, and works out from the frame's
+``applied_command_counter`` what the drive applies over the interval that starts at this reading:
+a command it latched late (the drive latches the newest valid command at each tick, however
+late it came), or, when nothing new was latched, ``[firmware] missing_command`` (0 V, or the
+voltage before held). Where that differs from the last command (:attr:`SafetyMonitor.late`),
+the law runs on :attr:`SafetyMonitor.applied_voltage` instead of its own record
+(:func:`rtforce.laws.correct_in_flight`): a late command costs prediction accuracy, not the cycle.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ FAULTS = (
     "none", "force_timeout", "comm_quality", "sensor_fault", "band_excursion", "plant_watchdog",
     "supervisor_lost", "user_stop", "bus_error",
 )  # fmt: skip
+_COUNTERS = 16  # the E2E profile-2 command counter's values (bus/rtforce.dbc)
 
 
 @dataclass(frozen=True)
@@ -136,8 +142,9 @@ class SafetyMonitor:
         self._drive_zero_when_missing = config.firmware.missing_command == "zero"
         self._watch = np.array([math.nan, 0.0])
         band_excursion_step(self._watch, 0.0, 0.0, 1.0)  # compile now, not in the first cycle
-        self.late_commands = 0  # fresh frames that showed the last command was not applied in time
-        self.act = True  # whether the law may act on this cycle's reading
+        self._sent = [0.0] * _COUNTERS  # V: the command sent with each E2E counter
+        self.late_commands = 0  # fresh frames that showed the drive applied other than our last command
+        self.late_applied = 0  # of them: a command of ours latched late (not a missing-command tick)
         self.reset()
 
     def reset(self) -> None:
@@ -151,9 +158,11 @@ class SafetyMonitor:
         self._stuck_push = 0.0
         self._watch[:] = (math.nan, 0.0)
         self._commanded_any = False
-        self._u_prev1 = self._u_prev2 = 0.0  # commands of the last two cycles (V)
-        self._prev_latched = False  # the previous cycle's frame showed the command before latched
-        self.act = True
+        self._u_last = 0.0  # the last command sent (V)
+        self._seen_counter = -1  # applied_command_counter of the last fresh frame
+        self._prev_fresh = False  # the previous cycle had a fresh frame (its applied voltage is known)
+        self.applied_voltage = 0.0  # V the drive applies over the interval from this cycle's reading
+        self.late = False  # this cycle's reading showed the drive applying other than our last command
 
     def check(
         self,
@@ -163,6 +172,7 @@ class SafetyMonitor:
         reference: float,
         latched: bool,
         *,
+        applied_counter: int = -1,
         excused: bool = False,
         plant_watchdog: bool = False,
     ) -> Fault | None:
@@ -170,18 +180,18 @@ class SafetyMonitor:
 
         ``force`` (N) and ``position`` (rad) are the fresh reading (ignored when not ``fresh``);
         ``reference``: the force reference of this cycle (N); ``latched``: the reading's frame
-        shows the last command applied at this tick; ``excused``: this process itself overran,
-        so a missing frame says nothing about the plant; ``plant_watchdog``: the drive reported
-        its watchdog tripped.
+        shows the last command applied at this tick; ``applied_counter``: the frame's
+        ``applied_command_counter`` (-1: not known, then a command not latched counts as missed);
+        ``excused``: this process itself overran, so a missing frame says nothing about the
+        plant; ``plant_watchdog``: the drive reported its watchdog tripped.
         """
-        self.act = True
+        self.late = False
         if fresh:
             self.misses = 0
             fault = self._check_reading(force, position) or self._check_band(force, reference)
             if fault is not None:
                 return fault
-            self.act = self._command_in_time(latched)
-            self._prev_latched = latched
+            self._track_applied(latched, applied_counter)
         else:
             self.misses += 0 if excused else 1
             if self.misses >= self._timeout_cycles:
@@ -190,15 +200,19 @@ class SafetyMonitor:
                     f"no valid force frame for {self.misses} cycles "
                     f"({1e3 * self.misses / self._rate_hz:g} ms)",
                 )
-            self._prev_latched = False
+            self.applied_voltage = self._u_last  # not known: as the law assumes it
+        self._prev_fresh = fresh
         fault = self._track_quality(not fresh and not excused)
         if fault is None and plant_watchdog:
             fault = Fault("plant_watchdog", "the drive reported its command watchdog tripped")
         return fault
 
-    def commanded(self, voltage: float) -> None:
-        """The command this cycle sent (V), as the law returned it."""
-        self._u_prev2, self._u_prev1 = self._u_prev1, voltage
+    def commanded(self, voltage: float, counter: int = -1) -> None:
+        """The command this cycle sent (V, as the law returned it) and its E2E counter (-1: not
+        known; then a late command cannot be told from a missed one)."""
+        self._u_last = voltage
+        if counter >= 0:
+            self._sent[counter % _COUNTERS] = voltage
         self._commanded_any = True
 
     def _check_reading(self, force: float, position: float) -> Fault | None:
@@ -213,12 +227,12 @@ class SafetyMonitor:
                 holds_reading=True,
             )
         if force == self._last_reading:
-            # the command sent two cycles ago acted over the interval that ends at this reading
-            # (if the drive latched it: the last frame said so); count the readings it should
-            # have moved, as the wire carried it (0 V stays put)
+            # what the drive applied over the interval that ends at this reading (known from the
+            # last frame, if the last cycle had one); count the readings it should have moved,
+            # as the wire carried it (0 V stays put)
             step = self._step
-            push = abs(round(self._u_prev2 / step)) * step * self._force_per_volt
-            if push > 0.0 and self._prev_latched:
+            push = abs(round(self.applied_voltage / step)) * step * self._force_per_volt
+            if push > 0.0 and self._prev_fresh:
                 self.stuck_run += 1
                 self._stuck_push += push
             if self.stuck_run >= self._stuck_cycles and self._stuck_push >= self._stuck_motion:
@@ -246,19 +260,27 @@ class SafetyMonitor:
             )
         return None
 
-    def _command_in_time(self, latched: bool) -> bool:
-        """Did the drive latch our last command at this tick? If it was lost or late, the drive
-        applies 0 V (``[firmware] missing_command = "zero"``) or the command before (``hold``)
-        over this interval; when that differs from what we sent, the law's prediction is off by
-        it, and this cycle holds (0 V) instead of acting on a wrong prediction."""
+    def _track_applied(self, latched: bool, applied_counter: int) -> None:
+        """What the drive applies over the interval from this reading (:attr:`applied_voltage`),
+        and whether that is other than our last command (:attr:`late`, counted)."""
+        newly_latched = applied_counter >= 0 and applied_counter != self._seen_counter
+        if applied_counter >= 0:
+            self._seen_counter = applied_counter
         if not self._commanded_any or latched:
-            return True
+            self.applied_voltage = self._u_last
+            return
+        if newly_latched:  # a command of ours the drive latched at this tick, late
+            applied = self._sent[applied_counter % _COUNTERS]
+        elif self._drive_zero_when_missing:  # nothing new latched: the drive's policy
+            applied = 0.0
+        else:
+            applied = self.applied_voltage  # "hold": the voltage before, again
+        self.applied_voltage = applied
         step = self._step
-        instead = 0.0 if self._drive_zero_when_missing else self._u_prev2
-        if round(self._u_prev1 / step) == round(instead / step):
-            return True  # the drive did the same all the same
-        self.late_commands += 1
-        return False
+        if round(applied / step) != round(self._u_last / step):  # else the drive did the same
+            self.late = True
+            self.late_commands += 1
+            self.late_applied += int(newly_latched)
 
     def _track_quality(self, missed: bool) -> Fault | None:
         """libfranka-like communication quality: fresh frames over the last window cycles."""

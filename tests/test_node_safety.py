@@ -33,6 +33,7 @@ from firmware_model.node import PlantNode
 from rtforce import drivers
 from rtforce.controller_node import ControllerNode
 from rtforce.core.config import Config
+from rtforce.laws import MODE_SAFE
 from rtforce.protocol import Segment
 from rtforce.safety_monitor import FAULTS, Stopped
 from tests.safety_support import record
@@ -172,9 +173,28 @@ def test_readings_unchanged_because_the_drive_missed_the_commands_are_not_stuck(
     node = node_on(spec)
     for _ in range(100):
         node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
-    for _ in range(50):  # every frame says our last command was not latched (lost or late)
-        node.cycle(force_frame(0.0, 0.0, (node.io.last_counter - 1) % 16))
-    assert node.monitor.late_commands > 0  # counted, and held at 0 V; never a sensor fault
+    missed = (node.io.last_counter - 1) % 16
+    # every frame shows the same old command: the drive latched none of ours (its watchdog trips
+    # at watchdog_periods, well before the 4-bit counter comes round to that command again)
+    for _ in range(node.config.firmware.watchdog_periods - 1):
+        node.cycle(force_frame(0.0, 0.0, missed))
+    # counted; the drive applied 0 V (missing_command = "zero"), so no push: never a sensor fault
+    assert node.monitor.late_commands > 0 and node.monitor.late_applied == 0
+
+
+def test_the_law_acts_on_a_reading_that_shows_its_last_command_latched_late(wire):
+    spec, _ = wire
+    node = node_on(spec)
+    for _ in range(100):
+        node.cycle(force_frame(0.0, 0.0, max(node.io.last_counter, 0)))
+    for k in range(50):  # every frame shows the command before our last: each latched a tick late
+        node.cycle(force_frame(0.01 * k, 0.0, (node.io.last_counter - 1) % 16))
+    late_cycles = node.loop.last_cycles(50)
+    # the last frame showed the command sent two cycles before the last one: applied from it on
+    assert node.monitor.applied_voltage == late_cycles[-3]["command"]
+    # no cycle held 0 V for it: the law ran on every one, predicting from the applied command
+    assert all(cycle["mode"] != MODE_SAFE for cycle in late_cycles)
+    assert all(cycle["command"] > 0.0 for cycle in late_cycles)  # pushing toward the 10 N reference
 
 
 def test_a_force_that_leaves_the_band_after_entering_it_stops_the_run(wire):

@@ -126,20 +126,56 @@ def test_the_drives_watchdog_stops_the_run():
 
 
 # ---------------------------------------------------------- late commands
-def test_a_command_not_latched_in_time_holds_the_cycle_when_the_drive_did_otherwise():
-    monitor = monitor_of()  # missing_command = "zero": the drive applied 0 V instead
-    assert monitor.check(True, 0.0, 0.0, 0.0, False) is None and monitor.act  # nothing sent yet
-    monitor.commanded(1.0)
-    assert monitor.check(True, 0.0, 0.0, 0.0, True) is None and monitor.act
-    monitor.commanded(1.0)
-    assert monitor.check(True, 0.0, 0.0, 0.0, False) is None
-    assert not monitor.act and monitor.late_commands == 1
-    monitor.commanded(0.0)  # 0 V not latched: the drive applied 0 V all the same
-    assert monitor.check(True, 0.0, 0.0, 0.0, False) is None and monitor.act
+def test_a_late_command_is_modelled_from_the_applied_counter_and_the_missing_command_policy():
+    monitor = monitor_of()  # missing_command = "zero"
+    assert monitor.check(True, 0.0, 0.0, 0.0, False, applied_counter=0) is None  # nothing sent yet
+    assert not monitor.late and monitor.applied_voltage == 0.0
+    monitor.commanded(1.0, 1)
+    assert monitor.check(True, 0.0, 0.0, 0.0, True, applied_counter=1) is None  # on time
+    assert not monitor.late and monitor.applied_voltage == 1.0
+    monitor.commanded(2.0, 2)
+    # the frame still shows command 1: nothing new was latched, so the drive applied 0 V
+    assert monitor.check(True, 0.0, 0.0, 0.0, False, applied_counter=1) is None
+    assert monitor.late and monitor.applied_voltage == 0.0
+    assert (monitor.late_commands, monitor.late_applied) == (1, 0)
+    monitor.commanded(3.0, 3)
+    # command 2 came after its tick and was latched at this one: the drive applies 2 V
+    assert monitor.check(True, 0.0, 0.0, 0.0, False, applied_counter=2) is None
+    assert monitor.late and monitor.applied_voltage == 2.0
+    assert (monitor.late_commands, monitor.late_applied) == (2, 1)
+    monitor.commanded(0.0, 4)  # 0 V missed: the drive applied 0 V all the same, nothing late
+    assert monitor.check(True, 0.0, 0.0, 0.0, False, applied_counter=2) is None
+    assert not monitor.late and monitor.late_commands == 2
+    # without counters (the offline simulator's feed) a command not latched counts as missed
+    bare = monitor_of()
+    bare.commanded(1.0)
+    assert bare.check(True, 0.0, 0.0, 0.0, False) is None and bare.late and bare.applied_voltage == 0.0
     hold = monitor_of(Config().with_values("firmware", missing_command="hold"))
-    hold.commanded(1.0)
-    hold.commanded(1.0)  # the drive repeats 1 V: the same as the command it missed
-    assert hold.check(True, 0.0, 0.0, 0.0, False) is None and hold.act and hold.late_commands == 0
+    hold.commanded(1.0, 1)
+    assert hold.check(True, 0.0, 0.0, 0.0, True, applied_counter=1) is None
+    hold.commanded(1.0, 2)  # the drive repeats 1 V: the same as the command it missed
+    assert hold.check(True, 0.0, 0.0, 0.0, False, applied_counter=1) is None
+    assert not hold.late and hold.late_commands == 0
+    hold.commanded(-1.0, 3)  # missed again: the drive still holds 1 V, not -1 V
+    assert hold.check(True, 0.0, 0.0, 0.0, False, applied_counter=1) is None
+    assert hold.late and hold.applied_voltage == 1.0
+
+
+def test_a_command_latched_late_that_should_have_moved_a_frozen_reading_counts_toward_stuck():
+    monitor = monitor_of()
+    fault, counter = None, 0
+    for cycle in range(10):  # every command latched one tick late, the reading frozen at 0 N
+        fault = monitor.check(True, 0.0, 0.0, 0.0, False, applied_counter=(counter - 1) % 16)
+        if fault is not None:
+            break
+        counter = (counter + 1) % 16
+        monitor.commanded(5.0, counter)
+    assert fault is not None and fault.name == "sensor_fault" and "stuck" in fault.reason, (cycle, fault)
+    # the same frozen reading while the drive latched nothing new (0 V applied): no fault
+    monitor = monitor_of()
+    for counter in range(1, 11):
+        assert monitor.check(True, 0.0, 0.0, 0.0, False, applied_counter=0) is None
+        monitor.commanded(5.0, counter)
 
 
 # --------------------------------------------- one band measure for both
