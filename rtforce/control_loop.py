@@ -15,6 +15,7 @@ from rtforce.laws import (
     MODE_SAFE,
     controller_step,
     correct_in_flight,
+    expect_pending,
     hold_step,
     new_state,
     rebase_state,
@@ -94,21 +95,33 @@ class ControlLoop:
         self.begin(Segment("hold", self.gains, HOLD_CHUNK, self._hold_tag))
 
     def cycle(
-        self, force: float, position: float, fresh: bool, in_flight: float | None = None
+        self,
+        force: float,
+        position: float,
+        fresh: bool,
+        in_flight: float | None = None,
+        pending: float | None = None,
     ) -> tuple[float, int]:
         """One control cycle. Without a fresh measurement: 0 V, which holds the force still.
         ``in_flight`` (V): what the drive applies over the interval from this measurement when
         that is not the last command (latched late, or the drive's missing-command policy); the
-        law predicts from it (:func:`rtforce.laws.correct_in_flight`)."""
-        return self._step(force, position, fresh, fresh, in_flight)
+        law predicts from it (:func:`rtforce.laws.correct_in_flight`). ``pending`` (V): our last
+        command, when this measurement shows it not latched yet (:func:`rtforce.laws.expect_pending`)."""
+        return self._step(force, position, fresh, fresh, in_flight, pending)
 
     def hold_fresh(self, force: float, position: float) -> tuple[float, int]:
         """A fresh measurement that the law must not act on (the cycle that declares a fault):
         recorded, and 0 V as for a missing one."""
-        return self._step(force, position, True, False, None)
+        return self._step(force, position, True, False, None, None)
 
     def _step(
-        self, force: float, position: float, fresh: bool, act: bool, in_flight: float | None
+        self,
+        force: float,
+        position: float,
+        fresh: bool,
+        act: bool,
+        in_flight: float | None,
+        pending: float | None,
     ) -> tuple[float, int]:
         i = self.index
         if fresh:
@@ -116,6 +129,8 @@ class ControlLoop:
         if act:
             if in_flight is not None:
                 correct_in_flight(self.state, in_flight)
+            if pending is not None:
+                expect_pending(self.state, pending)
             if self._rebase_pending:
                 rebase_state(self.state, position)
                 self._rebase_pending = False

@@ -80,10 +80,18 @@ class ControllerNode:
 
     def _warm_up(self) -> None:
         """Compile the law (numba) before the first deadline, not inside it."""
-        from rtforce.laws import controller_step, correct_in_flight, hold_step, new_state, rebase_state
+        from rtforce.laws import (
+            controller_step,
+            correct_in_flight,
+            expect_pending,
+            hold_step,
+            new_state,
+            rebase_state,
+        )
 
         state = new_state()
         correct_in_flight(state, 0.0)
+        expect_pending(state, 0.0)
         controller_step(state, self.loop.imp, self.system.loop, 0.0, 0.0, 0.0, 0.0)
         rebase_state(state, 0.0)
         hold_step(state, self.system.loop)
@@ -119,7 +127,13 @@ class ControllerNode:
             raise Stopped.of(fault)
         step_start = time.monotonic_ns()
         # a late command: the law predicts from what the drive applies, and acts all the same
-        u, law_mode = loop.cycle(force, position, fresh, monitor.applied_voltage if monitor.late else None)
+        u, law_mode = loop.cycle(
+            force,
+            position,
+            fresh,
+            monitor.applied_voltage if monitor.late else None,
+            monitor.last_command if monitor.pending else None,
+        )
         self.stats.record_exec_ns(time.monotonic_ns() - step_start)  # the control step alone
         monitor.commanded(u, io.send_command(u, law_mode))
         if loop.sample % self._heartbeat_every == 0:

@@ -53,6 +53,7 @@ __all__ = [
     "STATE_SIZE",
     "controller_step",
     "correct_in_flight",
+    "expect_pending",
     "hold_step",
     "impedance_coefficients",
     "impedance_step",
@@ -103,9 +104,9 @@ IMP_SIZE = 6
 L_EST = 24  # the stiffness estimator's parameters follow
 LOOP_SIZE = L_EST + ESTIMATOR_PARAMS
 
-# controller state indices
-S_X, S_V, S_INTEG, S_Z1, S_Z2, S_INFLIGHT = range(6)
-S_EST = 6  # the stiffness estimator's state follows
+# controller state indices; S_PENDING_ON = 1.0 for one step: our last command is not latched yet
+S_X, S_V, S_INTEG, S_Z1, S_Z2, S_INFLIGHT, S_PENDING_ON, S_PENDING = range(8)
+S_EST = 8  # the stiffness estimator's state follows
 STATE_SIZE = S_EST + ESTIMATOR_SIZE
 
 UPPER_SIGMAS = 3.0  # the layer's stiffness: estimate + this many standard deviations...
@@ -278,15 +279,20 @@ def _hybrid(
     loop: np.ndarray,
     error_now: float,
     predicted_error_coast: float,
+    late_error_coast: float,
     u_adaptive: float,
     k_layer: float,
 ) -> tuple[float, int]:
-    """Choose the adaptive command or bang-bang. ``predicted_error_coast`` is e(k+2) for u = 0
-    and ``k_layer`` the spring the layer assumes (N/rad)."""
-    predicted = predicted_error_coast - k_layer * loop[L_B0] * u_adaptive
+    """Choose the adaptive command or bang-bang. ``predicted_error_coast`` is e(k+2) for u = 0,
+    ``late_error_coast`` the same for a command that acts one sample later (equal to it when no
+    command is pending), and ``k_layer`` the spring the layer assumes (N/rad)."""
+    push = k_layer * loop[L_B0] * u_adaptive
+    predicted, predicted_late = predicted_error_coast - push, late_error_coast - push
     band = loop[L_BAND]
-    if abs(error_now) <= band and abs(predicted) <= band - loop[L_MARGIN]:
+    inner = band - loop[L_MARGIN]
+    if abs(error_now) <= band and abs(predicted) <= inner and abs(predicted_late) <= inner:
         return u_adaptive, MODE_ADAPTIVE
+    predicted_error_coast = late_error_coast  # a pending command: the late outcome is the likely one
     vbb = loop[L_VBB]
     if vbb < 0.0:
         vbb = min(0.5 * band / (k_layer * loop[L_STEADY]), loop[L_UMAX])
@@ -306,6 +312,7 @@ def hold_step(state: np.ndarray, loop: np.ndarray) -> tuple[float, int]:
     _, z1_next, z2_next = _predict(loop, state)
     state[S_Z1], state[S_Z2] = z1_next, z2_next
     state[S_INFLIGHT] = 0.0
+    state[S_PENDING_ON] = 0.0
     return 0.0, MODE_SAFE
 
 
@@ -319,6 +326,26 @@ def correct_in_flight(state: np.ndarray, voltage: float) -> None:
     predict from what really acts, so the hybrid layer judges e(k+2) on the applied voltage.
     """
     state[S_INFLIGHT] = voltage
+
+
+@njit
+def expect_pending(state: np.ndarray, voltage: float) -> None:
+    """Our last command (V) is not latched yet: for the next :func:`controller_step` only, the
+    drive may apply it over [k+1, k+2] (if the coming command is late too) and the coming one
+    over [k+2, k+3]; the hybrid layer then requires the band for both."""
+    state[S_PENDING_ON], state[S_PENDING] = 1.0, voltage
+
+
+@njit
+def _late_coast_force(
+    loop: np.ndarray, force: float, delta1: float, z1: float, z2: float, k: float, pending: float
+) -> float:
+    """Force (N) at k+3 with the pending command over [k+1, k+2] and 0 V after, from z at k+1."""
+    delta2 = loop[L_G1] * z1 + loop[L_G2] * z2 + loop[L_B0] * pending
+    z1_after = loop[L_AF11] * z1 + loop[L_AF12] * z2 + loop[L_BF1] * pending
+    z2_after = loop[L_AF21] * z1 + loop[L_AF22] * z2 + loop[L_BF2] * pending
+    delta3 = loop[L_G1] * z1_after + loop[L_G2] * z2_after
+    return force + k * (delta1 + delta2 + delta3)
 
 
 @njit
@@ -349,10 +376,17 @@ def controller_step(
     delta2_coast = loop[L_G1] * z1_next + loop[L_G2] * z2_next
     if loop[L_HYBRID] > 0.5:
         k_layer = layer_stiffness(state, loop)
-        coast_force = force + k_layer * (delta1 + delta2_coast)
-        u, mode = _hybrid(loop, error, reference_ahead - coast_force, u_adaptive, k_layer)
+        coast = reference_ahead - (force + k_layer * (delta1 + delta2_coast))
+        late_coast, error_acting = coast, error
+        if state[S_PENDING_ON] > 0.5:  # (the reference at k+2 stands for k+3's)
+            late_force = _late_coast_force(loop, force, delta1, z1_next, z2_next, k_layer, state[S_PENDING])
+            late_coast = reference_ahead - late_force
+            # the error when the applied command has acted: a pending one is already on its way
+            error_acting = reference_now - (force + k_layer * delta1)
+        u, mode = _hybrid(loop, error_acting, coast, late_coast, u_adaptive, k_layer)
     else:
         u, mode = u_adaptive, MODE_ADAPTIVE
+    state[S_PENDING_ON] = 0.0
     if not math.isfinite(u):
         return 0.0, MODE_SAFE
 

@@ -163,6 +163,7 @@ class SafetyMonitor:
         self._prev_fresh = False  # the previous cycle had a fresh frame (its applied voltage is known)
         self.applied_voltage = 0.0  # V the drive applies over the interval from this cycle's reading
         self.late = False  # this cycle's reading showed the drive applying other than our last command
+        self.pending = False  # this cycle's reading showed our last command not latched (yet)
 
     def check(
         self,
@@ -185,7 +186,7 @@ class SafetyMonitor:
         ``excused``: this process itself overran, so a missing frame says nothing about the
         plant; ``plant_watchdog``: the drive reported its watchdog tripped.
         """
-        self.late = False
+        self.late = self.pending = False
         if fresh:
             self.misses = 0
             fault = self._check_reading(force, position) or self._check_band(force, reference)
@@ -206,6 +207,11 @@ class SafetyMonitor:
         if fault is None and plant_watchdog:
             fault = Fault("plant_watchdog", "the drive reported its command watchdog tripped")
         return fault
+
+    @property
+    def last_command(self) -> float:
+        """The last command sent (V)."""
+        return self._u_last
 
     def commanded(self, voltage: float, counter: int = -1) -> None:
         """The command this cycle sent (V, as the law returned it) and its E2E counter (-1: not
@@ -269,6 +275,7 @@ class SafetyMonitor:
         if not self._commanded_any or latched:
             self.applied_voltage = self._u_last
             return
+        self.pending = True
         if newly_latched:  # a command of ours the drive latched at this tick, late
             applied = self._sent[applied_counter % _COUNTERS]
         elif self._drive_zero_when_missing:  # nothing new latched: the drive's policy

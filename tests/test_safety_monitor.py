@@ -164,13 +164,13 @@ def test_a_late_command_is_modelled_from_the_applied_counter_and_the_missing_com
 def test_a_command_latched_late_that_should_have_moved_a_frozen_reading_counts_toward_stuck():
     monitor = monitor_of()
     fault, counter = None, 0
-    for cycle in range(10):  # every command latched one tick late, the reading frozen at 0 N
+    while fault is None and counter < 10:  # every command latched a tick late, the reading frozen
         fault = monitor.check(True, 0.0, 0.0, 0.0, False, applied_counter=(counter - 1) % 16)
-        if fault is not None:
-            break
-        counter = (counter + 1) % 16
-        monitor.commanded(5.0, counter)
-    assert fault is not None and fault.name == "sensor_fault" and "stuck" in fault.reason, (cycle, fault)
+        counter += 1
+        monitor.commanded(5.0, counter % 16)
+    assert fault is not None and fault.name == "sensor_fault" and "stuck" in fault.reason, fault
+    # the first push shows two frames after it was sent (latched late, then a reading later)
+    assert monitor.stuck_run == Config().safety.stuck_cycles and counter <= 2 + monitor.stuck_run + 1
     # the same frozen reading while the drive latched nothing new (0 V applied): no fault
     monitor = monitor_of()
     for counter in range(1, 11):
