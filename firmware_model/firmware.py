@@ -230,6 +230,14 @@ class DriveFirmware:
         self.zero_sample = -1
 
     def _latch(self, excused: bool) -> None:
+        """Latch the newest valid command that arrived since the last tick, however late.
+
+        A command that came after its own tick is applied from this one (a newer one that came
+        meanwhile replaces it); the drive does not judge age. Discarding commands older than a
+        period would turn a bus slower than one period into 0 V at every tick and a watchdog
+        trip, while a late command is the controller's own, within every limit, and the next
+        sample's ``applied_counter`` reports it, so the controller predicts from it (a late
+        bang-bang is one sample of it: the "auto" magnitude moves the force half the band)."""
         if self.state in _ZERO_VOLT_STATES:
             if self.zero_sample < 0:
                 self.zero_sample = self.sample

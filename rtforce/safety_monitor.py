@@ -25,6 +25,8 @@ late it came), or, when nothing new was latched, ``[firmware] missing_command`` 
 voltage before held). Where that differs from the last command (:attr:`SafetyMonitor.late`),
 the law runs on :attr:`SafetyMonitor.applied_voltage` instead of its own record
 (:func:`rtforce.laws.correct_in_flight`): a late command costs prediction accuracy, not the cycle.
+While the last command is not latched (:attr:`SafetyMonitor.pending`) the hybrid layer also
+allows for it acting a sample late (:func:`rtforce.laws.expect_pending`).
 """
 
 from __future__ import annotations

@@ -425,9 +425,9 @@ def test_heavy_loss_stops_on_communication_quality(tmp_path):
     )  # fmt: skip
 
 
-def test_frames_delayed_by_two_periods_make_the_controller_hold(tmp_path):
-    """Every frame 2 ms late: fresh, but each shows that the command before was applied a tick
-    late; those cycles hold 0 V. Recorded as measured (band kept or not)."""
+def test_frames_delayed_by_two_periods_show_late_commands_the_law_acts_on(tmp_path):
+    """Every frame 2 ms late: fresh, but each shows an older command applied; the law predicts
+    from it and acts. Recorded as measured (band kept or not)."""
     report, _, _ = run_until(
         tmp_path,
         lambda r: injected(r, "controller", "rx", "delayed") > 1000,
@@ -437,7 +437,7 @@ def test_frames_delayed_by_two_periods_make_the_controller_hold(tmp_path):
     assert report["frames"]["late_commands"] > 0
     record(
         "force frames 2 periods late",
-        reaction="every frame shows the command before applied late: those cycles hold 0 V",
+        reaction="every frame shows an older command applied: the law predicts from it and acts",
         bus=BUS, mode="realtime", inject="--faults rx.delay=0.002", detection="late commands (counter lags)",
         outcome=_faults(report)[0] if report["faults"] else "completed", cycles=report["cycles"],
         late_commands=report["frames"]["late_commands"],
@@ -468,7 +468,7 @@ def test_random_loss_of_5_percent_both_ways_for_30_seconds(tmp_path):
     record(
         "5 % random loss, both directions, 30 s",
         reaction=(
-            "blind cycles (0 V), drive 0 V on a missing tick, late commands held; the band is kept or a"
+            "blind cycles (0 V), drive 0 V on a missing tick, late commands acted on; the band is kept or a"
             " named trip stops the run"
         ),
         bus=BUS, mode="realtime", inject="--faults drop=0.05", detection="blind cycles (0 V), comm_quality",
