@@ -10,9 +10,16 @@ from hypothesis import strategies as st
 from rtforce.core.config import Config
 from rtforce.laws import (
     MODE_SAFE,
+    S_INFLIGHT,
     S_INTEG,
+    S_PENDING,
+    S_PENDING_ON,
     S_X,
+    S_Z1,
+    S_Z2,
     controller_step,
+    correct_in_flight,
+    expect_pending,
     impedance_coefficients,
     impedance_step,
     new_state,
@@ -108,3 +115,33 @@ def test_switch_back_from_bang_bang_is_bumpless():
     assert release.any()
     jumps = np.abs(command[:, 1:][release])
     assert np.max(jumps) <= SYSTEM.bang_bang_voltage + 1e-9
+
+
+def test_a_corrected_in_flight_command_drives_the_prediction():
+    """The predictor advances on the voltage the drive applies, not on the command sent."""
+    imp = SYSTEM.impedance(0.01, 0.1, 9.263)
+    sent, corrected = new_state(), new_state()
+    for state in (sent, corrected):
+        for _ in range(20):
+            controller_step(state, imp, SYSTEM.loop, 4.0, 0.004, 5.0, 5.0)
+    correct_in_flight(corrected, 0.0)  # the drive applied 0 V (the command was late)
+    in_flight = sent[S_INFLIGHT]
+    assert in_flight != 0.0
+    controller_step(sent, imp, SYSTEM.loop, 4.0, 0.004, 5.0, 5.0)
+    controller_step(corrected, imp, SYSTEM.loop, 4.0, 0.004, 5.0, 5.0)
+    bd = SYSTEM.plant.bd  # the fast states' response to one sample of voltage
+    difference = sent[S_Z1 : S_Z2 + 1] - corrected[S_Z1 : S_Z2 + 1]
+    np.testing.assert_allclose(difference, bd[1:] * in_flight, rtol=1e-9)
+
+
+def test_a_pending_command_is_allowed_for_in_one_step_only():
+    """In the band with room to spare the layer's decision is the same; the flag is consumed."""
+    imp = SYSTEM.impedance(0.01, 0.1, 9.263)
+    plain, pending = new_state(), new_state()
+    expect_pending(pending, 2.0)
+    assert pending[S_PENDING_ON] == 1.0
+    controller_step(plain, imp, SYSTEM.loop, 4.0, 0.004, 5.0, 5.0)
+    controller_step(pending, imp, SYSTEM.loop, 4.0, 0.004, 5.0, 5.0)
+    assert pending[S_PENDING_ON] == 0.0
+    pending[S_PENDING] = plain[S_PENDING]  # the rest of the state is the same step's
+    np.testing.assert_array_equal(plain, pending)
