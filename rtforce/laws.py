@@ -14,7 +14,9 @@ hybrid layer therefore judges a candidate command by the force error it predicts
 the nominal motor model driven by the commands already sent: it acts before the band edge, not
 after it. Where the drive applied something else over [k, k+1] (a command latched late, or the
 missing-command policy's 0 V), the runtime says so first (:func:`correct_in_flight`): a late
-command costs prediction accuracy, not the cycle.
+command costs prediction accuracy, not the cycle. While the last command is not latched yet it
+may act over [k+1, k+2] and the new one a sample later (:func:`expect_pending`): the layer
+then requires the band for both outcomes.
 
 The spring the layer protects is not assumed: every fresh measurement updates an online
 stiffness estimate (:mod:`rtforce.stiffness`). The layer's prediction and its bang-bang magnitude
@@ -292,11 +294,10 @@ def _hybrid(
     inner = band - loop[L_MARGIN]
     if abs(error_now) <= band and abs(predicted) <= inner and abs(predicted_late) <= inner:
         return u_adaptive, MODE_ADAPTIVE
-    predicted_error_coast = late_error_coast  # a pending command: the late outcome is the likely one
     vbb = loop[L_VBB]
     if vbb < 0.0:
         vbb = min(0.5 * band / (k_layer * loop[L_STEADY]), loop[L_UMAX])
-    if predicted_error_coast > 0.0:
+    if late_error_coast > 0.0:  # with a command pending, its late outcome is the likely one
         return vbb, MODE_BANG_UP
     return -vbb, MODE_BANG_DOWN
 
