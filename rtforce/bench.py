@@ -12,10 +12,12 @@ For each bus and rate, one *run* is
 
 Buses (``--bus``): ``virtual`` is python-can's in-process virtual bus, so the plant runs on a
 *thread of the bench process* and shares its GIL with the loop (labelled as such in every
-table and JSON record); ``hub`` starts a python-can-remote hub and runs the plant as its own
-process (``python -m firmware_model``), as ``rtforce hil`` does; ``vcan`` is SocketCAN
+table and JSON record); ``local`` is a private local bus (bus.local, the default bus of ``rtforce
+hil`` without vcan0) with the plant as its own process (``python -m firmware_model``), as ``rtforce
+hil`` runs it; ``hub`` starts a python-can-remote hub, the plant again a process; ``vcan`` is SocketCAN
 ``vcan0`` with the plant as a process, offered only where the interface exists. A bus spec
-(``remote:ws://127.0.0.1:PORT``, ``socketcan:vcan1``, ``virtual:NAME``) names the bus itself.
+(``local:RUN_DIR``, ``remote:ws://127.0.0.1:PORT``, ``socketcan:vcan1``, ``virtual:NAME``) names
+the bus itself.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ __all__ = [
 ]
 
 Progress = Callable[[str], None]
-BUS_KINDS = ("virtual", "hub", "vcan")
+BUS_KINDS = ("virtual", "local", "hub", "vcan")
 _PLANT_START_TIMEOUT_S = 60.0
 _PLANT_STOP_TIMEOUT_S = 10.0
 _SUMMARY_KEYS = {
@@ -64,8 +66,9 @@ _SUMMARY_KEYS = {
 
 @dataclass(frozen=True)
 class BusTarget:
-    """One bus to benchmark: its kind (virtual, hub, vcan, or the interface of a spec) and,
-    for a named bus, its spec (None: the bench makes one: a fresh virtual channel, a new hub)."""
+    """One bus to benchmark: its kind (virtual, local, hub, vcan, or the interface of a spec) and,
+    for a named bus, its spec (None: the bench makes one: a fresh virtual channel, a private local
+    bus, a new hub)."""
 
     kind: str
     spec: str | None = None
@@ -91,10 +94,10 @@ class BenchRun:
 
 
 def available_kinds() -> list[str]:
-    """Bus kinds this machine offers: virtual and hub always, vcan where vcan0 exists."""
+    """Bus kinds this machine offers: virtual, local and hub always, vcan where vcan0 exists."""
     from bus.transport import vcan_available
 
-    return ["virtual", "hub", *(["vcan"] if vcan_available() else [])]
+    return ["virtual", "local", "hub", *(["vcan"] if vcan_available() else [])]
 
 
 def parse_bus_argument(text: str) -> list[BusTarget]:
@@ -104,7 +107,7 @@ def parse_bus_argument(text: str) -> list[BusTarget]:
 
     items = [item.strip() for item in text.split(",") if item.strip()]
     if not items:
-        raise UsageError("--bus: expected all, a kind (virtual, hub, vcan) or a bus spec, got ''")
+        raise UsageError("--bus: expected all, a kind (virtual, local, hub, vcan) or a bus spec, got ''")
     targets: list[BusTarget] = []
     for item in items:
         if item.lower() == "all":
@@ -122,7 +125,7 @@ def parse_bus_argument(text: str) -> list[BusTarget]:
             targets.append(BusTarget(kind, str(spec)))
         else:
             raise UsageError(
-                f"--bus: {item!r} is not all, virtual, hub, vcan or a bus spec like "
+                f"--bus: {item!r} is not all, virtual, local, hub, vcan or a bus spec like "
                 "remote:ws://127.0.0.1:PORT or socketcan:vcan0"
             )
     return list(dict.fromkeys(targets))
@@ -199,11 +202,18 @@ def _wait_for_plant(bus: Any, frame_id: int, timeout_s: float, alive: Callable[[
 
 @contextlib.contextmanager
 def _bus_of(target: BusTarget, config: Config, progress: Progress) -> Iterator[str]:
-    """The spec to run on: a fresh virtual channel, a hub started here, vcan0, or the given one."""
+    """The spec to run on: a fresh virtual channel, a private local bus or a hub started here,
+    vcan0, or the given one."""
     if target.spec is not None:
         yield target.spec
     elif target.kind == "virtual":
         yield f"virtual:rtforce-bench-{os.getpid()}-{time.monotonic_ns()}"
+    elif target.kind == "local":
+        from bus.local import PrivateBus
+
+        with PrivateBus(prefix="rtforce-bench-") as private:
+            progress(f"private local bus in {private.path}")
+            yield private.spec
     elif target.kind == "vcan":
         yield "socketcan:vcan0"
     else:

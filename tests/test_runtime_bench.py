@@ -113,7 +113,7 @@ RUN_KEYS = {"rate_hz", "bus", "cycles", "overruns", "period_error_us", "exec_us"
 def bench_output(tmp_path_factory) -> tuple[subprocess.CompletedProcess, dict, Path]:
     folder = tmp_path_factory.mktemp("bench")
     command = [
-        sys.executable, "-m", "rtforce.cli.main", "bench", "--bus", "virtual,hub", "--rate", "1000",
+        sys.executable, "-m", "rtforce.cli.main", "bench", "--bus", "virtual,local,hub", "--rate", "1000",
         "--duration", "1", "--config", str(BENCH_TOML),
         "--json", str(folder / "bench.json"), "--plot", str(folder / "bench.png"),
     ]  # fmt: skip
@@ -126,7 +126,7 @@ def bench_output(tmp_path_factory) -> tuple[subprocess.CompletedProcess, dict, P
 def test_bench_json_has_the_documented_keys(bench_output):
     result, document, folder = bench_output
     assert result.returncode in (0, 1), result.stderr
-    assert [run["bus"] for run in document["runs"]] == ["virtual", "hub"]
+    assert [run["bus"] for run in document["runs"]] == ["virtual", "local", "hub"]
     assert document["loadavg_before"] is not None and document["host"]["cpus"]
     for run in document["runs"]:
         assert set(run) >= RUN_KEYS
@@ -199,7 +199,7 @@ def test_vcan_without_vcan0_is_a_usage_error(capsys):
 
 def test_all_means_every_kind_available_here():
     kinds = [target.kind for target in parse_bus_argument("all")]
-    assert kinds == ["virtual", "hub", *(["vcan"] if vcan_available() else [])]
+    assert kinds == ["virtual", "local", "hub", *(["vcan"] if vcan_available() else [])]
     assert set(kinds) <= set(BUS_KINDS)
     assert parse_bus_argument("hub,remote:ws://127.0.0.1:5") == [
         BusTarget("hub"),

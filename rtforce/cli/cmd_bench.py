@@ -30,8 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--bus",
         default="all",
         metavar="all|KIND[,KIND]|SPEC",
-        help="all (default: virtual, hub, and vcan where vcan0 exists), virtual, hub, vcan, "
-        "or a bus spec such as remote:ws://127.0.0.1:PORT",
+        help="all (default: virtual, local, hub, and vcan where vcan0 exists), virtual, local "
+        "(a private local bus, the plant a process), hub, vcan, or a bus spec such as "
+        "remote:ws://127.0.0.1:PORT",
     )
     parser.add_argument("--json", metavar="OUT", help="write every run as JSON ('-' = stdout)")
     parser.add_argument("--plot", metavar="OUT.png", help="histograms of every run in one PNG")
