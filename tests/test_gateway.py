@@ -403,7 +403,7 @@ def test_unit_runs_unprivileged_with_real_time_limits_and_keeps_can_sockets():
     assert int(_unit_values("LimitRTPRIO")[0]) >= Config().runtime.priority
     assert set(_unit_values("AmbientCapabilities")[0].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK"}
     assert "AF_CAN" in _unit_values("RestrictAddressFamilies")[0].split()
-    for forbidden in ("PrivateNetwork", "RestrictRealtime", "MemoryDenyWriteExecute", "IPAddressDeny"):
+    for forbidden in ("PrivateNetwork", "RestrictRealtime", "MemoryDenyWriteExecute"):
         assert not _unit_values(forbidden), f"{forbidden} would break CAN sockets, SCHED_FIFO or numba"
     assert _unit_values("RestartPreventExitStatus") == ["2"] and _unit_values("KillMode") == ["mixed"]
     gateway = load_config(DEPLOY / "etc" / "gateway.toml")

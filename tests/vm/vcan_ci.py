@@ -9,6 +9,12 @@ non-zero when N == 0, when any test failed or errored, or when pytest collected 
 handed to pytest, so the (slow, emulated) VM does not import the rest of the suite;
 arguments, when given, replace that file list (e.g. a single test file).
 
+Then, in a second VM boot with systemd as PID 1 (``vcan_vm.py --init systemd``), the gateway's
+unit under a real systemd: tests/vm/gateway_systemd_check.py. It prints
+``gateway under systemd: N checks passed`` and fails when any check failed or none ran. It runs
+only with the default file list (not when arguments are given) and not under
+``RTFORCE_VM_SYSTEMD=0``.
+
 Usage: .venv/bin/python tests/vm/vcan_ci.py [PYTEST_ARGS...]
 """
 
@@ -28,6 +34,8 @@ sys.path.insert(0, str(ROOT))
 from tests.vcan_support import VCAN_CHANNEL, have_vcan  # noqa: E402
 
 VM_TIMEOUT_S = 1500  # the goal is < 5 min; this bound only keeps a hung VM from eating CI
+SYSTEMD_TIMEOUT_S = 1500
+SYSTEMD_COUNTS = re.compile(r"^systemd checks: (\d+) passed, (\d+) failed", re.MULTILINE)
 PYTEST_NO_TESTS = 5
 VCAN_USE = re.compile(r"vcan_support|mark\.vcan\b")
 
@@ -84,7 +92,37 @@ def verdict(rc: int, counts: Counts | None) -> str | None:
     return None
 
 
+def run_systemd_check() -> int:
+    """tests/vm/gateway_systemd_check.py in a VM with systemd as PID 1; 0 when every check passed."""
+    vm = [sys.executable, str(ROOT / "tests/vm/vcan_vm.py"), "--init", "systemd",
+          "--timeout", str(SYSTEMD_TIMEOUT_S), "--cwd", str(ROOT), "--",
+          sys.executable, str(ROOT / "tests/vm/gateway_systemd_check.py")]  # fmt: skip
+    print("systemd: the gateway's unit in a VM with systemd as PID 1", flush=True)
+    process = subprocess.Popen(vm, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    output = []
+    for line in process.stdout or ():
+        sys.stdout.write(line)
+        output.append(line)
+    rc = process.wait()
+    found = SYSTEMD_COUNTS.search("".join(output))
+    passed, failed = (int(found[1]), int(found[2])) if found else (0, None)
+    print(f"gateway under systemd: {passed} checks passed (VM; failed {failed if found else '?'}, rc {rc})")
+    if rc != 0 or not found or failed or not passed:
+        why = "" if found else ": no count line (the VM or the check broke)"
+        print(f"systemd: FAILED{why}", file=sys.stderr)
+        return rc or 1
+    return 0
+
+
 def main() -> int:
+    vcan_rc = run_vcan_tests()
+    if sys.argv[1:] or os.environ.get("RTFORCE_VM_SYSTEMD", "1") == "0":
+        return vcan_rc
+    systemd_rc = run_systemd_check()
+    return vcan_rc or systemd_rc
+
+
+def run_vcan_tests() -> int:
     args = sys.argv[1:] or vcan_test_files()
     if not args:
         print("vcan tests run: 0\nvcan: FAILED: no test file uses tests.vcan_support", file=sys.stderr)

@@ -1,0 +1,255 @@
+#!/usr/bin/env python3
+"""The gateway's unit under a real systemd: run inside ``tests/vm/vcan_vm.py --init systemd``.
+
+systemd is PID 1 there and systemd-networkd has brought vcan0 up from deploy/systemd-networkd.
+This script installs deploy/ as docs/deployment.md tells an installer to (the user from
+sysusers.d, the unit with can0 replaced by vcan0, /opt/rtforce/{src,venv}, /etc/rtforce), runs the
+plant emulator on vcan0 as the drive, and checks, through systemctl:
+
+1. vcan0 is up and networkd configured it;
+2. ``systemctl start``: the status file says running, as user rtforce, SCHED_FIFO granted;
+3. ``systemctl stop``: exit 0, the status file says stopped (user_stop), the last VoltageCommand
+   on the bus (the gateway's bus log and an independent candump) is 0 V in mode safe;
+4. ``systemctl kill --kill-whom=main -s SIGKILL``: systemd restarts it (Restart=on-failure):
+   NRestarts 1, a new MainPID, nothing of the killed service left in its cgroup;
+5. ``systemd-analyze security``: printed, and its exposure no higher than EXPOSURE_MAX.
+
+Prints one line per check and ``systemd checks: N passed, F failed``; exits 1 when any failed.
+VM-only departures from the shipped unit, in one drop-in: ``--allow-unsafe`` (the emulated CPU
+stalls longer than a deployment's trip thresholds allow: tests/test_gateway_service.py's
+VM_TOLERANT) and the guest's numpy/PYTHONPATH environment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+from tests.test_gateway_service import VM_TOLERANT, _certify, _logged  # noqa: E402
+
+UNIT = "rtforce-gateway.service"
+CHANNEL = "vcan0"
+RATE_HZ = 100.0
+GAINS = "0.01,0.1,50"  # the committed 100 Hz certificate's gains (tests/data/gateway_gains_100hz.json)
+RUN_S = 3.0
+START_TIMEOUT_S = 900.0  # Python, the gate re-check (cvxpy) and the law's compile, emulated
+ETC = Path("/etc/rtforce")
+STATUS = Path("/run/rtforce/status.json")
+LOGS = Path("/var/log/rtforce")
+# systemd 252's `systemd-analyze security` exposure of deploy/systemd/rtforce-gateway.service (1.9 before
+# PrivateMounts=, IPAddressDeny=, ProcSubset=, SystemCallFilter=~@privileged)
+EXPOSURE_MAX = 1.5
+ENV_FOR_SERVICE = ("NPY_DISABLE_CPU_FEATURES", "PYTHONPATH")
+
+
+class Checks:
+    def __init__(self) -> None:
+        self.passed = self.failed = 0
+
+    def check(self, name: str, ok: bool, detail: str = "") -> bool:
+        print(
+            f"systemd check: {'PASS' if ok else 'FAIL'} {name}{': ' + detail if detail else ''}", flush=True
+        )
+        self.passed += ok
+        self.failed += not ok
+        return ok
+
+
+def run(*argv: str) -> str:
+    """A command's stdout (stderr folded in); never raises on its exit status."""
+    return subprocess.run(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True).stdout
+
+
+def prop(name: str) -> str:
+    return run("systemctl", "show", "-p", name, "--value", UNIT).strip()
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, every: float = 0.5) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(every)
+    return condition()
+
+
+def read_status() -> dict:
+    try:
+        return json.loads(STATUS.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+# --- install, as docs/deployment.md says -------------------------------------------------------
+
+
+def install() -> None:
+    deploy = ROOT / "deploy"
+    shutil.copy(deploy / "sysusers.d/rtforce.conf", "/etc/sysusers.d/rtforce.conf")
+    subprocess.run(["systemd-sysusers"], check=True)
+    opt = Path("/opt/rtforce")
+    opt.mkdir(parents=True, exist_ok=True)
+    for link, target in (("src", ROOT), ("venv", Path(sys.prefix))):
+        (opt / link).unlink(missing_ok=True)
+        (opt / link).symlink_to(target)
+    unit = (deploy / "systemd" / UNIT).read_text()
+    # "replace can0 by vcan0 in the unit's BindsTo= and After=" (docs/deployment.md)
+    unit = re.sub(r"(?m)^((?:BindsTo|After)=.*)$", lambda m: m[1].replace("can0", CHANNEL), unit)
+    Path("/etc/systemd/system", UNIT).write_text(unit)
+    dropin = Path("/etc/systemd/system", f"{UNIT}.d")
+    dropin.mkdir(exist_ok=True)
+    env = "".join(f'Environment="{k}={os.environ[k]}"\n' for k in ENV_FOR_SERVICE if k in os.environ)
+    (dropin / "vm-check.conf").write_text(
+        "[Service]\nExecStart=\n"
+        "ExecStart=/opt/rtforce/venv/bin/rtforce gateway --config /etc/rtforce/gateway.toml --allow-unsafe\n"
+        + env
+    )
+    ETC.mkdir(exist_ok=True)
+    config = ETC / "gateway.toml"
+    config.write_text(
+        VM_TOLERANT.replace("[runtime]\n", "[runtime]\ncpus = [1]\npriority = 80\n")
+        + f"[loop]\nrate_hz = {RATE_HZ}\n[gateway]\n"
+        f'bus = "socketcan:{CHANNEL}"\nbitrate = 500000\nbus_wait = 30.0\ngains_file = "gains.json"\n'
+        f'log_dir = "{LOGS}"\nstatus_file = "{STATUS}"\nstatus_interval = 0.2\nrequire_rt = true\n'
+    )
+    _certify(config, GAINS, ETC / "gains.json", f"socketcan:{CHANNEL}")
+    subprocess.run(["systemctl", "daemon-reload"], check=True)
+
+
+# --- the checks ------------------------------------------------------------------------------
+
+
+def check_network(c: Checks) -> None:
+    net = Path("/sys/class/net", CHANNEL)
+    up = wait_for(lambda: net.exists() and int((net / "flags").read_text(), 16) & 1 == 1, 120)
+    kind = run("ip", "-details", "link", "show", CHANNEL)
+    c.check("networkd brought vcan0 up", up and " vcan " in kind, kind.splitlines()[0] if kind else "absent")
+    state = Path("/run/systemd/netif/links", (net / "ifindex").read_text().strip()) if net.exists() else None
+    text = state.read_text() if state and state.exists() else ""
+    c.check("networkd state of vcan0", "ADMIN_STATE=configured" in text, " ".join(text.split()[:6]))
+
+
+def check_start(c: Checks) -> bool:
+    started = subprocess.run(["systemctl", "start", UNIT], capture_output=True, text=True)
+    c.check("systemctl start", started.returncode == 0, started.stderr.strip())
+    t0 = time.monotonic()
+    running = wait_for(
+        lambda: (
+            (read_status().get("state") == "running" and read_status().get("cycles", 0) > 0)
+            or prop("ActiveState") == "failed"
+        ),
+        START_TIMEOUT_S,
+    )
+    status = read_status()
+    ok = c.check(
+        "status file says running",
+        running and status.get("state") == "running",
+        f"after {time.monotonic() - t0:.0f} s: state {status.get('state')}, cycles {status.get('cycles')}",
+    )
+    if not ok:
+        print(run("journalctl", "-b", "-u", UNIT, "--no-pager", "-n", "40"))
+        return False
+    time.sleep(RUN_S)
+    pid = prop("MainPID")
+    owner = run("ps", "-o", "user=", "-p", pid).strip()
+    c.check("runs as user rtforce", owner == "rtforce", f"MainPID {pid}, user {owner!r}")
+    c.check("status file pid is the MainPID", str(read_status().get("pid")) == pid)
+    rt = json.dumps(read_status().get("rt_setup", {}))
+    c.check("real time granted by the unit", "FIFO" in rt.upper(), rt[:200])
+    return True
+
+
+def last_command(frames: list[tuple[str, dict]]) -> dict:
+    return [s for name, s in frames if name == "VoltageCommand"][-1]
+
+
+def check_stop(c: Checks, candump_log: Path) -> None:
+    stopped = subprocess.run(["systemctl", "stop", UNIT], capture_output=True, text=True)
+    c.check("systemctl stop", stopped.returncode == 0, stopped.stderr.strip())
+    result, code = prop("Result"), prop("ExecMainStatus")
+    c.check("exit 0 on stop", result == "success" and code == "0", f"Result={result} ExecMainStatus={code}")
+    status = read_status()
+    fault = status.get("exit", {}).get("fault")
+    c.check("status file says stopped (user_stop)", status.get("state") == "stopped" and fault == "user_stop",
+            f"state {status.get('state')}, fault {fault}")  # fmt: skip
+    logged = last_command(_logged(LOGS))
+    c.check("bus log: last VoltageCommand 0 V, safe", is_safe_zero(logged), str(logged))
+    time.sleep(1.0)  # candump's own buffering
+    witnessed = last_command(_logged_candump(candump_log))
+    c.check("candump: last VoltageCommand 0 V, safe", is_safe_zero(witnessed), str(witnessed))
+
+
+def is_safe_zero(command: dict) -> bool:
+    return command["voltage_cmd"] == 0.0 and str(command["controller_mode"]) == "safe"
+
+
+def _logged_candump(path: Path) -> list[tuple[str, dict]]:
+    folder = path.parent / "candump"
+    folder.mkdir(exist_ok=True)
+    shutil.copy(path, folder / "bus.log")
+    return _logged(folder)
+
+
+def check_restart_after_sigkill(c: Checks) -> None:
+    subprocess.run(["systemctl", "start", UNIT], check=True)
+    old = prop("MainPID")
+    time.sleep(5.0)  # into its start-up checks, the controller spawned
+    killed = subprocess.run(["systemctl", "kill", "--kill-whom=main", "--signal=SIGKILL", UNIT],
+                            capture_output=True, text=True)  # fmt: skip
+    c.check("systemctl kill -s SIGKILL (main)", killed.returncode == 0, killed.stderr.strip())
+    restarted = wait_for(lambda: prop("NRestarts") == "1" and prop("MainPID") not in ("0", old), 60)
+    new = prop("MainPID")
+    c.check("restarted per Restart=on-failure", restarted and prop("ActiveState") == "active",
+            f"NRestarts {prop('NRestarts')}, MainPID {old} -> {new}")  # fmt: skip
+    group = Path("/sys/fs/cgroup", prop("ControlGroup").lstrip("/"), "cgroup.procs")
+    pids = group.read_text().split() if group.exists() else []
+    c.check("nothing of the killed service left", old not in pids, f"cgroup procs {pids}")
+    subprocess.run(["systemctl", "stop", UNIT], check=False)
+    c.check("stopped again", prop("ActiveState") == "inactive", prop("ActiveState"))
+
+
+def check_security(c: Checks) -> None:
+    report = run("systemd-analyze", "security", "--no-pager", UNIT)
+    print(report)
+    found = re.search(r"Overall exposure level for \S+: ([\d.]+)", report)
+    score = float(found[1]) if found else float("inf")
+    c.check("systemd-analyze security exposure", score <= EXPOSURE_MAX, f"{score} (at most {EXPOSURE_MAX})")
+
+
+def main() -> int:
+    c = Checks()
+    t0 = time.monotonic()
+    check_network(c)
+    install()
+    candump_log = Path("/tmp/rtforce-systemd-check/candump.log")
+    candump_log.parent.mkdir(parents=True, exist_ok=True)
+    with candump_log.open("w") as out:
+        candump = subprocess.Popen(["candump", "-L", CHANNEL], stdout=out)
+    plant = subprocess.Popen([sys.executable, "-m", "firmware_model", "--bus", f"socketcan:{CHANNEL}",
+                              "--config", str(ETC / "gateway.toml")], stdin=subprocess.DEVNULL)  # fmt: skip
+    try:
+        if check_start(c):
+            check_stop(c, candump_log)
+        check_restart_after_sigkill(c)
+    finally:
+        subprocess.run(["systemctl", "stop", UNIT], check=False)
+        for process in (plant, candump):
+            process.send_signal(signal.SIGTERM)
+            process.wait(30)
+    check_security(c)
+    print(f"systemd checks: {c.passed} passed, {c.failed} failed ({time.monotonic() - t0:.0f} s)", flush=True)
+    return 1 if c.failed or not c.passed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
