@@ -49,7 +49,7 @@ LOGS = Path("/var/log/rtforce")
 # systemd 252's `systemd-analyze security` exposure of deploy/systemd/rtforce-gateway.service (1.9 before
 # PrivateMounts=, IPAddressDeny=, ProcSubset=, SystemCallFilter=~@privileged)
 EXPOSURE_MAX = 1.5
-ENV_FOR_SERVICE = ("NPY_DISABLE_CPU_FEATURES", "PYTHONPATH")
+ENV_FOR_SERVICE = ("NPY_DISABLE_CPU_FEATURES",)
 
 
 class Checks:
@@ -95,13 +95,10 @@ def read_status() -> dict:
 
 def install() -> None:
     deploy = ROOT / "deploy"
+    Path("/etc/sysusers.d").mkdir(exist_ok=True)
     shutil.copy(deploy / "sysusers.d/rtforce.conf", "/etc/sysusers.d/rtforce.conf")
     subprocess.run(["systemd-sysusers"], check=True)
-    opt = Path("/opt/rtforce")
-    opt.mkdir(parents=True, exist_ok=True)
-    for link, target in (("src", ROOT), ("venv", Path(sys.prefix))):
-        (opt / link).unlink(missing_ok=True)
-        (opt / link).symlink_to(target)
+    install_venv(Path("/opt/rtforce"))
     unit = (deploy / "systemd" / UNIT).read_text()
     # "replace can0 by vcan0 in the unit's BindsTo= and After=" (docs/deployment.md)
     unit = re.sub(r"(?m)^((?:BindsTo|After)=.*)$", lambda m: m[1].replace("can0", CHANNEL), unit)
@@ -109,6 +106,7 @@ def install() -> None:
     dropin = Path("/etc/systemd/system", f"{UNIT}.d")
     dropin.mkdir(exist_ok=True)
     env = "".join(f'Environment="{k}={os.environ[k]}"\n' for k in ENV_FOR_SERVICE if k in os.environ)
+    env += "Environment=PYTHONPATH=/opt/rtforce/src\n"  # this checkout, whatever the venv's own install
     (dropin / "vm-check.conf").write_text(
         "[Service]\nExecStart=\n"
         "ExecStart=/opt/rtforce/venv/bin/rtforce gateway --config /etc/rtforce/gateway.toml --allow-unsafe\n"
@@ -126,6 +124,33 @@ def install() -> None:
     subprocess.run(["systemctl", "daemon-reload"], check=True)
 
 
+def install_venv(opt: Path) -> None:
+    """/opt/rtforce/{src,venv} from this checkout and its venv, readable by the service's user.
+
+    The venv's interpreter may live where the service cannot look (pyenv under /root, hidden by
+    ProtectHome= and mode 0700): bind-mount the checkout, the venv and its base interpreter under
+    /opt/rtforce and lay a venv over them, as `python -m venv` would (without its slow start).
+    """
+    version = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    for name, source in (("src", ROOT), ("deps", Path(sys.prefix)), ("python", Path(sys.base_prefix))):
+        (opt / name).mkdir(parents=True, exist_ok=True)
+        subprocess.run(["mount", "--bind", str(source), str(opt / name)], check=True)
+    venv = opt / "venv"
+    site = venv / "lib" / version / "site-packages"
+    site.mkdir(parents=True)
+    (venv / "pyvenv.cfg").write_text(
+        f"home = {opt}/python/bin\ninclude-system-site-packages = false\nversion = {sys.version.split()[0]}\n"
+    )
+    (venv / "bin").mkdir()
+    (venv / "bin" / "python3").symlink_to(opt / "python" / "bin" / "python3")
+    (venv / "bin" / "python").symlink_to("python3")
+    deps = opt / "deps" / "lib" / version / "site-packages"
+    (site / "rtforce-deps.pth").write_text(f"import site; site.addsitedir({str(deps)!r})\n")
+    script = (Path(sys.prefix) / "bin" / "rtforce").read_text().split("\n", 1)[1]
+    (venv / "bin" / "rtforce").write_text(f"#!{venv}/bin/python3\n{script}")
+    (venv / "bin" / "rtforce").chmod(0o755)
+
+
 # --- the checks ------------------------------------------------------------------------------
 
 
@@ -136,7 +161,8 @@ def check_network(c: Checks) -> None:
     c.check("networkd brought vcan0 up", up and " vcan " in kind, kind.splitlines()[0] if kind else "absent")
     state = Path("/run/systemd/netif/links", (net / "ifindex").read_text().strip()) if net.exists() else None
     text = state.read_text() if state and state.exists() else ""
-    c.check("networkd state of vcan0", "ADMIN_STATE=configured" in text, " ".join(text.split()[:6]))
+    states = " ".join(line for line in text.splitlines() if line.startswith(("ADMIN_STATE", "OPER_STATE")))
+    c.check("networkd configured vcan0", "ADMIN_STATE=configured" in text, states)
 
 
 def check_start(c: Checks) -> bool:
@@ -201,7 +227,10 @@ def _logged_candump(path: Path) -> list[tuple[str, dict]]:
 
 
 def check_restart_after_sigkill(c: Checks) -> None:
-    subprocess.run(["systemctl", "start", UNIT], check=True)
+    subprocess.run(["systemctl", "reset-failed", UNIT], check=False)  # a failed first part's start limit
+    started = subprocess.run(["systemctl", "start", UNIT], capture_output=True, text=True)
+    if not c.check("systemctl start (again)", started.returncode == 0, started.stderr.strip()):
+        return
     old = prop("MainPID")
     time.sleep(5.0)  # into its start-up checks, the controller spawned
     killed = subprocess.run(["systemctl", "kill", "--kill-whom=main", "--signal=SIGKILL", UNIT],
