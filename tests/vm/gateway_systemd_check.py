@@ -127,22 +127,22 @@ def install() -> None:
 def install_venv(opt: Path) -> None:
     """/opt/rtforce/{src,venv} from this checkout and its venv, readable by the service's user.
 
-    The venv's interpreter may live where the service cannot look (pyenv under /root, hidden by
-    ProtectHome= and mode 0700): bind-mount the checkout, the venv and its base interpreter under
-    /opt/rtforce and lay a venv over them, as `python -m venv` would (without its slow start).
+    This venv's own interpreter may live where the service cannot look (pyenv under /root, hidden
+    by ProtectHome= and mode 0700). So, as docs/deployment.md's `python3 -m venv` does, the
+    service's venv is one of the system's python3 (same minor version), and the packages are this
+    venv's, bind-mounted with the checkout under /opt/rtforce.
     """
     version = f"python{sys.version_info.major}.{sys.version_info.minor}"
-    for name, source in (("src", ROOT), ("deps", Path(sys.prefix)), ("python", Path(sys.base_prefix))):
+    system_python = Path("/usr/bin", version)
+    for name, source in (("src", ROOT), ("deps", Path(sys.prefix))):
         (opt / name).mkdir(parents=True, exist_ok=True)
         subprocess.run(["mount", "--bind", str(source), str(opt / name)], check=True)
     venv = opt / "venv"
     site = venv / "lib" / version / "site-packages"
     site.mkdir(parents=True)
-    (venv / "pyvenv.cfg").write_text(
-        f"home = {opt}/python/bin\ninclude-system-site-packages = false\nversion = {sys.version.split()[0]}\n"
-    )
+    (venv / "pyvenv.cfg").write_text(f"home = {system_python.parent}\ninclude-system-site-packages = false\n")
     (venv / "bin").mkdir()
-    (venv / "bin" / "python3").symlink_to(opt / "python" / "bin" / "python3")
+    (venv / "bin" / "python3").symlink_to(system_python)
     (venv / "bin" / "python").symlink_to("python3")
     deps = opt / "deps" / "lib" / version / "site-packages"
     (site / "rtforce-deps.pth").write_text(f"import site; site.addsitedir({str(deps)!r})\n")
@@ -173,8 +173,10 @@ def check_start(c: Checks) -> bool:
         lambda: (
             (read_status().get("state") == "running" and read_status().get("cycles", 0) > 0)
             or prop("ActiveState") == "failed"
+            or prop("NRestarts") != "0"  # it failed and systemd restarts it
         ),
         START_TIMEOUT_S,
+        every=2.0,  # each systemctl costs the emulated CPU
     )
     status = read_status()
     ok = c.check(
