@@ -50,6 +50,9 @@ LOGS = Path("/var/log/rtforce")
 # PrivateMounts=, IPAddressDeny=, ProcSubset=, SystemCallFilter=~@privileged)
 EXPOSURE_MAX = 1.5
 ENV_FOR_SERVICE = ("NPY_DISABLE_CPU_FEATURES",)
+# the drive's watchdog and the force timeout, in periods (5 s): a vCPU of the emulated guest on a
+# loaded host stalled past VM_TOLERANT's 1 s once, and the drive's watchdog stopped the controller
+STALL_PERIODS = 500
 
 
 class Checks:
@@ -115,7 +118,9 @@ def install() -> None:
     ETC.mkdir(exist_ok=True)
     config = ETC / "gateway.toml"
     config.write_text(
-        VM_TOLERANT.replace("[runtime]\n", "[runtime]\ncpus = [1]\npriority = 80\n")
+        VM_TOLERANT.replace("[runtime]\n", "[runtime]\ncpus = [1]\npriority = 80\n").replace(
+            "_periods = 100\n", f"_periods = {STALL_PERIODS}\n"
+        )
         + f"[loop]\nrate_hz = {RATE_HZ}\n[gateway]\n"
         f'bus = "socketcan:{CHANNEL}"\nbitrate = 500000\nbus_wait = 30.0\ngains_file = "gains.json"\n'
         f'log_dir = "{LOGS}"\nstatus_file = "{STATUS}"\nstatus_interval = 0.2\nrequire_rt = true\n'
@@ -202,6 +207,10 @@ def last_command(frames: list[tuple[str, dict]]) -> dict:
 
 
 def check_stop(c: Checks, candump_log: Path) -> None:
+    status = read_status()
+    c.check("still the first run before the stop", prop("NRestarts") == "0",
+            f"NRestarts {prop('NRestarts')}; status {status.get('state')}, "
+            f"fault {status.get('exit', {}).get('fault')}")  # fmt: skip
     stopped = subprocess.run(["systemctl", "stop", UNIT], capture_output=True, text=True)
     c.check("systemctl stop", stopped.returncode == 0, stopped.stderr.strip())
     result, code = prop("Result"), prop("ExecMainStatus")
@@ -229,7 +238,7 @@ def _logged_candump(path: Path) -> list[tuple[str, dict]]:
 
 
 def check_restart_after_sigkill(c: Checks) -> None:
-    subprocess.run(["systemctl", "reset-failed", UNIT], check=False)  # a failed first part's start limit
+    subprocess.run(["systemctl", "reset-failed", UNIT], capture_output=True)  # a failed start's limit
     started = subprocess.run(["systemctl", "start", UNIT], capture_output=True, text=True)
     if not c.check("systemctl start (again)", started.returncode == 0, started.stderr.strip()):
         return
