@@ -30,6 +30,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -151,8 +152,13 @@ def install_venv(opt: Path) -> None:
     (venv / "bin" / "python").symlink_to("python3")
     deps = opt / "deps" / "lib" / version / "site-packages"
     (site / "rtforce-deps.pth").write_text(f"import site; site.addsitedir({str(deps)!r})\n")
-    script = (Path(sys.prefix) / "bin" / "rtforce").read_text().split("\n", 1)[1]
-    (venv / "bin" / "rtforce").write_text(f"#!{venv}/bin/python3\n{script}")
+    # the console script as pip writes it, from this checkout's [project.scripts]
+    module, _, function = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"][
+        "rtforce"
+    ].partition(":")
+    (venv / "bin" / "rtforce").write_text(
+        f"#!{venv}/bin/python3\nimport sys\nfrom {module} import {function}\nsys.exit({function}())\n"
+    )
     (venv / "bin" / "rtforce").chmod(0o755)
 
 
@@ -251,9 +257,10 @@ def check_restart_after_sigkill(c: Checks) -> None:
     new = prop("MainPID")
     c.check("restarted per Restart=on-failure", restarted and prop("ActiveState") == "active",
             f"NRestarts {prop('NRestarts')}, MainPID {old} -> {new}")  # fmt: skip
-    group = Path("/sys/fs/cgroup", prop("ControlGroup").lstrip("/"), "cgroup.procs")
-    pids = group.read_text().split() if group.exists() else []
-    c.check("nothing of the killed service left", old not in pids, f"cgroup procs {pids}")
+    cgroup = prop("ControlGroup")
+    group = Path("/sys/fs/cgroup", cgroup.lstrip("/"), "cgroup.procs")
+    pids = group.read_text().split() if cgroup and group.exists() else []
+    c.check("nothing of the killed service left", bool(pids) and old not in pids, f"{cgroup}: procs {pids}")
     subprocess.run(["systemctl", "stop", UNIT], check=False)
     c.check("stopped again", prop("ActiveState") == "inactive", prop("ActiveState"))
 
