@@ -157,7 +157,8 @@ def install_venv(opt: Path) -> None:
         "rtforce"
     ].partition(":")
     (venv / "bin" / "rtforce").write_text(
-        f"#!{venv}/bin/python3\nimport sys\nfrom {module} import {function}\nsys.exit({function}())\n"
+        f"#!{venv}/bin/python3\nimport sys\nfrom {module} import {function}\n"
+        f"if __name__ == '__main__':\n    sys.exit({function}())\n"  # spawned children import it
     )
     (venv / "bin" / "rtforce").chmod(0o755)
 
