@@ -197,7 +197,9 @@ def test_the_gateway_runs_the_gains_it_recalls_for_the_spring_it_measures(tmp_pa
             deadline = time.monotonic() + 300.0
             while gateway.poll() is None and time.monotonic() < deadline:
                 status = _status(status_file)
-                if status and (status.get("telemetry") or {}).get("damper") == 80.0:
+                recalled = status and (status.get("telemetry") or {}).get("damper") == 80.0
+                # at a window's start the force is at rest and the estimate waits to be confirmed
+                if recalled and (status.get("estimate") or {}).get("trusted") == 1:
                     break
                 time.sleep(0.2)
         finally:

@@ -12,8 +12,9 @@ from rtforce.core.config import load_config
 from rtforce.gain_memory import load_memory, save_memory
 from tests.hil_support import WIRE_TOML, read_report, rtforce
 
-# the plant's spring is 3000 N/rad, the controller's prior 1000: the first window re-tunes
-STIFFER = WIRE_TOML + "[plant]\nk_env = 3000.0\n[model]\nk_env = 1000.0\n"
+# the plant's spring is 3000 N/rad, the controller's prior 1000: the first window re-tunes (no
+# online refinement after it: these runs are about what the memory holds and recalls)
+STIFFER = WIRE_TOML + "[plant]\nk_env = 3000.0\n[model]\nk_env = 1000.0\n[adapt]\nrefine_windows = 0\n"
 
 
 def _kinds(events: list[dict]) -> list[str]:

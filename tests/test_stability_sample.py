@@ -1,8 +1,9 @@
 """Zero false accepts over a fixed sample of 10,000 candidates from the PSO box, plus its corners and edges.
 
 Every candidate goes through the gate as the tuner's ``screen`` sends it: the eigenvalue pre-filter
-rejects the ones with spectral radius >= rho at once, the certificate decides the others. About
-two minutes on 2 shared cores (measured 117 s under load), hence ``slow``; CI still runs it.
+rejects the ones with spectral radius >= rho at once, the certificate decides the others, on every
+core (``verdict_stream``, as ``check-gains --csv`` runs them). Minutes of cvxpy, hence ``slow``; CI
+still runs it.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import pytest
 
 from rtforce.core.config import Config
 from rtforce.stability import StabilityGate
+from rtforce.stability.screen_parallel import verdict_stream
 
 BOX = np.array([[0.01, 20.0], [0.01, 20.0], [1.0, 700.0]])
 
@@ -36,8 +38,9 @@ def _sample(n: int = 10_000, seed: int = 20240) -> np.ndarray:
 def test_no_false_accepts_over_ten_thousand_candidates():
     gate = StabilityGate(Config())
     candidates = _sample()
-    verdicts = [gate.check(*row, cross_check=False) for row in candidates]  # what screen() does
-    accepted = np.array([v.accepted for v in verdicts])
+    rows = [(*row, None) for row in candidates]  # gate.check(*row, cross_check=False) per row, as screen()
+    verdicts = list(verdict_stream(rows, Config(), cross_check=False))
+    accepted = np.array([v["accepted"] for v in verdicts])
     radius = np.array([np.max(np.abs(np.linalg.eigvals(gate.loop(*row).a))) for row in candidates])
     false_accepts = candidates[accepted & (radius >= 1.0)]
     assert len(false_accepts) == 0, false_accepts
@@ -47,6 +50,6 @@ def test_no_false_accepts_over_ten_thousand_candidates():
     # that decays faster than rho gets its certificate (then it is judged on its modulus margin)
     assert np.count_nonzero(radius >= 1.0) > 400
     fast = radius < gate.rho
-    uncertified = [v for v, f in zip(verdicts, fast, strict=True) if f and "no certificate" in v.reason]
+    uncertified = [v for v, f in zip(verdicts, fast, strict=True) if f and "no certificate" in v["reason"]]
     assert len(uncertified) <= 0.005 * np.count_nonzero(fast), uncertified[:3]
     assert 0.85 < accepted.mean() < 0.95
