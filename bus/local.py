@@ -208,6 +208,9 @@ def decode_frame(packet: bytes, channel: str | None = None) -> can.Message:
     )
 
 
+_SELECT_FD_LIMIT: Final = 1024  # FD_SETSIZE: select() takes no descriptor beyond it
+
+
 class LocalBus(can.BusABC):
     """One node of the private local bus in the run directory ``channel``.
 
@@ -375,11 +378,23 @@ class LocalBus(can.BusABC):
             msg = self._read_ready()
             if msg is not None:
                 return msg, False
-            left = -1.0 if deadline is None else max(0.0, deadline - time.monotonic())
-            events = self._epoll.poll(left)
-            if not events and deadline is not None:
+            if deadline is None:
+                events = self._epoll.poll(-1)
+            elif not self._wait_readable(max(0.0, deadline - time.monotonic())):
                 return None, False
+            else:
+                events = self._epoll.poll(0)
             self._ready = [fd for fd, _ in events]
+
+    def _wait_readable(self, seconds: float) -> bool:
+        """Wait up to ``seconds`` for a frame or a node. epoll's timeout is in milliseconds,
+        rounded up, so a loop that sleeps until shortly before its deadline would wake up to a
+        millisecond late; select's is in microseconds, and the epoll descriptor is readable
+        exactly when one of the sockets it watches is."""
+        fd = self._epoll.fileno()
+        if fd >= _SELECT_FD_LIMIT:
+            return bool(self._epoll.poll(seconds))
+        return bool(select.select([fd], [], [], seconds)[0])
 
     def _read_ready(self) -> can.Message | None:
         """A frame from a socket the last poll found readable, or None when they are all read."""

@@ -416,3 +416,16 @@ def test_send_in_one_thread_while_a_notifier_receives_in_another(run_dir: Path) 
             notifier.stop()
             for joiner in joiners:
                 joiner.shutdown()
+
+
+def test_a_short_timeout_ends_on_time_not_on_the_next_millisecond(run_dir):
+    """A real-time loop waits on the bus until shortly before its deadline: a 300 us wait must
+    end after about 300 us (epoll alone rounds it up to a whole millisecond)."""
+    waits = []
+    with LocalBus(channel=str(run_dir)) as bus:
+        for _ in range(60):
+            start = time.monotonic_ns()
+            assert bus.recv(timeout=0.0003) is None
+            waits.append(time.monotonic_ns() - start)
+    median_us = sorted(waits)[len(waits) // 2] / 1e3
+    assert 300 <= median_us < 900, f"median wait {median_us:.0f} us for a 300 us timeout"
