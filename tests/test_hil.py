@@ -156,14 +156,16 @@ def _host_stalls_ms(report: dict, min_ms: float) -> list[float]:
 
 @pytest.mark.slow
 def test_realtime_run_uses_separate_processes_and_tracks_like_the_simulator(tmp_path):
-    """1 kHz real time over the hub (vcan: see test_vcan_system, at a low rate for the VM). The
-    tracking is compared on a run neither node's host stalled in (5 ms or more): a stall holds
-    0 V for its length and the force lags, which no tolerance of the loop's own should absorb."""
+    """1 kHz real time over the default bus (the private local bus here; vcan: see
+    test_vcan_system, at a low rate for the VM). The tracking is compared on a run neither node's
+    host stalled in (5 ms or more): a stall holds 0 V for its length and the force lags, which no
+    tolerance of the loop's own should absorb. (The opt-in hub's round trip is longer than a
+    period: nearly every command is latched a tick late there, docs/safety.md.)"""
     expected = simulate(build_system(Config()), PAPER_GAINS, 4.0)["metrics"]
 
     def attempt(i: int) -> dict | StallSeen:
         out = tmp_path / f"rt{i}"
-        result = rtforce("hil", "--bus", "hub", "--duration", "4", "--gains", PAPER, "--report", str(out))
+        result = rtforce("hil", "--duration", "4", "--gains", PAPER, "--report", str(out))
         report = read_report(out)
         pids = {pid for pid in report["processes"].values() if pid}
         assert len(pids) >= 3 and os.getpid() not in pids
