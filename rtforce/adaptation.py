@@ -311,6 +311,11 @@ class Adapter:
         }
         return [event, *self._resolve(t, k_estimate, k_std, recall=False)]
 
+    def retune_for(self, t: float, k: float, k_std: float = math.nan) -> list[dict[str, Any]]:
+        """Re-tune for the estimate ``k`` (N/rad) without recalling: the events (``retuned`` or
+        ``retune_refused``); certified gains go into :attr:`pending` and the memory."""
+        return self._resolve(t, k, k_std, recall=False)
+
     def _resolve(self, t: float, k: float, k_std: float, *, recall: bool) -> list[dict[str, Any]]:
         """Recall or re-tune for the estimate ``k``; sets :attr:`pending` when gains were found.
         A refinement under way stops (its environment is gone)."""

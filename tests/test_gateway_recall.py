@@ -45,9 +45,15 @@ class _Link:
         self.sent.append(message)
 
 
+def _at_once(work) -> object:
+    """Run a re-tune at once (the service runs it on a thread): the tests stay deterministic."""
+    work()
+    return lambda: False
+
+
 def _planner(memory: GainMemory | None) -> tuple[WindowPlanner, _Link]:
     link = _Link()
-    planner = WindowPlanner(Config(), FILE_GAINS, link, memory)
+    planner = WindowPlanner(Config(), FILE_GAINS, link, memory, start_work=_at_once)
     planner.fill()
     return planner, link
 
@@ -99,7 +105,7 @@ def test_a_stiffer_spring_recalls_its_certified_gains_from_the_next_window_plann
     assert sent.impedance == WindowPlanner(Config(), STIFF, _Link()).impedance  # coefficients of its gains
 
 
-def test_a_return_recalls_the_entry_of_that_environment_and_an_unknown_one_keeps_the_gains():
+def test_a_return_recalls_the_entry_of_that_environment_and_one_beyond_the_envelope_keeps_the_gains():
     memory = GainMemory()
     memory.remember(_entry(STIFF, 2625.0, 3375.0, 3000.0))
     memory.remember(_entry(SOFT, 750.0, 1250.0, 1000.0))
@@ -109,9 +115,32 @@ def test_a_return_recalls_the_entry_of_that_environment_and_an_unknown_one_keeps
     # in SOFT's certified interval (the file's gains are certified at the prior point only)
     assert gains[:6] == [FILE_GAINS, FILE_GAINS, SOFT, SOFT, STIFF, STIFF]
     assert gains[6:8] == [STIFF, STIFF]  # 8000 N/rad: no entry covers it, the running gains stay
+    refused = [e for e in planner.events if e["kind"] == "retune_refused"]
+    assert refused and all(e["k_estimate"] == 8000.0 for e in refused)  # beyond the envelope
     assert gains[8] == SOFT  # back to 1000: recalled
     applied = [e["window"] for e in planner.events if e["kind"] == "gains_applied"]
     assert applied == [3, 5, 9]
+
+
+@pytest.mark.slow
+def test_a_spring_no_entry_covers_is_re_tuned_certified_and_remembered():
+    """An empty memory, the spring 3000 N/rad: the planner re-tunes for the estimate (the PSO at
+    3000, the interval certificate around it), as ``hil --adapt`` does, and runs the new gains."""
+    memory = GainMemory()
+    planner, link = _planner(memory)
+    gains = _run_windows(planner, link, [3000.0, 3000.0, 3000.0])
+    kinds = [e["kind"] for e in planner.events]
+    assert kinds == ["change_detected", "retuned", "gains_applied"]
+    retuned = planner.events[1]
+    assert (
+        retuned["k_estimate"] == pytest.approx(3000.0)
+        and retuned["interval"][0] < 3000.0 < retuned["interval"][1]
+    )
+    # windows 1 and 2 were queued with the file's gains; 3 is planned after window 1 measured 3000
+    assert gains[:2] == [FILE_GAINS] * 2 and gains[2] == tuple(retuned["gains"]) != FILE_GAINS
+    assert planner.events[2]["window"] == 3
+    entry = memory.recall(3000.0)
+    assert entry is not None and entry.certificate["accepted"] is True and entry.gains == gains[2]
 
 
 def test_the_status_keeps_only_the_most_recent_events():
