@@ -142,6 +142,12 @@ if [ "$vcan_vm_init" = systemd ]; then  # systemd as PID 1 on the overlay; its j
     # overlay at boot (a whiteout per file over 9p: minutes)
     mount -t tmpfs -o mode=1777 tmpfs $R/tmp && mount -t tmpfs -o mode=1777 tmpfs $R/var/tmp \
         || die "cannot mount /tmp and /var/tmp"
+    case "$CWD" in  # a checkout under them (a CI clone in /tmp) stays visible, writable as the rest
+        /tmp/* | /var/tmp/*)
+            mkdir -p "$R$CWD" /rw/cwd/upper /rw/cwd/work && mount -t overlay \
+                -o "lowerdir=/host$CWD,upperdir=/rw/cwd/upper,workdir=/rw/cwd/work" overlay "$R$CWD" \
+                || die "cannot mount the checkout $CWD" ;;
+    esac
     mount_shares
     cp -a /out/overlay/. $R/ || die "cannot copy the systemd files into the overlay"
     # a host that is a container: systemd would believe it runs in one (no kernel command line,
@@ -512,7 +518,7 @@ def write_job(out: Path, args: argparse.Namespace) -> None:
     lines = [f"export {k}={shlex.quote(v)}" for k, v in guest_env(args.env).items()]
     lines += [f"cd -- {shlex.quote(str(args.cwd))} || exit 126", f"exec {shlex.join(args.cmd)}"]
     (out / "job.sh").write_text("\n".join(lines) + "\n")
-    (out / "vm.env").write_text(f"VCAN={shlex.quote(args.vcan)}\n")
+    (out / "vm.env").write_text(f"VCAN={shlex.quote(args.vcan)}\nCWD={shlex.quote(str(args.cwd))}\n")
     (out / "shares").write_text("".join(f"share{i} {d}\n" for i, d in enumerate(args.share)))
 
 
