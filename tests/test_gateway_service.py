@@ -93,7 +93,11 @@ VM_TOLERANT = (
 
 def _config(folder: Path, spec: str, rate: float, supervisor: bool) -> Path:
     frames_per_s = 2 * rate + 40  # command + force each cycle, heartbeats and drive status
-    max_bytes = max(1024, int(frames_per_s * 45 * RUN_S / 6))  # ~45 bytes a candump line: rotates
+    # ~45 bytes a candump line. The run rotates (the plant talks from the gateway's checks on), and
+    # the LOG_COUNT files kept still reach back past the controller's last commands: the plant
+    # goes on talking until the service has stopped, seconds later in the emulated VM
+    seconds_per_file = RUN_S / 2 if spec.startswith("remote:") else 2 * RUN_S
+    max_bytes = max(1024, int(frames_per_s * 45 * seconds_per_file))
     path = folder / "gateway.toml"
     path.write_text(
         ("" if spec.startswith("remote:") else VM_TOLERANT) + f"[loop]\nrate_hz = {rate}\n[gateway]\n"
