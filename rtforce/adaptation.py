@@ -311,6 +311,12 @@ class Adapter:
         }
         return [event, *self._resolve(t, k_estimate, k_std, recall=False)]
 
+    def entry_around(self, gains: Gains, k: float, source: str) -> MemoryEntry | None:
+        """``gains`` certified over the widest interval tried around ``k`` (N/rad), as a memory
+        entry (not remembered); None when every interval is refused."""
+        verdict = self._certified_around(gains, k, math.nan)
+        return None if verdict is None else MemoryEntry.from_verdict(verdict, k, math.inf, source=source)
+
     def retune_for(self, t: float, k: float, k_std: float = math.nan) -> list[dict[str, Any]]:
         """Re-tune for the estimate ``k`` (N/rad) without recalling: the events (``retuned`` or
         ``retune_refused``); certified gains go into :attr:`pending` and the memory."""

@@ -87,12 +87,18 @@ def test_a_stiffer_spring_recalls_its_certified_gains_from_the_next_window_plann
     memory.remember(_entry(STIFF, 2625.0, 3375.0, 3000.0))
     planner, link = _planner(memory)
     gains = _run_windows(planner, link, [1000.0, 3000.0, 3000.0, 3000.0])
-    # windows 1 and 2 were queued with the file's gains; 3 was planned after window 1 (1000: no
-    # entry, the file's gains stay); 4, planned after window 2 measured 3000, runs the entry's
+    # windows 1 and 2 were queued with the file's gains; 3 was planned after window 1 (1000: inside
+    # the interval they are certified over); 4, planned after window 2 measured 3000, runs the entry's
     assert gains == [FILE_GAINS, FILE_GAINS, FILE_GAINS, STIFF, STIFF, STIFF]
-    assert [e["kind"] for e in planner.events] == ["change_detected", "recalled", "gains_applied"]
-    detected, recalled, applied = planner.events
-    assert detected["window"] == 2 and detected["k_estimate"] == 3000.0 and detected["interval"] is None
+    kinds = [e["kind"] for e in planner.events]
+    assert kinds == ["certified", "change_detected", "recalled", "gains_applied"]
+    certified, detected, recalled, applied = planner.events
+    assert (
+        certified["gains"] == list(FILE_GAINS)
+        and certified["interval"][0] < 1000.0 < certified["interval"][1]
+    )
+    assert detected["window"] == 2 and detected["k_estimate"] == 3000.0
+    assert detected["interval"] == certified["interval"]
     assert recalled["gains"] == list(STIFF) and recalled["interval"] == [2625.0, 3375.0]
     assert applied == {
         "window": 4,
@@ -112,14 +118,14 @@ def test_a_return_recalls_the_entry_of_that_environment_and_one_beyond_the_envel
     planner, link = _planner(memory)
     gains = _run_windows(planner, link, [1000.0, 1000.0, 3000.0, 3000.0, 8000.0, 8000.0, 1000.0])
     # each window's estimate chooses the gains of the window planned after it, two ahead; 1000 is
-    # in SOFT's certified interval (the file's gains are certified at the prior point only)
-    assert gains[:6] == [FILE_GAINS, FILE_GAINS, SOFT, SOFT, STIFF, STIFF]
+    # inside the interval the file's gains are certified over, so they stay until 3000
+    assert gains[:6] == [FILE_GAINS, FILE_GAINS, FILE_GAINS, FILE_GAINS, STIFF, STIFF]
     assert gains[6:8] == [STIFF, STIFF]  # 8000 N/rad: no entry covers it, the running gains stay
     refused = [e for e in planner.events if e["kind"] == "retune_refused"]
     assert refused and all(e["k_estimate"] == 8000.0 for e in refused)  # beyond the envelope
-    assert gains[8] == SOFT  # back to 1000: recalled
+    assert gains[8] == SOFT  # back to 1000, which STIFF does not cover: SOFT's entry is recalled
     applied = [e["window"] for e in planner.events if e["kind"] == "gains_applied"]
-    assert applied == [3, 5, 9]
+    assert applied == [5, 9]
 
 
 @pytest.mark.slow
@@ -130,15 +136,15 @@ def test_a_spring_no_entry_covers_is_re_tuned_certified_and_remembered():
     planner, link = _planner(memory)
     gains = _run_windows(planner, link, [3000.0, 3000.0, 3000.0])
     kinds = [e["kind"] for e in planner.events]
-    assert kinds == ["change_detected", "retuned", "gains_applied"]
-    retuned = planner.events[1]
+    assert kinds == ["certified", "change_detected", "retuned", "gains_applied"]
+    retuned = planner.events[2]
     assert (
         retuned["k_estimate"] == pytest.approx(3000.0)
         and retuned["interval"][0] < 3000.0 < retuned["interval"][1]
     )
     # windows 1 and 2 were queued with the file's gains; 3 is planned after window 1 measured 3000
     assert gains[:2] == [FILE_GAINS] * 2 and gains[2] == tuple(retuned["gains"]) != FILE_GAINS
-    assert planner.events[2]["window"] == 3
+    assert planner.events[3]["window"] == 3
     entry = memory.recall(3000.0)
     assert entry is not None and entry.certificate["accepted"] is True and entry.gains == gains[2]
 
@@ -157,8 +163,10 @@ def test_an_estimate_inside_the_running_interval_changes_nothing():
     memory = GainMemory()
     memory.remember(_entry(SOFT, 750.0, 1250.0, 1000.0))
     planner, link = _planner(memory)
-    _run_windows(planner, link, [1000.0, 1100.0, 900.0, 1200.0])
-    assert [e["kind"] for e in planner.events] == ["change_detected", "recalled", "gains_applied"]
+    lo, hi = planner.running.k_lo, planner.running.k_hi  # the file's gains, certified around 1000
+    _run_windows(planner, link, [1000.0, (lo + 1000.0) / 2, (hi + 1000.0) / 2, 1000.0])
+    assert [e["kind"] for e in planner.events] == ["certified"]
+    assert [segment.gains for segment in link.sent] == [FILE_GAINS] * 6
 
 
 # --- end to end: the gateway service against the plant emulator, over the hub ------------------
@@ -202,10 +210,16 @@ def _status(path: Path) -> dict | None:
         return None
 
 
-@pytest.mark.slow
-def test_the_gateway_runs_the_gains_it_recalls_for_the_spring_it_measures(tmp_path):
-    """The spring is 3000 N/rad, the prior 1000; the gains file holds B = 50 (certified at the
-    prior), the memory B = 80 certified over [2500, 3500]: the loop ends up running B = 80."""
+def _after_certified(events: list[dict]) -> list[dict]:
+    """The events after the start's ``certified`` (the gains file's gains over an interval around
+    the prior, when the gate certifies one at this loop rate)."""
+    return events[1:] if events and events[0]["kind"] == "certified" else events
+
+
+def _run_gateway(tmp_path: Path, memory_entry: str | None, done) -> tuple[dict, str, str]:
+    """The gateway (gains file B = 50, certified at the prior 1000) against the plant emulator on a
+    3000 N/rad spring, its memory holding ``memory_entry`` (gains certified over [2500, 3500]) or
+    nothing, until ``done(status)``; (the last status, stdout, stderr)."""
     from bus.hub import Hub
 
     with Hub(fifo_priority=85) as hub:
@@ -214,7 +228,10 @@ def test_the_gateway_runs_the_gains_it_recalls_for_the_spring_it_measures(tmp_pa
         certified = _cli("certify", "--gains", "0.01,0.1,50", "--config", str(config), "--out",
                          str(tmp_path / "gains.json"))  # fmt: skip
         assert certified.returncode == 0, certified.stderr
-        _memory_for(config, "0.01,0.1,80", 2500.0, 3500.0, tmp_path / "memory.json")
+        if memory_entry is None:
+            save_memory(GainMemory(), tmp_path / "memory.json")
+        else:
+            _memory_for(config, memory_entry, 2500.0, 3500.0, tmp_path / "memory.json")
         plant = subprocess.Popen([sys.executable, "-m", "firmware_model", "--bus", hub.spec, "--config",
                                   str(config)], stdin=subprocess.DEVNULL)  # fmt: skip
         gateway = subprocess.Popen(
@@ -226,9 +243,8 @@ def test_the_gateway_runs_the_gains_it_recalls_for_the_spring_it_measures(tmp_pa
             deadline = time.monotonic() + 300.0
             while gateway.poll() is None and time.monotonic() < deadline:
                 status = _status(status_file)
-                recalled = status and (status.get("telemetry") or {}).get("damper") == 80.0
                 # at a window's start the force is at rest and the estimate waits to be confirmed
-                if recalled and (status.get("estimate") or {}).get("trusted") == 1:
+                if status and done(status) and (status.get("estimate") or {}).get("trusted") == 1:
                     break
                 time.sleep(0.2)
         finally:
@@ -239,12 +255,20 @@ def test_the_gateway_runs_the_gains_it_recalls_for_the_spring_it_measures(tmp_pa
         out, err = gateway.communicate()
     assert status is not None, err
     if status["state"] != "running":  # a stall of this shared host may stop it first: say so
-        pytest.fail(f"the gateway stopped before the recall: {status.get('exit')}; {err[-2000:]}")
+        pytest.fail(f"the gateway stopped before the change: {status.get('exit')}; {err[-2000:]}")
+    assert status["estimate"]["k_env"] == pytest.approx(3000.0, rel=0.01)
+    return status, out, err
+
+
+@pytest.mark.slow
+def test_the_gateway_runs_the_gains_it_recalls_for_the_spring_it_measures(tmp_path):
+    """The memory holds B = 80 certified over [2500, 3500]: the loop ends up running B = 80."""
+    status, out, _ = _run_gateway(
+        tmp_path, "0.01,0.1,80", lambda status: (status.get("telemetry") or {}).get("damper") == 80.0
+    )
     assert "gain memory: " in out and "entries certified over [2500, 3500]" in out
     supervisor = status["supervisor"]
-    assert [e["kind"] for e in supervisor["events"]] == ["change_detected", "recalled", "gains_applied"]
-    assert supervisor["events"][1]["k_estimate"] == pytest.approx(3000.0, rel=0.01)
+    events = _after_certified(supervisor["events"])
+    assert [e["kind"] for e in events] == ["change_detected", "recalled", "gains_applied"]
+    assert events[1]["k_estimate"] == pytest.approx(3000.0, rel=0.01)
     assert supervisor["gains"] == [0.01, 0.1, 80.0] and status["telemetry"]["damper"] == 80.0
-    assert status["estimate"]["trusted"] == 1 and status["estimate"]["k_env"] == pytest.approx(
-        3000.0, rel=0.01
-    )

@@ -8,7 +8,8 @@ loop never holds between them, and scores each whole window with the tracking me
 With a gain memory (``[gateway] gain_memory``) the planner recalls: after each window it takes the
 window's stiffness estimate (:func:`rtforce.adaptation.window_estimate`, as the adapter of
 ``rtforce hil --adapt`` does); when the running gains are not certified over an interval that
-contains it (the gains file's gains are certified at the prior ``[model] k_env`` only) and a memory
+contains it (the gains file's gains: the interval certified around the prior ``[model] k_env`` at
+start, ``certified``) and a memory
 entry is (:meth:`GainMemory.recall`), that entry's gains go into the next window planned
 (``change_detected``, ``recalled``, then ``gains_applied`` with the window they start). When no
 entry covers it, it re-tunes as ``rtforce hil --adapt`` does (:meth:`Adapter.retune_for`: the
@@ -67,7 +68,7 @@ class WindowPlanner:
         self.tag = 0
         self.pending = 0
         self.memory = memory
-        self.running: MemoryEntry | None = None  # the entry whose gains run; None: the gains file's
+        self.running: MemoryEntry | None = None  # the entry whose gains run (certified interval)
         self._recalled: MemoryEntry | None = None  # recalled, for the next window planned
         self.events: list[dict[str, Any]] = []
         self._start_work = start_work
@@ -77,6 +78,7 @@ class WindowPlanner:
         self.summary: dict[str, Any] = {"windows": 0, "window_s": config.reference.window}
         if memory is not None:
             self.summary.update(gains=list(self.gains), events=self.events)
+            self._certify_file_gains()
 
     def _use_gains(self, gains: tuple[float, float, float]) -> None:
         from rtforce.laws import impedance_coefficients
@@ -137,8 +139,6 @@ class WindowPlanner:
         entry = self.memory.recall(k_estimate) if self.memory is not None else None
         if entry is not None and entry == self._recalled:
             return
-        if entry is None and self.running is None and self._near_prior(k_estimate):
-            return  # the file's gains, near the spring they were certified for
         t = (result.start_sample + len(result.force)) * self.config.loop.ts
         base = {"t": t, "window": result.segment.tag, "k_estimate": k_estimate}
         interval = None if self.running is None else [self.running.k_lo, self.running.k_hi]
@@ -152,13 +152,17 @@ class WindowPlanner:
             self._recalled = entry
         del self.events[:-EVENTS_KEPT]
 
-    def _near_prior(self, k_estimate: float) -> bool:
-        """Within the adapter's interval half-width of the prior ``[model] k_env``, where the gains
-        file's gains were certified: no re-tune for them there (a memory entry may still be recalled)."""
-        from rtforce.adaptive_run import adaptation_settings
-
-        prior = self.config.model.k_env
-        return abs(k_estimate - prior) <= adaptation_settings(self.config).interval_width * prior
+    def _certify_file_gains(self) -> None:
+        """The gains file's gains certified over an interval around the prior ``[model] k_env``
+        (the adapter's widths, halved while refused), as ``Adapter.begin`` certifies ``[gains]
+        initial``: they run only where an interval certificate holds. None certified: any estimate
+        then recalls or re-tunes."""
+        self._tuner = self._build_tuner()
+        entry = self._tuner.entry_around(self.gains, self.config.model.k_env, source="gains file")
+        if entry is not None:
+            self.running = entry
+            self.events.append({"window": 0, "kind": "certified", "gains": list(entry.gains),
+                                "interval": [entry.k_lo, entry.k_hi]})  # fmt: skip
 
     def _start_retune(self, t: float, k_estimate: float, k_std: float, window: int) -> None:
         """Re-tune for ``k_estimate`` (N/rad) on :attr:`_start_work`; no recall or re-tune meanwhile."""
