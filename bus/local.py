@@ -15,6 +15,11 @@ A peer that does not read loses frames once about 2,700 wait for it (counted in
 :attr:`LocalBus.dropped`) instead of blocking the sender, as a SocketCAN reader whose
 receive buffer overflows.
 
+Every frame is stamped by the kernel when it is queued to the reader (``SO_TIMESTAMPNS``,
+as SocketCAN does), so its timestamp is its send time however late it is read. A node that
+only listens (a bus logger) can therefore read in batches (``batch_ms``): it is not woken by
+each frame, and the loop's nodes are not preempted by it twice a cycle.
+
 Python::
 
     with PrivateBus() as private:              # a fresh 0700 run directory
@@ -72,6 +77,10 @@ _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = (1 << bit for bit in range(6))
 _MAX_PACKET: Final = _HEADER.size + 64
 _SEND_FLAGS: Final = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _PEERCRED: Final = struct.Struct("3i")  # pid, uid, gid
+_SO_TIMESTAMPNS: Final = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC: Final = struct.Struct("qq")  # struct timespec: seconds, nanoseconds
+_ANCILLARY: Final = socket.CMSG_SPACE(_TIMESPEC.size)
+_BATCH_MAX_MS: Final = 1000.0
 #: Bytes queued towards one peer (the kernel doubles it): about 2,700 frames, over a
 #: second of a 1 kHz loop, before a peer that does not read loses any.
 _SEND_BUFFER: Final = 1 << 20
@@ -175,6 +184,15 @@ def _peer_uid(sock: socket.socket) -> int:
     return uid
 
 
+def _kernel_timestamp(ancillary: list[tuple[int, int, bytes]]) -> float | None:
+    """The SCM_TIMESTAMPNS time (s since the epoch) of a received frame; None without one."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            seconds, nanoseconds = _TIMESPEC.unpack_from(data)
+            return seconds + nanoseconds * 1e-9
+    return None
+
+
 def encode_frame(msg: can.Message) -> bytes:
     """The bytes of ``msg`` on the local bus (6-byte header, then the data)."""
     flags = (
@@ -188,11 +206,12 @@ def encode_frame(msg: can.Message) -> bytes:
     return _HEADER.pack(msg.arbitration_id, flags, msg.dlc) + bytes(msg.data)
 
 
-def decode_frame(packet: bytes, channel: str | None = None) -> can.Message:
-    """The message carried by ``packet`` (see :func:`encode_frame`), stamped now."""
+def decode_frame(packet: bytes, channel: str | None = None, timestamp: float | None = None) -> can.Message:
+    """The message carried by ``packet`` (see :func:`encode_frame`), stamped ``timestamp``
+    (seconds since the epoch; default now)."""
     arbitration_id, flags, dlc = _HEADER.unpack_from(packet)
     return can.Message(
-        timestamp=time.time(),
+        timestamp=time.time() if timestamp is None else timestamp,
         arbitration_id=arbitration_id,
         is_extended_id=bool(flags & _EXTENDED),
         is_remote_frame=bool(flags & _REMOTE),
@@ -216,6 +235,10 @@ class LocalBus(can.BusABC):
 
     :param channel: the run directory (absolute path) or a NAME, see :func:`local_channel_path`.
     :param receive_own_messages: also receive the frames this node sends.
+    :param batch_ms: for a node that only listens: a receive that finds no frame waiting
+        sleeps up to this long before it looks again, instead of being woken by the next
+        frame (0: woken by each frame, as a loop's node must be). Timestamps stay the
+        frames' send times.
     Other keyword arguments (``bitrate``, ``fd``, ...) are accepted and ignored: the bus
     has no bit timing and carries CAN FD frames as they are.
     """
@@ -225,8 +248,12 @@ class LocalBus(can.BusABC):
         channel: str,
         can_filters: can.typechecking.CanFilters | None = None,
         receive_own_messages: bool = False,
+        batch_ms: float = 0.0,
         **kwargs: Any,
     ) -> None:
+        if not 0.0 <= float(batch_ms) <= _BATCH_MAX_MS:
+            raise can.CanInitializationError(f"batch_ms must be within 0-{_BATCH_MAX_MS:g}, got {batch_ms!r}")
+        self._batch_s = float(batch_ms) / 1e3
         self._directory = local_channel_path(str(channel))
         check_private_directory(self._directory)
         self.channel = str(channel)
@@ -307,6 +334,7 @@ class LocalBus(can.BusABC):
             return
         sock.setblocking(False)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SEND_BUFFER)
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)  # the sender's kernel stamps each frame
         with self._peers_lock:
             self._peers[sock.fileno()] = sock
             self._epoll.register(sock.fileno(), select.EPOLLIN)
@@ -378,13 +406,26 @@ class LocalBus(can.BusABC):
             msg = self._read_ready()
             if msg is not None:
                 return msg, False
-            if deadline is None:
+            if self._batch_s:
+                events = self._epoll.poll(0)  # the frames of this batch first, then a sleep
+                if not events:
+                    self._sleep_for_batch(deadline)
+                    events = self._epoll.poll(0)
+                if not events and deadline is not None and time.monotonic() >= deadline:
+                    return None, False
+            elif deadline is None:
                 events = self._epoll.poll(-1)
             elif not self._wait_readable(max(0.0, deadline - time.monotonic())):
                 return None, False
             else:
                 events = self._epoll.poll(0)
             self._ready = [fd for fd, _ in events]
+
+    def _sleep_for_batch(self, deadline: float | None) -> None:
+        """Sleep ``batch_ms``, or less where the caller's deadline comes first."""
+        seconds = self._batch_s if deadline is None else min(self._batch_s, deadline - time.monotonic())
+        if seconds > 0:
+            time.sleep(seconds)
 
     def _wait_readable(self, seconds: float) -> bool:
         """Wait up to ``seconds`` for a frame or a node. epoll's timeout is in milliseconds,
@@ -412,17 +453,17 @@ class LocalBus(can.BusABC):
             # frames wait, which costs less than a refused recv() once it is empty
             self._ready.pop()
             try:
-                packet = sock.recv(_MAX_PACKET)
+                packet, ancillary, _flags, _address = sock.recvmsg(_MAX_PACKET, _ANCILLARY)
             except BlockingIOError:
                 continue
             except OSError:
-                packet = b""
+                packet, ancillary = b"", []
             if len(packet) < _HEADER.size:
                 self._drop_peer(fd)  # end of file: that node has gone
                 continue
             # no channel on the frame: a log then names the bus by its own channel, not by
             # the run directory's path (which may hold blanks, and means nothing later)
-            return decode_frame(packet)
+            return decode_frame(packet, timestamp=_kernel_timestamp(ancillary))
         return None
 
     def fileno(self) -> int:

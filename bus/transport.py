@@ -41,10 +41,12 @@ if TYPE_CHECKING:
 __all__ = [
     "AUTO",
     "DEFAULT_CONNECT_TIMEOUT_S",
+    "LISTENER_BATCH_MS",
     "LOCAL",
     "BusSpec",
     "log_channel_name",
     "open_bus",
+    "open_listener",
     "parse_bus_spec",
     "resolve_auto",
     "valid_interfaces",
@@ -201,6 +203,21 @@ def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
         raise BusSpecError(
             f"cannot open {bus_spec}: the {bus_spec.interface} interface refuses it: {exc}"
         ) from exc
+
+
+#: How long a listening node on the local bus lets frames gather before it reads them.
+LISTENER_BATCH_MS: Final = 20.0
+
+
+def open_listener(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
+    """:func:`open_bus` for a node that only listens (a bus logger, a monitor). On the local bus
+    it reads in batches (``batch_ms``, :data:`LISTENER_BATCH_MS`) instead of being woken by each
+    frame: on two CPUs those wake-ups preempted the loop's nodes twice a cycle (a lockstep cycle
+    took 150 us instead of 45). The frames keep their send times, stamped by the kernel."""
+    bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
+    if bus_spec.interface == LOCAL:
+        kwargs.setdefault("batch_ms", LISTENER_BATCH_MS)
+    return open_bus(bus_spec, **kwargs)
 
 
 def _hint(bus_spec: BusSpec) -> str:

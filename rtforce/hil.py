@@ -231,10 +231,10 @@ class _PlantWatch(can.Listener):
 
 @contextlib.contextmanager
 def _bus_log(spec: str, path: Path, config: Config) -> Iterator[_PlantWatch]:
-    from bus.transport import open_bus
+    from bus.transport import open_listener
 
     watch = _PlantWatch(config)  # first: a bad [bus] key_file stops the run before the bus opens
-    bus = open_bus(spec)
+    bus = open_listener(spec)
     writer = FlushingLog(open_bus_log(path, channel=log_channel_name(spec)))
     notifier = can.Notifier(bus, [writer, watch], timeout=0.1)
     try:

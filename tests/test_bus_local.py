@@ -10,6 +10,7 @@ import stat
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import tomllib
 from collections.abc import Iterator
@@ -429,3 +430,74 @@ def test_a_short_timeout_ends_on_time_not_on_the_next_millisecond(run_dir):
             waits.append(time.monotonic_ns() - start)
     median_us = sorted(waits)[len(waits) // 2] / 1e3
     assert 300 <= median_us < 900, f"median wait {median_us:.0f} us for a 300 us timeout"
+
+
+def test_a_frame_read_late_keeps_its_send_time(nodes: list[LocalBus]) -> None:
+    sender, reader, _ = nodes
+    before = time.time()
+    sender.send(frame())
+    after = time.time()
+    time.sleep(0.2)  # read long after: the stamp is the kernel's, at send
+    msg = reader.recv(RECV_TIMEOUT_S)
+    assert msg is not None
+    assert before - 0.001 <= msg.timestamp <= after + 0.001
+
+
+def test_a_batching_listener_is_not_woken_by_each_frame_but_misses_none(run_dir: Path) -> None:
+    sender = LocalBus(str(run_dir))
+    listener = LocalBus(str(run_dir), batch_ms=50)
+    try:
+        assert sender.peer_count == 1
+        sent = []
+        for i in range(40):
+            sent.append(time.time())
+            sender.send(frame(data=bytes([i])))
+            time.sleep(0.001)
+        got = [listener.recv(RECV_TIMEOUT_S) for _ in range(40)]
+        assert [bytes(m.data) for m in got] == [bytes([i]) for i in range(40)]
+        assert all(abs(m.timestamp - t) < 0.002 for m, t in zip(got, sent, strict=True))
+        # nothing waiting: it sleeps a batch, and a shorter timeout still ends the receive on time
+        start = time.monotonic()
+        assert listener.recv(0.01) is None
+        assert time.monotonic() - start < 0.045
+        start = time.monotonic()
+        assert listener.recv(0.2) is None
+        assert 0.19 <= time.monotonic() - start < 0.4
+        # a frame sent 5 ms into its sleep is read when the batch ends, not when it arrives
+        timer = threading.Timer(0.005, sender.send, (frame(),))
+        start = time.monotonic()
+        timer.start()
+        msg = listener.recv(RECV_TIMEOUT_S)
+        waited = time.monotonic() - start
+        timer.join()
+        assert msg is not None and waited >= 0.045
+        assert msg.timestamp - (time.time() - waited) < 0.04  # stamped at its send, ~5 ms in
+    finally:
+        sender.shutdown()
+        listener.shutdown()
+
+
+@pytest.mark.parametrize("batch_ms", [-1, 5000, float("nan")])
+def test_a_batch_outside_0_to_1000_ms_is_refused(run_dir: Path, batch_ms: float) -> None:
+    with pytest.raises(can.CanInitializationError, match="batch_ms"):
+        LocalBus(str(run_dir), batch_ms=batch_ms)
+
+
+def test_a_batching_listener_keeps_up_with_a_lockstep_pace(run_dir: Path) -> None:
+    """Thousands of frames between two of its sleeps: it reads them all before it sleeps again."""
+    sender = LocalBus(str(run_dir))
+    listener = LocalBus(str(run_dir), batch_ms=20)
+    try:
+        assert sender.peer_count == 1
+        count = 2000
+        for i in range(count):
+            sender.send(frame(data=i.to_bytes(2, "little")))
+        got = []
+        start = time.monotonic()
+        while len(got) < count and (msg := listener.recv(0.5)) is not None:
+            got.append(int.from_bytes(msg.data, "little"))
+        assert got == list(range(count)) and sender.dropped == 0
+        assert time.monotonic() - start < 0.5  # one batch's sleep at most, not one per frame
+    finally:
+        sender.shutdown()
+        listener.shutdown()

@@ -235,3 +235,22 @@ def test_a_shifted_grid_keeps_its_index_and_counters() -> None:
     assert second.deadline_ns == t0 + 2 * MS - 300 * US == sched.deadline_ns(2)
     assert 0 <= second.lateness_ns <= clock.tick_ns and second.missed == 0
     assert sched.cycles == 2 and sched.overruns == 0
+
+
+@pytest.mark.parametrize(
+    ("rate_hz", "spin_s", "spin_ns"),
+    [(1000, 200e-6, 200 * US), (2000, 200e-6, 100 * US), (4000, 200e-6, 50 * US), (4000, 20e-6, 20 * US)],
+)
+def test_the_spin_leaves_four_fifths_of_each_period_to_the_sleep(
+    rate_hz: int, spin_s: float, spin_ns: int
+) -> None:
+    sched, clock = make(rate_hz=rate_hz, spin_s=spin_s)
+    assert sched.spin_ns == spin_ns
+    sched.start()
+    sched.wait_next()
+    for _ in range(20):
+        timing = sched.wait_next()
+        slept_ns = round(clock.sleeps[-1] * 1e9)
+        # the sleep ends where the spin begins: spin_ns before the deadline (a few clock reads' slack)
+        assert abs(slept_ns - (sched.period_ns - spin_ns)) <= 10 * clock.tick_ns
+        assert 0 <= timing.lateness_ns <= clock.tick_ns

@@ -41,7 +41,7 @@ from typing import Any
 import can
 
 from bus.errors import BusError
-from bus.transport import BusSpec, open_bus, parse_bus_spec
+from bus.transport import BusSpec, open_listener, parse_bus_spec
 from rtforce import __version__
 from rtforce.certify import CertifiedGains, load_certified, recheck
 from rtforce.core.bus_auth import authenticated, node_codec, require_authentication
@@ -292,7 +292,7 @@ class Gateway:
 
     def _open(self, spec: BusSpec) -> can.BusABC:
         try:
-            return open_bus(spec)
+            return open_listener(spec)  # the service only listens: its controller sends
         except BusError as err:
             raise UsageError(f"bus {spec}: {err}") from err
 

@@ -25,6 +25,10 @@ from typing import NamedTuple
 
 NS_PER_S = 1_000_000_000
 DEFAULT_SPIN_S = 200e-6
+#: The busy-wait takes at most this share of a period: the rest is the sleep, in which a node
+#: reads the bus. At 4 kHz a 200 us spin left 50 us of each 250 us period: the plant emulator
+#: fell behind its frames, they queued up to eight periods deep, and the loop went unstable.
+MAX_SPIN_SHARE = Fraction(1, 5)
 
 
 class CycleTiming(NamedTuple):
@@ -59,8 +63,9 @@ class FixedRateScheduler:
 
     ``clock`` returns integer nanoseconds of a monotonic clock (``time.monotonic_ns`` or
     ``time.perf_counter_ns``, both CLOCK_MONOTONIC on Linux). ``sleep`` takes seconds, like
-    ``time.sleep``. ``spin_s`` is the busy-wait window before each deadline; ``0`` means
-    sleep-only (the wake is then as late as the OS sleep overshoots).
+    ``time.sleep``. ``spin_s`` is the busy-wait window before each deadline, at most
+    :data:`MAX_SPIN_SHARE` of the period; ``0`` means sleep-only (the wake is then as late as
+    the OS sleep overshoots).
     """
 
     def __init__(
@@ -79,7 +84,7 @@ class FixedRateScheduler:
         self._period_den = period.denominator
         self._rate_hz = float(rate_hz)
         self._period_ns = round(period)
-        self._spin_ns = round(spin_s * NS_PER_S)
+        self._spin_ns = min(round(spin_s * NS_PER_S), round(period * MAX_SPIN_SHARE))
         self._clock = clock
         self._sleep = sleep
         self._t0_ns = 0
@@ -101,7 +106,8 @@ class FixedRateScheduler:
 
     @property
     def spin_ns(self) -> int:
-        """Busy-wait window before each deadline in nanoseconds."""
+        """Busy-wait window before each deadline in nanoseconds (``spin_s``, at most
+        :data:`MAX_SPIN_SHARE` of the period)."""
         return self._spin_ns
 
     @property
