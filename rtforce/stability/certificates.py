@@ -12,8 +12,9 @@ the Schur-complement form [[rho^2 P - eps I, A'P], [PA, P]] >= 0, with cones of 
 of 14 and 16, which makes a Clarabel solve about three times faster (docs/stability.md).
 
 Nothing the solver returns is trusted as such: a status other than "optimal" is not a certificate,
-and an "optimal" one is re-checked in float64 (:func:`verify_decay`, :func:`verify_hinf`). Only a
-verified P proves the decay, and the H-infinity bound reported is the one the returned Q proves.
+and an "optimal" one is re-checked in float64 (:func:`verify_decay`, :func:`verify_hinf`, in the
+cvxpy-free :mod:`rtforce.stability.lmi`). Only a verified P proves the decay, and the H-infinity
+bound reported is the one the returned Q proves; the certificate carries both matrices.
 """
 
 from __future__ import annotations
@@ -21,93 +22,16 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
-import scipy.linalg
 
+from rtforce.stability.lmi import SOLVED, Certificate, check_certificate, verify_decay, verify_hinf
 from rtforce.stability.model import N_STATES, BalancedLoop
 
 __all__ = ["Certificate", "CertificateProblem", "verify_decay", "verify_hinf"]
 
-SOLVED = "optimal"
 INFEASIBLE = (cp.INFEASIBLE,)
-
-# relative inflation of the verified H-infinity bound, covering the rounding of the 8x8 algebra
-_HINF_ROUNDING = 1e-7
-
-
-@dataclass(frozen=True)
-class Certificate:
-    """What one solve proved. ``decay``: a verified P exists; ``gamma``: the proved bound (inf if none)."""
-
-    decay: bool
-    gamma: float
-    status: str
-    solver: str
-    solve_ms: float
-    detail: str = ""
-
-
-def verify_decay(a: np.ndarray, p: np.ndarray, rho: float, eps: float) -> str | None:
-    """None if P > 0 and A'PA - rho^2 P <= -(eps/2) I hold in float64, else what fails.
-
-    Half the requested margin is kept for the solver's tolerance; what is left is still a strict
-    Lyapunov inequality, many orders of magnitude above the rounding of a 7x7 product.
-    """
-    if p is None or not np.all(np.isfinite(p)):
-        return "no P"
-    p = (p + p.T) / 2.0
-    if np.linalg.eigvalsh(p)[0] <= 0.5:
-        return f"P not >= I/2 (min eig {np.linalg.eigvalsh(p)[0]:.3g})"
-    worst = np.linalg.eigvalsh(a.T @ p @ a - rho**2 * p)[-1]
-    if not worst <= -eps / 2.0:
-        return f"A'PA - rho^2 P has eigenvalue {worst:.3g} > -eps/2"
-    return None
-
-
-def verify_hinf(loop: BalancedLoop, q: np.ndarray) -> float:
-    """The H-infinity bound that Q proves for (A, B, C, D), or inf.
-
-    With Q > 0 and N11 = A'QA - Q + C'C < 0 (so A is stable), the dissipation inequality
-    ``[A B]'Q[A B] - diag(Q, g) + [C D]'[C D] <= 0`` holds for every g >= g* = n22 + n12' (-N11)^-1 n12
-    (the Schur complement of the 8x8 matrix), hence ||S||_inf <= sqrt(g*).
-
-    A solver's Q can miss N11 < 0 by its tolerance (1e-8 relative, against modes at 0.9998); it is
-    then repaired once as Q + mu X with A'XA - X = -I (X > 0), which lowers every eigenvalue of
-    N11 by mu and changes g* by O(mu). The bound is always the one the matrix finally used proves.
-    """
-    if q is None or not np.all(np.isfinite(q)):
-        return math.inf
-    a, b, c, d = loop.a, loop.b, loop.c, loop.d
-    q = (q + q.T) / 2.0
-    top = _top_eig(a.T @ q @ a - q + np.outer(c, c))
-    scale = max(1.0, float(np.max(np.abs(q))))
-    if not top < -1e-12 * scale:
-        try:
-            x = scipy.linalg.solve_discrete_lyapunov(a.T, np.eye(len(a)))
-        except (ValueError, np.linalg.LinAlgError):
-            return math.inf
-        mu = 2.0 * max(top, 0.0) + 1e-10 * scale
-        q = q + mu * (x + x.T) / 2.0
-        top = _top_eig(a.T @ q @ a - q + np.outer(c, c))
-        if not top < -1e-12 * scale:
-            return math.inf
-    if np.linalg.eigvalsh(q)[0] <= 0.0:
-        return math.inf
-    n11 = a.T @ q @ a - q + np.outer(c, c)
-    n11 = (n11 + n11.T) / 2.0
-    n12 = a.T @ q @ b + c * d
-    n22 = float(b @ q @ b + d * d)
-    g = n22 + float(n12 @ np.linalg.solve(-n11, n12))
-    if not (math.isfinite(g) and g > 0):
-        return math.inf
-    return math.sqrt(g) * (1.0 + _HINF_ROUNDING)
-
-
-def _top_eig(m: np.ndarray) -> float:
-    return float(np.linalg.eigvalsh((m + m.T) / 2.0)[-1])
 
 
 class CertificateProblem:
@@ -184,15 +108,12 @@ class CertificateProblem:
             if status != SOLVED:
                 notes.append(f"{solver}: {status}")
                 continue
-            problem = verify_decay(loop.a, self.p.value, rho, self.eps)
-            if problem is not None:
-                notes.append(f"{solver}: decay certificate failed the float64 check ({problem})")
+            p, q = _copy(self.p.value), _copy(self.q.value)
+            gamma, failure = check_certificate(loop, p, q, rho, self.eps)
+            if failure:
+                notes.append(f"{solver}: {failure}")
                 continue
-            gamma = verify_hinf(loop, self.q.value)
-            if not math.isfinite(gamma):
-                notes.append(f"{solver}: sensitivity bound failed the float64 check")
-                continue
-            return Certificate(True, gamma, status, solver, elapsed_ms(start))
+            return Certificate(True, gamma, status, solver, elapsed_ms(start), p=p, q=q)
         return Certificate(
             False, math.inf, "no certificate", "/".join(self.solvers), elapsed_ms(start), "; ".join(notes)
         )
@@ -211,6 +132,11 @@ def solve_status(problem: cp.Problem, solver: str) -> str:
     except (cp.error.SolverError, ValueError, ArithmeticError) as err:
         return f"solver error ({type(err).__name__})"
     return str(problem.status)
+
+
+def _copy(value: np.ndarray | None) -> np.ndarray | None:
+    """A variable's value as an array of its own (cvxpy writes the next solve's into its variables)."""
+    return None if value is None else np.array(value, dtype=float)
 
 
 def elapsed_ms(start: float) -> float:

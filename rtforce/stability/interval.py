@@ -16,25 +16,22 @@ for one stiffness; only then is the interval certified.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 import warnings
-from dataclasses import dataclass
 
 import clarabel
 import cvxpy as cp
 import numpy as np
-import scipy.linalg
 import scipy.sparse
 
-from rtforce.stability.certificates import (
-    _HINF_ROUNDING,
-    INFEASIBLE,
+from rtforce.stability.certificates import INFEASIBLE, elapsed_ms, solve_status
+from rtforce.stability.lmi import (
     SOLVED,
-    elapsed_ms,
-    solve_status,
-    verify_decay,
+    IntervalCertificate,
+    check_common_certificate,
+    matrix_digest,
+    verify_common_hinf,
 )
 from rtforce.stability.model import N_STATES, BalancedLoop
 
@@ -45,73 +42,6 @@ __all__ = [
     "matrix_digest",
     "verify_common_hinf",
 ]
-
-
-@dataclass(frozen=True)
-class IntervalCertificate:
-    """What one interval solve proved: ``decay`` (``p``, a verified common P), ``gamma`` (inf if none)."""
-
-    decay: bool
-    gamma: float
-    status: str
-    solver: str
-    solve_ms: float
-    p: np.ndarray | None = None
-    detail: str = ""
-
-
-def matrix_digest(p: np.ndarray) -> str:
-    """'sha256:...' of a matrix's float64 bytes (C order): names the Lyapunov matrix that was checked."""
-    return "sha256:" + hashlib.sha256(np.ascontiguousarray(p, dtype=np.float64).tobytes()).hexdigest()
-
-
-def verify_common_hinf(ends: tuple[BalancedLoop, BalancedLoop], q: np.ndarray, p: np.ndarray) -> float:
-    """The bound on ||S||_inf that one Q proves at both ends (hence on the whole interval), or inf.
-
-    At each end, with ``N11 = A'QA - Q + C'C < 0``, the 8x8 inequality holds for every
-    ``g >= n22 + n12' (-N11)^-1 n12``; the largest of the two values is the common g. If Q misses
-    N11 < 0 by the solver's tolerance, it is repaired once as ``Q + mu P``, with the verified
-    common decay matrix P (``A'PA - P <= -(eps/2) I`` at both ends), so the repaired Q is still one
-    matrix for both ends. The bound is always the one the matrix finally used proves.
-    """
-    if q is None or not np.all(np.isfinite(q)):
-        return math.inf
-    q = (q + q.T) / 2.0
-    scale = max(1.0, float(np.max(np.abs(q))))
-    tops = [_top_eig(_n11(loop, q)) for loop in ends]
-    if not max(tops) < -1e-12 * scale:
-        decrease = min(-_top_eig(loop.a.T @ p @ loop.a - p) for loop in ends)
-        if not decrease > 0:
-            return math.inf
-        mu = (2.0 * max(max(tops), 0.0) + 1e-10 * scale) / decrease
-        q = q + mu * (p + p.T) / 2.0
-        if not max(_top_eig(_n11(loop, q)) for loop in ends) < -1e-12 * scale:
-            return math.inf
-    if np.linalg.eigvalsh(q)[0] <= 0.0:
-        return math.inf
-    g = max(_schur_bound(loop, q) for loop in ends)
-    if not (math.isfinite(g) and g > 0):
-        return math.inf
-    return math.sqrt(g) * (1.0 + _HINF_ROUNDING)
-
-
-def _n11(loop: BalancedLoop, q: np.ndarray) -> np.ndarray:
-    return loop.a.T @ q @ loop.a - q + np.outer(loop.c, loop.c)
-
-
-def _schur_bound(loop: BalancedLoop, q: np.ndarray) -> float:
-    n11 = _n11(loop, q)
-    n11 = (n11 + n11.T) / 2.0
-    n12 = loop.a.T @ q @ loop.b + loop.c * loop.d
-    n22 = float(loop.b @ q @ loop.b + loop.d * loop.d)
-    try:
-        return n22 + float(n12 @ scipy.linalg.solve(-n11, n12, assume_a="pos"))
-    except (np.linalg.LinAlgError, ValueError):
-        return math.inf
-
-
-def _top_eig(m: np.ndarray) -> float:
-    return float(np.linalg.eigvalsh((m + m.T) / 2.0)[-1])
 
 
 class IntervalProblem:
@@ -182,18 +112,12 @@ class IntervalProblem:
             if status != SOLVED:
                 notes.append(f"{solver}: {status}")
                 continue
-            p = self.p.value
-            failed = [verify_decay(loop.a, p, rho, self.eps) for loop in ends]
-            if any(failed):
-                problem = next(f for f in failed if f)
-                notes.append(f"{solver}: common decay certificate failed the float64 check ({problem})")
+            q = None if self.q.value is None else np.array(self.q.value, dtype=float)
+            gamma, failure, p = check_common_certificate(ends, self.p.value, q, rho, self.eps)
+            if failure:
+                notes.append(f"{solver}: {failure}")
                 continue
-            p = (p + p.T) / 2.0
-            gamma = verify_common_hinf(ends, self.q.value, p)
-            if not math.isfinite(gamma):
-                notes.append(f"{solver}: common sensitivity bound failed the float64 check")
-                continue
-            return IntervalCertificate(True, gamma, status, solver, elapsed_ms(start), p)
+            return IntervalCertificate(True, gamma, status, solver, elapsed_ms(start), p, q=q)
         return IntervalCertificate(
             False,
             math.inf,
@@ -312,16 +236,9 @@ class DirectIntervalProblem:
         x = np.asarray(solution.x)
         p = self._symmetric(x[: self.n_sym])
         q = self._symmetric(x[self.n_sym : 2 * self.n_sym])
-        failed = [f for f in (verify_decay(loop.a, p, rho, self.eps) for loop in ends) if f]
-        if failed:
-            detail = f"common decay certificate failed the float64 check ({failed[0]})"
+        gamma, failure, p = check_common_certificate(ends, p, q, rho, self.eps)
+        if failure:
             return IntervalCertificate(
-                False, math.inf, "unverified", "clarabel", elapsed_ms(start), detail=detail
+                False, math.inf, "unverified", "clarabel", elapsed_ms(start), detail=failure
             )
-        gamma = verify_common_hinf(ends, q, p)
-        if not math.isfinite(gamma):
-            detail = "common sensitivity bound failed the float64 check"
-            return IntervalCertificate(
-                False, math.inf, "unverified", "clarabel", elapsed_ms(start), detail=detail
-            )
-        return IntervalCertificate(True, gamma, SOLVED, "clarabel", elapsed_ms(start), p)
+        return IntervalCertificate(True, gamma, SOLVED, "clarabel", elapsed_ms(start), p, q=q)
