@@ -18,20 +18,30 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rtforce.core.config import Config
 from rtforce.core.errors import ConfigError
 from rtforce.core.physics import DiscretePlant, configured_plant
-from rtforce.stability.certificates import CertificateProblem
+from rtforce.stability.lmi import SOLVED, Certificate, check_certificate
 from rtforce.stability.margins import certified_margins, classical_margins
-from rtforce.stability.model import balance, closed_loop
-from rtforce.stability.verdicts import VERDICT_KEYS, verdict_json
+from rtforce.stability.model import BalancedLoop, balance, closed_loop
+from rtforce.stability.verdicts import SOLVED_SOURCE, VERDICT_KEYS, verdict_json
 
-__all__ = ["StabilityGate", "Verdict", "certify_interval", "make_gate_screen"]
+if TYPE_CHECKING:
+    from rtforce.stability.certificates import CertificateProblem
+    from rtforce.stability.interval_gate import IntervalVerdict, StoredPiece
+
+__all__ = ["StabilityGate", "StoredMatrices", "Verdict", "certify_interval", "make_gate_screen"]
+
+# (P, Q, solver) of a past solve at one stiffness, as :meth:`StabilityGate.recheck` takes them
+StoredMatrices = tuple[np.ndarray, np.ndarray, str]
+# how the decay and H-infinity certificates are found at one stiffness: (balanced loop, k_env) -> proof
+_Prover = Callable[[BalancedLoop, float], Certificate]
 
 _HINF_MARGIN = 1e-6  # strictness of the bounded-real LMI (its Q is not normalised)
 
@@ -45,6 +55,8 @@ class Verdict:
     is the time in cvxpy and the solver (0 when the pre-filter answered), ``check_ms`` the whole
     check. The ``pc_`` fields are python-control's margins of the same loop, with its sign (NaN when
     not computed, and when the closed loop is unstable: spectral radius >= 1).
+    ``certificate_source`` says where the matrices came from ("solved" now, or read back from the
+    certificate store and checked again, :mod:`rtforce.stability.store`); it is not in ``to_json()``.
     """
 
     accepted: bool
@@ -65,6 +77,7 @@ class Verdict:
     pc_gain_margin: float = math.nan
     pc_phase_margin_deg: float = math.nan
     pc_modulus_margin: float = math.nan
+    certificate_source: str = field(default=SOLVED_SOURCE, compare=False)
 
     def to_json(self) -> dict:
         """Strict-JSON-ready: the CLI's keys first; non-finite numbers become None."""
@@ -72,7 +85,8 @@ class Verdict:
 
 
 class StabilityGate:
-    """Built once per configuration (the cvxpy problem is compiled on the first check)."""
+    """Built once per configuration; cvxpy is imported and its problem compiled on the first solve
+    (:attr:`problem`), so a gate that only re-checks stored matrices (:meth:`recheck`) needs none."""
 
     def __init__(self, config: Config) -> None:
         gate = config.gate
@@ -91,10 +105,21 @@ class StabilityGate:
         solvers = [gate.solver.upper()]
         if gate.fallback_solver != "none" and gate.fallback_solver != gate.solver:
             solvers.append(gate.fallback_solver.upper())
-        self.problem = CertificateProblem(
-            lmi_margin=gate.lmi_margin, hinf_margin=_HINF_MARGIN, solvers=tuple(solvers)
-        )
+        self.solvers = tuple(solvers)
+        self.lmi_margin = gate.lmi_margin
+        self._problem: CertificateProblem | None = None
         self._interval_gate = None
+
+    @property
+    def problem(self) -> CertificateProblem:
+        """The cvxpy problem of the certificates, compiled on first use (cvxpy imported then)."""
+        if self._problem is None:
+            from rtforce.stability.certificates import CertificateProblem
+
+            self._problem = CertificateProblem(
+                lmi_margin=self.lmi_margin, hinf_margin=_HINF_MARGIN, solvers=self.solvers
+            )
+        return self._problem
 
     def loop(self, mass: float, spring: float, damper: float, k_env: float | None = None):
         """The closed loop (:class:`~rtforce.stability.model.ClosedLoop`) of one gain set."""
@@ -110,26 +135,67 @@ class StabilityGate:
 
     def check(self, mass: float, spring: float, damper: float, *, cross_check: bool = True) -> Verdict:
         """The verdict for (M, K, B); ``cross_check`` adds python-control's margins (about 10 ms)."""
+        return self.check_with_certificates(mass, spring, damper, cross_check=cross_check)[0]
+
+    def check_with_certificates(
+        self, mass: float, spring: float, damper: float, *, cross_check: bool = True
+    ) -> tuple[Verdict, tuple[tuple[float, Certificate], ...]]:
+        """:meth:`check`'s verdict and the certificates solved for it, (k_env, certificate) for
+        each stiffness that got a solve: an accepted verdict's hold the P and Q that prove it."""
+        self.problem  # noqa: B018 - compiled before the clock starts, as a constructed gate had it
+        return self._check(mass, spring, damper, cross_check, self._solve)
+
+    def recheck(
+        self, mass: float, spring: float, damper: float, matrices: Mapping[float, StoredMatrices]
+    ) -> Verdict | None:
+        """The verdict :meth:`check` (without cross-check) gives when, at each stiffness, the
+        matrices ``matrices[k_env]`` of a past solve stand in for a new solve: the loop is built
+        again and they go through the float64 check that every solver's answer goes through
+        (:func:`~rtforce.stability.lmi.check_certificate`, same margins). None unless that verdict
+        accepts: then a solve must decide. Needs no cvxpy."""
+
+        def stored(balanced: BalancedLoop, k_env: float) -> Certificate:
+            if k_env not in matrices:
+                return Certificate(False, math.inf, "not stored", "", 0.0, f"no matrices for k_env {k_env:g}")
+            p, q, solver = matrices[k_env]
+            gamma, failure = check_certificate(balanced, p, q, self.rho, self.lmi_margin)
+            if failure:
+                return Certificate(False, math.inf, "unverified", solver, 0.0, failure)
+            return Certificate(True, gamma, SOLVED, solver, 0.0, p=p, q=q)
+
+        verdict, _ = self._check(mass, spring, damper, False, stored)
+        return verdict if verdict.accepted else None
+
+    def _solve(self, balanced: BalancedLoop, k_env: float) -> Certificate:
+        return self.problem.solve(balanced, self.rho)
+
+    def _check(
+        self, mass: float, spring: float, damper: float, cross_check: bool, prove: _Prover
+    ) -> tuple[Verdict, tuple[tuple[float, Certificate], ...]]:
         start = time.perf_counter()
         gains = (float(mass), float(spring), float(damper))
         if not all(math.isfinite(g) and g > 0 for g in gains):
             verdict = self._verdict(gains, False, "gains must be finite and > 0", math.nan, math.inf)
-            return _replace(verdict, check_ms=(time.perf_counter() - start) * 1e3)
-        verdicts = []
+            return _replace(verdict, check_ms=(time.perf_counter() - start) * 1e3), ()
+        verdicts, certificates = [], []
         for k_env in self.stiffnesses:
-            verdicts.append(self._check_one(gains, k_env, cross_check))
-            if not verdicts[-1].accepted:
+            verdict, certificate = self._check_one(gains, k_env, cross_check, prove)
+            verdicts.append(verdict)
+            if certificate is not None:
+                certificates.append((k_env, certificate))
+            if not verdict.accepted:
                 break  # one stiffness without a certificate is enough
         rejected = [v for v in verdicts if not v.accepted]
         worst = rejected[0] if rejected else max(verdicts, key=lambda v: v.gamma)
         extra = "" if len(self.stiffnesses) == 1 or not rejected else f" (of k_env {list(self.stiffnesses)})"
-        return _replace(
+        verdict = _replace(
             worst,
             reason=worst.reason + extra,
             spectral_radius=max(v.spectral_radius for v in verdicts),
             solve_ms=sum(v.solve_ms for v in verdicts),
             check_ms=(time.perf_counter() - start) * 1e3,
         )
+        return verdict, tuple(certificates)
 
     def check_interval(
         self,
@@ -140,19 +206,64 @@ class StabilityGate:
         k_hi: float,
         *,
         max_pieces: int | None = None,
-    ):
+    ) -> IntervalVerdict:
         """The :class:`~rtforce.stability.interval_gate.IntervalVerdict` for (M, K, B) over every
         k_env in [k_lo, k_hi] N/rad; UsageError when the interval is empty, not finite or outside
         the envelope (``[model] k_env_range``). ``max_pieces`` bounds the split of the interval
         (1: one Lyapunov matrix for all of it; default ``interval_gate.MAX_PIECES``)."""
-        from rtforce.stability.interval_gate import MAX_PIECES, IntervalGate
+        verdict, _ = self.check_interval_with_certificates(
+            mass, spring, damper, k_lo, k_hi, max_pieces=max_pieces
+        )
+        return verdict
 
-        if self._interval_gate is None:
-            self._interval_gate = IntervalGate(self, hinf_margin=_HINF_MARGIN)
+    def check_interval_with_certificates(
+        self,
+        mass: float,
+        spring: float,
+        damper: float,
+        k_lo: float,
+        k_hi: float,
+        *,
+        max_pieces: int | None = None,
+    ):
+        """:meth:`check_interval`'s verdict and the certified pieces, (k_a, k_b, certificate) each
+        (those of an accepted verdict hold the common P and Q of their piece)."""
+        from rtforce.stability.interval_gate import MAX_PIECES
+
         pieces = MAX_PIECES if max_pieces is None else max_pieces
-        return self._interval_gate.check(mass, spring, damper, k_lo, k_hi, max_pieces=pieces)
+        return self.interval_gate.check_with_certificates(mass, spring, damper, k_lo, k_hi, max_pieces=pieces)
 
-    def _check_one(self, gains, k_env: float, cross_check: bool) -> Verdict:
+    def recheck_interval(
+        self,
+        mass: float,
+        spring: float,
+        damper: float,
+        k_lo: float,
+        k_hi: float,
+        pieces: tuple[StoredPiece, ...],
+        *,
+        max_pieces: int | None = None,
+    ) -> IntervalVerdict | None:
+        """The verdict :meth:`check_interval` gives with the stored ``pieces`` of a past solve
+        checked again in float64 in place of the solves
+        (:meth:`~rtforce.stability.interval_gate.IntervalGate.recheck`); None unless it accepts."""
+        from rtforce.stability.interval_gate import MAX_PIECES
+
+        limit = MAX_PIECES if max_pieces is None else max_pieces
+        return self.interval_gate.recheck(mass, spring, damper, k_lo, k_hi, pieces, max_pieces=limit)
+
+    @property
+    def interval_gate(self):
+        """The :class:`~rtforce.stability.interval_gate.IntervalGate` of this gate (made on first use)."""
+        if self._interval_gate is None:
+            from rtforce.stability.interval_gate import IntervalGate
+
+            self._interval_gate = IntervalGate(self, hinf_margin=_HINF_MARGIN)
+        return self._interval_gate
+
+    def _check_one(
+        self, gains, k_env: float, cross_check: bool, prove: _Prover
+    ) -> tuple[Verdict, Certificate | None]:
         loop = self.loop(*gains, k_env=k_env)
         balanced = balance(loop)
         radius = balanced.spectral_radius()
@@ -161,12 +272,12 @@ class StabilityGate:
         if not radius < self.rho:
             what = "unstable" if not radius < 1.0 else "too slow"
             reason = f"{what}: spectral radius {radius:.7f} >= rho {self.rho:.7f} (at k_env {k_env:g})"
-            return self._verdict(gains, False, reason, radius, math.inf, k_env=k_env, pc=pc)
-        cert = self.problem.solve(balanced, self.rho)
+            return self._verdict(gains, False, reason, radius, math.inf, k_env=k_env, pc=pc), None
+        cert = prove(balanced, k_env)
         if not cert.decay:
             reason = f"no certificate at rho {self.rho:.7f} ({cert.status}: {cert.detail}) at k_env {k_env:g}"
             verdict = self._verdict(gains, False, reason, radius, math.inf, k_env=k_env, pc=pc)
-            return _replace(verdict, solver=cert.solver, solve_ms=cert.solve_ms)
+            return _replace(verdict, solver=cert.solver, solve_ms=cert.solve_ms), cert
         if cert.gamma > self.max_gamma:
             reason = (
                 f"modulus margin {1.0 / cert.gamma:.4f} < {1.0 / self.max_gamma:.4f} "
@@ -176,7 +287,7 @@ class StabilityGate:
         else:
             reason, accepted = "certified", True
         verdict = self._verdict(gains, accepted, reason, radius, cert.gamma, k_env=k_env, pc=pc)
-        return _replace(verdict, solver=cert.solver, solve_ms=cert.solve_ms)
+        return _replace(verdict, solver=cert.solver, solve_ms=cert.solve_ms), cert
 
     def _verdict(self, gains, accepted, reason, radius, gamma, *, k_env=None, pc=None) -> Verdict:
         modulus, gain, phase = certified_margins(gamma)

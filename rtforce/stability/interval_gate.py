@@ -14,33 +14,36 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
-from rtforce.stability.interval import (
-    DirectIntervalProblem,
-    IntervalCertificate,
-    IntervalProblem,
-    matrix_digest,
-)
+from rtforce.stability.lmi import SOLVED, IntervalCertificate, check_common_certificate, matrix_digest
 from rtforce.stability.margins import certified_margins
-from rtforce.stability.model import AffineLoop, affine_loop, balance, in_basis
-from rtforce.stability.verdicts import INTERVAL_VERDICT_KEYS, verdict_json
+from rtforce.stability.model import AffineLoop, BalancedLoop, affine_loop, balance, in_basis
+from rtforce.stability.verdicts import INTERVAL_VERDICT_KEYS, SOLVED_SOURCE, verdict_json
 
 if TYPE_CHECKING:
     from rtforce.stability.gate import StabilityGate
+    from rtforce.stability.interval import DirectIntervalProblem, IntervalProblem
 
 __all__ = [
     "IntervalGate",
     "IntervalVerdict",
+    "StoredPiece",
     "check_interval_bounds",
     "k_env_envelope",
     "parse_k_env_range",
 ]
+
+# (k_a, k_b, P, Q, solver): one certified piece of a past solve, as IntervalGate.recheck takes it
+StoredPiece = tuple[float, float, np.ndarray, np.ndarray, str]
+# certifies [lo, hi] in pieces: (loop, lo, hi, max_pieces) -> (pieces, the piece that failed or None)
+_PieceProver = Callable[[AffineLoop, float, float, int], tuple[list, tuple | None]]
 
 PREFILTER_POINTS = 17  # stiffnesses, geometrically spaced over the interval, whose eigenvalues are checked
 # A common P over a wide interval does not exist for lightly damped loops (their modes turn with k):
@@ -69,7 +72,8 @@ class IntervalVerdict:
     its own Lyapunov matrix (one piece: one P for the whole interval); ``p_digest`` names those
     matrices (their float64 bytes stacked, each in the basis of its piece's loop at the piece's
     geometric midpoint); empty unless accepted.
-    ``solve_ms`` is the time in the solver(s), ``check_ms`` the whole check.
+    ``solve_ms`` is the time in the solver(s), ``check_ms`` the whole check. ``certificate_source``
+    as in :class:`~rtforce.stability.gate.Verdict` (not in ``to_json()``).
     """
 
     accepted: bool
@@ -91,6 +95,7 @@ class IntervalVerdict:
     solver: str = ""
     pieces: tuple[tuple[float, float], ...] = ()
     check_ms: float = math.nan
+    certificate_source: str = field(default=SOLVED_SOURCE, compare=False)
 
     def to_json(self) -> dict:
         """Strict-JSON-ready: the CLI's keys first; non-finite numbers become None."""
@@ -143,27 +148,32 @@ class IntervalGate:
     verified answer (infeasible or indecisive) is halved, which both lowers the conservatism of one
     common P and improves the conditioning, instead of a slow fallback solver. With another solver
     configured, the cvxpy problem with the gate's solvers (and fallback) decides. Either answer is
-    re-checked in float64 before it counts.
+    re-checked in float64 before it counts. The solvers (and cvxpy) are loaded on the first check
+    (:meth:`check`); :meth:`recheck` needs none.
     """
 
     def __init__(self, gate: StabilityGate, *, hinf_margin: float) -> None:
         self.gate = gate
         self.envelope = k_env_envelope(gate.config)
-        margin = gate.config.gate.lmi_margin
-        self.direct = (
-            DirectIntervalProblem(lmi_margin=margin, hinf_margin=hinf_margin)
-            if gate.problem.solvers[0] == "CLARABEL"
-            else None
-        )
+        self.lmi_margin = gate.config.gate.lmi_margin
+        self._use_direct = gate.solvers[0] == "CLARABEL"
+        self.direct: DirectIntervalProblem | None = None
         self._hinf_margin = hinf_margin
         self._fallback: IntervalProblem | None = None
 
+    def _load_solvers(self) -> None:
+        """The direct Clarabel problem, made once (it imports rtforce.stability.interval, so cvxpy)."""
+        if self._use_direct and self.direct is None:
+            from rtforce.stability.interval import DirectIntervalProblem
+
+            self.direct = DirectIntervalProblem(lmi_margin=self.lmi_margin, hinf_margin=self._hinf_margin)
+
     def _cvxpy_problem(self) -> IntervalProblem:
         if self._fallback is None:  # compiled on first need: most verdicts never get here
+            from rtforce.stability.interval import IntervalProblem
+
             self._fallback = IntervalProblem(
-                lmi_margin=self.gate.config.gate.lmi_margin,
-                hinf_margin=self._hinf_margin,
-                solvers=self.gate.problem.solvers,
+                lmi_margin=self.lmi_margin, hinf_margin=self._hinf_margin, solvers=self.gate.solvers
             )
         return self._fallback
 
@@ -180,19 +190,91 @@ class IntervalGate:
         """The verdict for (M, K, B) over [k_lo, k_hi] N/rad; UsageError for an invalid interval.
 
         ``max_pieces`` bounds the split of the interval (1: one common P for all of it)."""
+        return self.check_with_certificates(mass, spring, damper, k_lo, k_hi, max_pieces=max_pieces)[0]
+
+    def check_with_certificates(
+        self,
+        mass: float,
+        spring: float,
+        damper: float,
+        k_lo: float,
+        k_hi: float,
+        *,
+        max_pieces: int = MAX_PIECES,
+    ) -> tuple[IntervalVerdict, tuple[tuple[float, float, IntervalCertificate], ...]]:
+        """:meth:`check`'s verdict and the pieces certified, (k_a, k_b, certificate) each, in order."""
+        self._load_solvers()  # before the clock starts, as a constructed gate had them
+        return self._check(mass, spring, damper, k_lo, k_hi, max_pieces, self._certify_pieces)
+
+    def recheck(
+        self,
+        mass: float,
+        spring: float,
+        damper: float,
+        k_lo: float,
+        k_hi: float,
+        pieces: tuple[StoredPiece, ...],
+        *,
+        max_pieces: int = MAX_PIECES,
+    ) -> IntervalVerdict | None:
+        """The verdict :meth:`check` gives when the stored ``pieces`` of a past solve stand in for
+        the solves: they must tile [k_lo, k_hi] in at most ``max_pieces`` pieces, and each piece's
+        P and Q go through the float64 check every solver's answer goes through
+        (:func:`~rtforce.stability.lmi.check_common_certificate`, same margins, same basis: the
+        loop at the piece's geometric midpoint, built again). The pre-filters run as in
+        :meth:`check`. None unless that verdict accepts: then a solve must decide. Needs no cvxpy."""
+
+        def stored(loop: AffineLoop, lo: float, hi: float, limit: int):
+            ordered = sorted(pieces, key=lambda piece: piece[0])
+            starts, ends = [a for a, *_ in ordered], [b for _, b, *_ in ordered]
+            tiled = (
+                starts == [lo, *ends[:-1]]
+                and ends[-1:] == [hi]
+                and all(a < b for a, b in zip(starts, ends, strict=True))
+            )
+            if not (tiled and len(ordered) <= limit):
+                failed = IntervalCertificate(False, math.inf, "not stored", "", 0.0, detail="not a tiling")
+                return [], (lo, hi, failed)
+            done = []
+            for a, b, p, q, solver in ordered:
+                both = self._ends(loop, a, b)
+                gamma, failure, p_sym = check_common_certificate(both, p, q, self.gate.rho, self.lmi_margin)
+                certificate = (
+                    IntervalCertificate(False, math.inf, "unverified", solver, 0.0, detail=failure)
+                    if failure
+                    else IntervalCertificate(True, gamma, SOLVED, solver, 0.0, p_sym, q=q)
+                )
+                if not (certificate.decay and certificate.gamma <= self.gate.max_gamma):
+                    return done, (a, b, certificate)
+                done.append((a, b, certificate))
+            return done, None
+
+        verdict, _ = self._check(mass, spring, damper, k_lo, k_hi, max_pieces, stored)
+        return verdict if verdict.accepted else None
+
+    def _check(
+        self,
+        mass: float,
+        spring: float,
+        damper: float,
+        k_lo: float,
+        k_hi: float,
+        max_pieces: int,
+        certify_pieces: _PieceProver,
+    ) -> tuple[IntervalVerdict, tuple[tuple[float, float, IntervalCertificate], ...]]:
         start = time.perf_counter()
         lo, hi = check_interval_bounds(k_lo, k_hi, self.envelope)
         gains = (float(mass), float(spring), float(damper))
         if not all(math.isfinite(g) and g > 0 for g in gains):
             verdict = self._verdict(gains, lo, hi, INVALID, "gains must be finite and > 0", math.nan)
-            return replace(verdict, check_ms=_ms(start))
+            return replace(verdict, check_ms=_ms(start)), ()
         config = self.gate.config
         loop = affine_loop(
             self.gate.plant, kp=config.pi.kp, ki=config.pi.ki, mass=gains[0], spring=gains[1], damper=gains[2]
         )
         if not np.all(np.isfinite(loop.a0)):  # e.g. M = 1e-300: no impedance filter at this rate
             verdict = self._verdict(gains, lo, hi, INVALID, "gains give no finite impedance filter", math.nan)
-            return replace(verdict, check_ms=_ms(start))
+            return replace(verdict, check_ms=_ms(start)), ()
         stiffnesses = np.geomspace(lo, hi, PREFILTER_POINTS)
         radii = [np.max(np.abs(np.linalg.eigvals(loop.at(k).a))) for k in stiffnesses]
         radius = float(max(radii))
@@ -202,7 +284,7 @@ class IntervalGate:
             status = UNSTABLE if not radius < 1.0 else TOO_SLOW
             what = status.replace("_", " ")
             reason = f"{what}: spectral radius {radius:.7f} >= rho {rho:.7f} at k_env {worst:g}"
-            return replace(self._verdict(gains, lo, hi, status, reason, radius), check_ms=_ms(start))
+            return replace(self._verdict(gains, lo, hi, status, reason, radius), check_ms=_ms(start)), ()
         peak = self._sensitivity_peak(loop, (lo, hi))
         if peak is not None:
             k_env, value, omega = peak
@@ -211,8 +293,8 @@ class IntervalGate:
                 f"(|S| = {value:.4f} at {omega:.4g} rad/s)"
             )
             verdict = self._verdict(gains, lo, hi, MARGIN, reason, radius)
-            return replace(verdict, check_ms=_ms(start))
-        pieces, failed = self._certify_pieces(loop, lo, hi, max_pieces)
+            return replace(verdict, check_ms=_ms(start)), ()
+        pieces, failed = certify_pieces(loop, lo, hi, max_pieces)
         solve_ms = sum(c.solve_ms for _, _, c in pieces) + (failed[2].solve_ms if failed else 0.0)
         if failed is not None:
             verdict = self._refusal(gains, lo, hi, radius, failed, len(pieces) + 1)
@@ -227,7 +309,7 @@ class IntervalGate:
                 p_digest=matrix_digest(np.vstack([c.p for _, _, c in pieces])),
                 solver="/".join(sorted({c.solver for _, _, c in pieces})),
             )
-        return replace(verdict, solve_ms=solve_ms, check_ms=_ms(start))
+        return replace(verdict, solve_ms=solve_ms, check_ms=_ms(start)), tuple(pieces)
 
     def _sensitivity_peak(self, loop: AffineLoop, stiffnesses) -> tuple[float, float, float] | None:
         """(k_env, |S|, omega) where |S| on a frequency grid already exceeds the allowed gamma, or None.
@@ -258,9 +340,7 @@ class IntervalGate:
         pending, done = [(lo, hi)], []
         while pending:
             a, b = pending.pop()
-            basis = balance(loop.at(math.sqrt(a * b)))  # one transform for both ends of the piece
-            ends = (in_basis(loop.at(a), basis), in_basis(loop.at(b), basis))
-            certificate = self._solve(ends, self.gate.rho)
+            certificate = self._solve(self._ends(loop, a, b), self.gate.rho)
             if certificate.decay and certificate.gamma <= self.gate.max_gamma:
                 done.append((a, b, certificate))
             elif len(done) + len(pending) + 2 <= max_pieces:
@@ -270,7 +350,14 @@ class IntervalGate:
                 return sorted(done, key=lambda piece: piece[0]), (a, b, certificate)
         return sorted(done, key=lambda piece: piece[0]), None
 
+    @staticmethod
+    def _ends(loop: AffineLoop, a: float, b: float) -> tuple[BalancedLoop, BalancedLoop]:
+        """The loop at k_env a and b, in one basis: the balanced loop at the geometric midpoint."""
+        basis = balance(loop.at(math.sqrt(a * b)))  # one transform for both ends of the piece
+        return in_basis(loop.at(a), basis), in_basis(loop.at(b), basis)
+
     def _solve(self, ends, rho: float) -> IntervalCertificate:
+        self._load_solvers()
         if self.direct is not None:
             return self.direct.solve(ends, rho)
         return self._cvxpy_problem().solve(ends, rho)

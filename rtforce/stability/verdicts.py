@@ -9,7 +9,20 @@ import math
 from dataclasses import asdict
 from typing import Any
 
-__all__ = ["INTERVAL_VERDICT_KEYS", "VERDICT_KEYS", "finite_or_none", "verdict_json"]
+__all__ = [
+    "INTERVAL_VERDICT_KEYS",
+    "REVERIFIED_SOURCE",
+    "SOLVED_SOURCE",
+    "STORED_REJECTION_SOURCE",
+    "VERDICT_KEYS",
+    "finite_or_none",
+    "verdict_json",
+]
+
+# where a verdict's certificate came from (a verdict's ``certificate_source``; tune's JSON says it)
+SOLVED_SOURCE = "solved"  # solved now (cvxpy, or Clarabel directly for an interval piece)
+REVERIFIED_SOURCE = "stored, re-verified"  # the matrices of a past solve, checked again in float64
+STORED_REJECTION_SOURCE = "stored rejection"  # a past refusal, read back (refusing is always safe)
 
 # the keys of the CLI's verdict at one stiffness, in order; Verdict.to_json() has these and a few more
 VERDICT_KEYS = (
@@ -50,7 +63,11 @@ def finite_or_none(value: object) -> object:
 
 
 def verdict_json(verdict: Any, leading: tuple[str, ...]) -> dict[str, Any]:
-    """A verdict dataclass as strict-JSON-ready dict: the ``leading`` keys first, then the rest."""
+    """A verdict dataclass as strict-JSON-ready dict: the ``leading`` keys first, then the rest.
+
+    Its ``certificate_source`` is left out: the verdict is the same wherever its matrices came from
+    (a command that wants it says it beside the verdict, as tune's ``certificate_source``)."""
     raw = asdict(verdict)
+    raw.pop("certificate_source", None)
     ordered = {key: raw.pop(key) for key in leading} | raw
     return {key: finite_or_none(value) for key, value in ordered.items()}
