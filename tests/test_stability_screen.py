@@ -10,6 +10,9 @@ from rtforce.core.config import Config
 from rtforce.stability.gate import StabilityGate
 from rtforce.stability.model import closed_loop
 from rtforce.stability.screen import CertifiedGate, SwarmScreen, batched_expm
+from rtforce.stability.store import CertificateStore
+
+NO_STORE = CertificateStore(None)  # these tests count solves: none read back from disk
 
 LOW = np.array([0.01, 0.01, 1.0])  # the default PSO box (M, K, B)
 HIGH = np.array([20.0, 20.0, 700.0])
@@ -105,7 +108,7 @@ def test_screen_refusals_are_mostly_certificate_refusals() -> None:
 
 
 def test_certified_gate_solves_each_certificate_once() -> None:
-    gate = CertifiedGate(Config())
+    gate = CertifiedGate(Config(), store=NO_STORE)
     first = gate.certify((0.01, 0.1, 9.263))
     again = gate.certify((0.01, 0.1, 9.263))
     assert first.accepted and again is first
@@ -119,7 +122,7 @@ def test_tune_offline_returns_certified_gains() -> None:
     from rtforce.tune import tune_offline
 
     config = Config().with_values("pso", particles=8, iterations=3)
-    gate = CertifiedGate(config)
+    gate = CertifiedGate(config, store=NO_STORE)
     result = tune_offline(build_system(config), seed=2, screen=gate.screen, certify=gate.certify)
     assert result.certificate is not None and result.certificate["accepted"]
     assert gate.certify(result.best).accepted

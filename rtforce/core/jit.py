@@ -14,6 +14,10 @@ cannot be read, means a compile, never an error. Processes that compile at once 
 file is written under a temporary name and renamed into place, and each signature has its own
 data file, so a race loses at most an index entry (that signature compiles again next time).
 
+Other data kept between runs beside the compiled code (the stability gate's certificate store,
+:mod:`rtforce.stability.store`) lives in a sub-folder, :func:`data_folder`: it goes with its
+digest folder when that is pruned, and is off when the cache is.
+
 numba itself is imported on the first :func:`njit`: :func:`cache_state` answers without it.
 """
 
@@ -30,7 +34,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CACHE_ENV", "JITTED_MODULES", "KEPT_FOLDERS", "cache_folder", "cache_state", "njit"]
+__all__ = [
+    "CACHE_ENV",
+    "JITTED_MODULES",
+    "KEPT_FOLDERS",
+    "cache_folder",
+    "cache_state",
+    "data_folder",
+    "njit",
+]
 
 CACHE_ENV = "RTFORCE_NUMBA_CACHE"
 #: Every module that defines a function with :func:`njit`: their source is the cache's key.
@@ -89,6 +101,14 @@ def cache_folder() -> Path | None:
     if is_new:
         _prune(folder.parent, keep=folder)
     return folder
+
+
+def data_folder(name: str) -> Path | None:
+    """``<cache folder>/<name>`` (not made), for data kept between runs beside the compiled code;
+    None when the cache is off or has no folder. Read from the environment at each call (unlike
+    :func:`cache_folder`), and numba is not imported."""
+    folder = _cache_location()
+    return None if folder is None else folder / name
 
 
 def cache_state() -> str:

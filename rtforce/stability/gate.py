@@ -43,7 +43,7 @@ StoredMatrices = tuple[np.ndarray, np.ndarray, str]
 # how the decay and H-infinity certificates are found at one stiffness: (balanced loop, k_env) -> proof
 _Prover = Callable[[BalancedLoop, float], Certificate]
 
-_HINF_MARGIN = 1e-6  # strictness of the bounded-real LMI (its Q is not normalised)
+HINF_MARGIN = 1e-6  # strictness of the bounded-real LMI (its Q is not normalised)
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,7 @@ class StabilityGate:
             from rtforce.stability.certificates import CertificateProblem
 
             self._problem = CertificateProblem(
-                lmi_margin=self.lmi_margin, hinf_margin=_HINF_MARGIN, solvers=self.solvers
+                lmi_margin=self.lmi_margin, hinf_margin=HINF_MARGIN, solvers=self.solvers
             )
         return self._problem
 
@@ -258,7 +258,7 @@ class StabilityGate:
         if self._interval_gate is None:
             from rtforce.stability.interval_gate import IntervalGate
 
-            self._interval_gate = IntervalGate(self, hinf_margin=_HINF_MARGIN)
+            self._interval_gate = IntervalGate(self, hinf_margin=HINF_MARGIN)
         return self._interval_gate
 
     def _check_one(

@@ -19,7 +19,9 @@ through is certified too (tests/test_stability_screen.py checks that on thousand
 
 Gains reach a loop only with a certificate: :class:`CertifiedGate` solves it (cvxpy/Clarabel,
 imported on first need) for the gains about to be applied, and keeps every verdict, keyed on the
-exact gains and the stiffness interval. This module itself needs numpy only.
+exact gains and the stiffness interval, in memory and in the certificate store on disk
+(:mod:`rtforce.stability.store`): a later process asking the same question re-checks the stored
+matrices in float64 instead of solving, and imports no cvxpy. This module itself needs numpy only.
 """
 
 from __future__ import annotations
@@ -33,6 +35,16 @@ import numpy as np
 from rtforce.core.config import Config
 from rtforce.core.physics import configured_plant
 from rtforce.stability.model import N_STATES
+from rtforce.stability.store import (
+    CertificateStore,
+    gate_context,
+    interval_key,
+    interval_matrices,
+    point_key,
+    point_matrices,
+    stored_interval,
+    stored_point,
+)
 
 if TYPE_CHECKING:
     from rtforce.stability.gate import StabilityGate, Verdict
@@ -178,17 +190,24 @@ class CertifiedGate:
 
     ``screen`` answers for a whole swarm (:class:`SwarmScreen`); :meth:`certify` and
     :meth:`certify_interval` return the gate's verdict, solved once per (exact gains, stiffness
-    interval) and kept. The :class:`~rtforce.stability.gate.StabilityGate` (and cvxpy) is built on
-    the first certificate.
+    interval) and kept: in memory, and in ``store`` (default: :meth:`CertificateStore.default`,
+    the compile cache's folder; ``CertificateStore(None)`` for none). A verdict read back from the
+    store counts only as :mod:`rtforce.stability.store` says (an accepted one re-checked in
+    float64 against the LMIs, else solved); its ``certificate_source`` says which it was. cvxpy is
+    imported on the first certificate that must be solved.
     """
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: Config, store: CertificateStore | None = None) -> None:
         self.config = config
         self.screen = SwarmScreen(config)
         self.stiffnesses = self.screen.stiffnesses
         self._gate: StabilityGate | None = None
         self._verdicts: dict[tuple, Any] = {}
-        self.solved = 0  # certificates actually solved (cache misses)
+        self.store = CertificateStore.default() if store is None else store
+        self._context: dict | None = None
+        self.solved = 0  # certificates actually solved (misses in memory and in the store)
+        self.reverified = 0  # accepted verdicts read from the store and re-checked
+        self.stored_rejections = 0  # rejections read from the store
 
     @property
     def gate(self) -> StabilityGate:
@@ -198,12 +217,20 @@ class CertifiedGate:
             self._gate = StabilityGate(self.config)
         return self._gate
 
+    @property
+    def context(self) -> dict | None:
+        """What every store key of this gate shares (:func:`~rtforce.stability.store.gate_context`)."""
+        if self._context is None and self.store.enabled:
+            from rtforce.stability.gate import HINF_MARGIN
+
+            self._context = gate_context(self.config, self.screen.plant, HINF_MARGIN)
+        return self._context
+
     def certify(self, gains: tuple[float, float, float]) -> Verdict:
         """The point verdict of :meth:`StabilityGate.check` at the gate's stiffnesses (cached)."""
         key = (*(float(g) for g in gains), self.stiffnesses)
         if key not in self._verdicts:
-            self.solved += 1
-            self._verdicts[key] = self.gate.check(*key[:3], cross_check=False)
+            self._verdicts[key] = self._certify(key[:3])
         return self._verdicts[key]
 
     def certify_interval(
@@ -212,9 +239,47 @@ class CertifiedGate:
         """The verdict of :meth:`StabilityGate.check_interval` over [k_lo, k_hi] N/rad (cached)."""
         key = (*(float(g) for g in gains), ("interval", float(k_lo), float(k_hi)))
         if key not in self._verdicts:
-            self.solved += 1
-            self._verdicts[key] = self.gate.check_interval(*key[:3], k_lo, k_hi)
+            self._verdicts[key] = self._certify_interval(key[:3], float(k_lo), float(k_hi))
         return self._verdicts[key]
+
+    def _certify(self, gains: tuple[float, float, float]) -> Verdict:
+        context = self.context
+        store_key = None if context is None else point_key(context, gains, self.stiffnesses)
+        if store_key is not None and (entry := self.store.read(store_key)) is not None:
+            verdict = stored_point(entry, self.gate, gains)
+            if verdict is not None:
+                return self._count(verdict)
+        self.solved += 1
+        verdict, certificates = self.gate.check_with_certificates(*gains, cross_check=False)
+        if store_key is not None:
+            self.store.write(store_key, verdict, point_matrices(certificates))
+        return verdict
+
+    def _certify_interval(
+        self, gains: tuple[float, float, float], k_lo: float, k_hi: float
+    ) -> IntervalVerdict:
+        from rtforce.stability.interval_gate import MAX_PIECES
+
+        context = self.context
+        store_key = None if context is None else interval_key(context, gains, k_lo, k_hi, MAX_PIECES)
+        if store_key is not None and (entry := self.store.read(store_key)) is not None:
+            verdict = stored_interval(entry, self.gate, gains, k_lo, k_hi, MAX_PIECES)
+            if verdict is not None:
+                return self._count(verdict)
+        self.solved += 1
+        verdict, pieces = self.gate.check_interval_with_certificates(
+            *gains, k_lo, k_hi, max_pieces=MAX_PIECES
+        )
+        if store_key is not None:
+            self.store.write(store_key, verdict, interval_matrices(pieces))
+        return verdict
+
+    def _count(self, verdict: Any) -> Any:
+        if verdict.accepted:
+            self.reverified += 1
+        else:
+            self.stored_rejections += 1
+        return verdict
 
 
 def make_swarm_gate(config: Config) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[..., Any]]:
