@@ -20,6 +20,7 @@ __all__ = [
     "Certify",
     "Screen",
     "TuneResult",
+    "certificate_source",
     "distinct_best",
     "fitness_note",
     "repeated_candidates",
@@ -34,7 +35,8 @@ Gains = tuple[float, float, float]
 # stability gate is one. A screened-out particle is scored with the configured penalty.
 Screen = Callable[[np.ndarray], np.ndarray]
 # A certify takes one gain set (M, K, B) and returns the gate's verdict (with ``accepted`` and
-# ``to_json()``): solved only for the gains tune_offline is about to return.
+# ``to_json()``, and ``certificate_source`` where it has one): solved only for the gains
+# tune_offline is about to return, or read back from the certificate store and re-checked.
 Certify = Callable[[tuple[float, float, float]], Any]
 Progress = Callable[[int, int, float], None]
 
@@ -77,6 +79,8 @@ class TuneResult:
     fitness: list[np.ndarray] = field(default_factory=list, repr=False)
     evaluation: str = "chained"  # [pso] evaluation: "chained" or "from_rest"
     certificate: dict | None = None  # the verdict that certified ``best`` (None: not certified)
+    # where its matrices came from: "solved" now, or "stored, re-verified" (rtforce.stability.store)
+    certificate_source: str | None = None
     certified_rank: int = 0  # 0: the swarm's best was certified; n: the n-th runner-up was
     repeated_fitness: float | None = None  # ``best`` window after window of its own (score_repeated)
     best_repeated: dict | None = None  # the best distinct particle by that score (score_repeated)
@@ -93,6 +97,7 @@ class TuneResult:
             "rejected": self.rejected,
             "wall_s": self.wall_s,
             "certificate": self.certificate,
+            "certificate_source": self.certificate_source,
             "certified_rank": self.certified_rank,
             "repeated_fitness": self.repeated_fitness,
             "best_repeated": self.best_repeated,
@@ -167,6 +172,7 @@ def _certify_best(result: TuneResult, certify: Certify, limit: int, penalty: flo
         if verdict.accepted:
             result.best, result.best_fitness = gains, float(scores[index])
             result.certificate = verdict.to_json()
+            result.certificate_source = certificate_source(verdict)
             result.certified_rank = len(tried) - 1
             return
 
@@ -228,5 +234,11 @@ def score_repeated(
             "damper": damper,
             "repeated_fitness": fitness,
             "certificate": None if verdict is None else verdict.to_json(),
+            "certificate_source": None if verdict is None else certificate_source(verdict),
         }
         return
+
+
+def certificate_source(verdict: Any) -> str:
+    """Where a verdict's certificate came from: its ``certificate_source``, else "solved"."""
+    return str(getattr(verdict, "certificate_source", "solved"))

@@ -94,7 +94,8 @@ def _certificate_line(result) -> str:
         return "NOT CERTIFIED: no evaluated gains got a certificate (exit 1)"
     where = "the swarm's best" if result.certified_rank == 0 else f"runner-up {result.certified_rank}"
     return (
-        f"certified ({where}): ||S||inf <= {result.certificate['gamma']:.4f}, {result.certificate['reason']}"
+        f"certified ({where}): ||S||inf <= {result.certificate['gamma']:.4f}, {result.certificate['reason']}; "
+        f"certificate {result.certificate_source}"
     )
 
 
