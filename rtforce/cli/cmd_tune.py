@@ -93,10 +93,8 @@ def _certificate_line(result) -> str:
     if result.certificate is None:
         return "NOT CERTIFIED: no evaluated gains got a certificate (exit 1)"
     where = "the swarm's best" if result.certified_rank == 0 else f"runner-up {result.certified_rank}"
-    return (
-        f"certified ({where}): ||S||inf <= {result.certificate['gamma']:.4f}, {result.certificate['reason']}; "
-        f"certificate {result.certificate_source}"
-    )
+    gamma, reason = result.certificate["gamma"], result.certificate["reason"]
+    return f"certified ({where}): ||S||inf <= {gamma:.4f}, {reason}; certificate {result.certificate_source}"
 
 
 def _repeated_lines(payload: dict) -> list[str]:
@@ -119,7 +117,11 @@ def _repeated_lines(payload: dict) -> list[str]:
 
 def _swarm_gate(config: Config) -> tuple[Screen, Certify]:
     """The vectorised swarm screen now; the certificate (cvxpy) only for the gains returned."""
-    progress("tune", "stability gate: the swarm screened at once, the result certified (cvxpy)")
+    progress(
+        "tune",
+        "stability gate: the swarm screened at once, the result certified "
+        "(cvxpy, or a stored certificate re-checked)",
+    )
     from rtforce.stability.screen import make_swarm_gate
 
     return make_swarm_gate(config)
