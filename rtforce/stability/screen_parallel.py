@@ -50,6 +50,7 @@ def _start_worker(config: Config, cross_check: bool) -> None:
     from rtforce.stability.gate import StabilityGate
 
     _worker_gate, _worker_cross_check = StabilityGate(config), cross_check
+    _worker_gate.problem  # noqa: B018 - cvxpy imported and the problem compiled at the pool's start
 
 
 def _verdicts(gate, rows: list[Row], cross_check: bool) -> list[dict]:
