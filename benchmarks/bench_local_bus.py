@@ -166,14 +166,16 @@ class ZmqNode(can.BusABC):
 # --- the nodes -----------------------------------------------------------------------------
 
 
-def open_node(design: str, where: str) -> can.BusABC:
+def open_node(design: str, where: str, *, listener: bool = False) -> can.BusABC:
+    """A node of ``design``; ``listener``: one that only listens (the logger), which on the
+    mesh reads in batches as rtforce's bus loggers do (bus.transport.open_listener)."""
     if design == "broker":
         return BrokerNode(os.path.join(where, "broker.sock"))
     if design == "zmq":
         return ZmqNode(where)
-    from bus.transport import open_bus
+    from bus.transport import open_bus, open_listener
 
-    return open_bus(where)  # mesh: local:DIR; hub: remote:ws://...
+    return (open_listener if listener else open_bus)(where)  # mesh: local:DIR; hub: remote:ws://...
 
 
 @dataclass(frozen=True)
@@ -216,7 +218,7 @@ def plant_main(design: str, where: str, schedule: Schedule, ready: Any, results:
 
 def logger_main(design: str, where: str, schedule: Schedule, ready: Any, results: Connection) -> None:
     schedule.apply()
-    node = open_node(design, where)
+    node = open_node(design, where, listener=True)
     ready.set()
     count = 0
     while (msg := node.recv(10.0)) is not None and msg.arbitration_id != STOP_ID:

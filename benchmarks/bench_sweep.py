@@ -2,7 +2,11 @@
 
 The grid: 8 environments (stiffness values from 250 to 4000 N/rad) x 4 seeds, the default PSO
 (24 particles x 20 iterations) unless ``--particles``/``--iterations`` say otherwise. Each backend
-runs the same task list; the wall time includes starting the workers (and Ray). Goals (issue 12):
+runs the same task list; the wall time includes starting the workers, and for ``--ray auto``
+starting Ray; "running cluster" is a campaign on a local Ray that is already up (started and
+stopped outside the clock), as ``--ray ADDRESS`` finds one. Every campaign starts with an empty
+certificate store of its own (``$RTFORCE_CERTIFICATE_STORE``), as one over new environments
+does. Goals (issue 12):
 2 workers >= 1.8 x faster than 1; Ray local within 20 % of the pool of 2. The rows of every
 backend must agree (same gains and fitness per task), which is checked too.
 
@@ -15,11 +19,13 @@ import argparse
 import os
 import pickle
 import statistics
+import tempfile
 import time
 
 import numpy as np
 
 from rtforce.core.config import Config
+from rtforce.stability.store import STORE_VARIABLE
 from rtforce.sweep import Environment, make_tasks, run_pool, run_ray
 
 
@@ -31,10 +37,37 @@ def _key(rows: list[dict]) -> list[tuple]:
     return [(r["index"], r["mass"], r["spring"], r["damper"], r["fitness"]) for r in rows]
 
 
+def _fresh_store() -> None:
+    """A new, empty certificate store for the next campaign (its workers inherit it): a campaign
+    over new environments finds no stored certificate, and the backends are compared alike."""
+    os.environ[STORE_VARIABLE] = tempfile.mkdtemp(prefix="rtforce-bench-store-")
+
+
 def _timed(run) -> tuple[float, list[dict]]:
     start = time.perf_counter()
     rows = run()
     return time.perf_counter() - start, rows
+
+
+def _on_running_ray(tasks, workers: int):
+    """A campaign on a local Ray cluster that is already up (``--ray ADDRESS``): the cluster is
+    started before the clock and stopped after it; its workers start (and import rtforce) inside
+    the timed campaign, as the pool's do."""
+    import logging
+
+    import ray
+
+    def run() -> tuple[float, list[dict]]:
+        options = {"include_dashboard": False, "num_cpus": workers, "log_to_driver": False}
+        if os.environ.get("PYTHONPATH"):
+            options["runtime_env"] = {"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}}
+        ray.init(logging_level=logging.WARNING, **options)
+        try:
+            return _timed(lambda: run_ray(tasks, "running", workers=workers))
+        finally:
+            ray.shutdown()
+
+    return run
 
 
 def main() -> None:
@@ -63,11 +96,14 @@ def main() -> None:
     }
     if not args.no_ray:
         backends["Ray local, 2 CPUs"] = lambda: run_ray(tasks, "auto", workers=2)
-    walls: dict[str, list[float]] = {name: [] for name in backends}
+    timed_apart = {"Ray local, running cluster": _on_running_ray(tasks, 2)} if not args.no_ray else {}
+    walls: dict[str, list[float]] = {name: [] for name in (*backends, *timed_apart)}
     reference = None
     for _ in range(args.repeat):  # interleaved, so that a change of load hits every backend
-        for name, run in backends.items():
-            wall_s, rows = _timed(run)
+        runs = [(name, lambda run=run: _timed(run)) for name, run in backends.items()]
+        for name, run in [*runs, *timed_apart.items()]:
+            _fresh_store()
+            wall_s, rows = run()
             walls[name].append(wall_s)
             reference = rows if reference is None else reference
             assert _key(rows) == _key(reference), f"{name} disagrees with the pool of 1"
@@ -81,7 +117,15 @@ def main() -> None:
     print(f"pool, 2 processes: {two:7.1f} s   speed-up {one / two:.2f} x (goal >= 1.8 x)")
     if not args.no_ray:
         ray_s = best["Ray local, 2 CPUs"]
-        print(f"Ray local, 2 CPUs: {ray_s:7.1f} s   {ray_s / two:.2f} x the pool of 2 (goal <= 1.2 x)")
+        print(
+            f"Ray local, 2 CPUs: {ray_s:7.1f} s   {ray_s / two:.2f} x the pool of 2 (goal <= 1.2 x)"
+            "  (--ray auto: starting the cluster included)"
+        )
+        running = best["Ray local, running cluster"]
+        print(
+            f"Ray, running cluster: {running:4.1f} s   {running / two:.2f} x the pool of 2 (goal <= 1.2 x)"
+            "  (--ray ADDRESS: a local cluster already up, 2 CPUs)"
+        )
     print("every backend gave the same gains and fitness for every task")
     print(f"load average at end {os.getloadavg()[0]:.2f}")
 

@@ -16,7 +16,7 @@ import rtforce.core.jit as jit
 import rtforce.stability.store as store_module
 from rtforce.core.config import Config
 from rtforce.stability.screen import CertifiedGate
-from rtforce.stability.store import CertificateStore, code_digest
+from rtforce.stability.store import STORE_VARIABLE, CertificateStore, code_digest
 from rtforce.stability.verdicts import REVERIFIED_SOURCE, SOLVED_SOURCE, STORED_REJECTION_SOURCE
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,6 +110,7 @@ def test_a_fresh_process_reuses_stored_certificates_without_cvxpy(tmp_path):
 
 
 def test_the_cache_switched_off_means_no_store(tmp_path, monkeypatch):
+    monkeypatch.delenv(STORE_VARIABLE, raising=False)
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv(jit.CACHE_ENV, "0")
     assert not CertificateStore.default().enabled
@@ -120,7 +121,21 @@ def test_the_cache_switched_off_means_no_store(tmp_path, monkeypatch):
     assert not (tmp_path / "cache").exists()
 
 
+@pytest.mark.parametrize("value", ["0", "off"])
+def test_the_store_variable_turns_the_store_off_or_names_its_folder(tmp_path, monkeypatch, value):
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv(STORE_VARIABLE, value)
+    assert not CertificateStore.default().enabled
+    monkeypatch.setenv(STORE_VARIABLE, str(tmp_path / "campaign-store"))
+    assert CertificateStore.default().folder == tmp_path / "campaign-store"
+    gate = CertifiedGate(Config())
+    assert gate.certify(ACCEPTED).certificate_source == SOLVED_SOURCE
+    assert len(_entries(tmp_path / "campaign-store")) == 1 and not (tmp_path / "cache").exists()
+    assert CertifiedGate(Config()).certify(ACCEPTED).certificate_source == REVERIFIED_SOURCE
+
+
 def test_the_default_store_is_in_the_compile_cache_folder(tmp_path, monkeypatch):
+    monkeypatch.delenv(STORE_VARIABLE, raising=False)
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.delenv(jit.CACHE_ENV, raising=False)
     folder = CertificateStore.default().folder

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -156,6 +158,21 @@ def test_verdict_stream_in_process_matches_the_gate() -> None:
 @pytest.mark.slow
 def test_verdict_stream_on_a_pool_keeps_the_input_order() -> None:
     _stream_matches_the_gate(100, workers=2)  # 4 chunks on 2 spawned processes
+
+
+@pytest.mark.slow
+def test_a_reader_that_stops_early_closes_the_pool_stream() -> None:
+    """close() of the stream mid-way (a reader that has seen enough) ends it without an error:
+    the verdicts still in flight are dropped, not yielded into the close."""
+    from rtforce.stability.screen_parallel import verdict_stream
+
+    rows = ((0.01, 0.1, 9.263, None) for _ in range(10_000))
+    stream = verdict_stream(rows, Config(), cross_check=False, workers=2)
+    first = [next(stream) for _ in range(5)]
+    start = time.monotonic()
+    stream.close()
+    assert all(v["accepted"] for v in first)
+    assert time.monotonic() - start < 30  # not the 10,000 rows' verdicts
 
 
 @pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])

@@ -103,6 +103,9 @@ def verdict_stream(
                 pending.append(pool.apply_async(_worker_chunk, (chunk,)))
                 if len(pending) >= 2 * workers:
                     yield from pending.popleft().get()
+        except GeneratorExit:  # the reader stopped (close()): nothing more is wanted of the pool
+            pending.clear()
+            raise
         finally:  # also when the source raised: the rows before the bad one keep their verdicts
             while pending:
                 yield from pending.popleft().get()

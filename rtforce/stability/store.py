@@ -79,6 +79,8 @@ __all__ = [
 ]
 
 FOLDER_NAME = "certificates"
+#: A folder of its own for the store, or ``0`` for no store (a benchmark's fresh campaigns).
+STORE_VARIABLE = "RTFORCE_CERTIFICATE_STORE"
 FORMAT = 1  # of an entry; another format is a miss
 MAX_ENTRIES = 512  # entries kept (about 3 kB each at one stiffness, up to ~20 kB for 8 pieces)
 _PRUNE_TO = MAX_ENTRIES * 3 // 4
@@ -184,7 +186,11 @@ class CertificateStore:
 
     @classmethod
     def default(cls) -> CertificateStore:
-        """The store in the compile cache's folder (off with the cache: ``RTFORCE_NUMBA_CACHE=0``)."""
+        """The store named by ``$RTFORCE_CERTIFICATE_STORE`` (a folder, or ``0`` for none), else
+        the one in the compile cache's folder (off with the cache: ``RTFORCE_NUMBA_CACHE=0``)."""
+        named = os.environ.get(STORE_VARIABLE, "").strip()
+        if named:
+            return cls(None if named.lower() in ("0", "off", "no", "false") else Path(named))
         return cls(data_folder(FOLDER_NAME))
 
     @property
