@@ -8,27 +8,17 @@ the controller's mode names) asks here instead of restating the numbers.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
 import cantools
 
 from bus.errors import DbcError, UnknownMessageError
+from bus.signal_facts import SignalFacts
 
 __all__ = ["DEFAULT_DBC", "SignalFacts", "load_dbc", "signal_facts", "value_names"]
 
 DEFAULT_DBC: Final = Path(__file__).with_name("rtforce.dbc")
-
-
-@dataclass(frozen=True, slots=True)
-class SignalFacts:
-    """One signal's physical scale and the range the frame can carry, in its unit."""
-
-    scale: float
-    minimum: float
-    maximum: float
-    unit: str
 
 
 def load_dbc(path: str | Path) -> cantools.database.can.Database:

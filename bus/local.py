@@ -81,6 +81,7 @@ _SO_TIMESTAMPNS: Final = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC: Final = struct.Struct("qq")  # struct timespec: seconds, nanoseconds
 _ANCILLARY: Final = socket.CMSG_SPACE(_TIMESPEC.size)
 _BATCH_MAX_MS: Final = 1000.0
+_BATCH_MAX_FRAMES: Final = 4096  # read from one connection at a time, at most
 #: Bytes queued towards one peer (the kernel doubles it): about 2,700 frames, over a
 #: second of a 1 kHz loop, before a peer that does not read loses any.
 _SEND_BUFFER: Final = 1 << 20
@@ -262,6 +263,7 @@ class LocalBus(can.BusABC):
         self.refused = 0
         self._receive_own = receive_own_messages
         self._own: deque[can.Message] = deque()
+        self._batch: deque[can.Message] = deque()  # batch_ms: read, not yet handed out
         self._peers: dict[int, socket.socket] = {}
         # held while the peer table changes, from accept() to the new entry: send() and a
         # Notifier's recv() may run in two threads, and a frame sent right after a node
@@ -399,6 +401,8 @@ class LocalBus(can.BusABC):
         return self._recv_internal(timeout)[0]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._batch_s:
+            return self._recv_batched(timeout), False
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             if self._own:
@@ -406,20 +410,53 @@ class LocalBus(can.BusABC):
             msg = self._read_ready()
             if msg is not None:
                 return msg, False
-            if self._batch_s:
-                events = self._epoll.poll(0)  # the frames of this batch first, then a sleep
-                if not events:
-                    self._sleep_for_batch(deadline)
-                    events = self._epoll.poll(0)
-                if not events and deadline is not None and time.monotonic() >= deadline:
-                    return None, False
-            elif deadline is None:
+            if deadline is None:
                 events = self._epoll.poll(-1)
             elif not self._wait_readable(max(0.0, deadline - time.monotonic())):
                 return None, False
             else:
                 events = self._epoll.poll(0)
             self._ready = [fd for fd, _ in events]
+
+    def _recv_batched(self, timeout: float | None) -> can.Message | None:
+        """``batch_ms``: every frame waiting on every connection is read at once and handed out
+        in the order the kernel queued them (their timestamps: a log stays in bus order across
+        its senders); with none waiting, a sleep of ``batch_ms`` (or to the deadline)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if self._own:
+                return self._own.popleft()
+            if self._batch:
+                return self._batch.popleft()
+            events = self._epoll.poll(0)
+            if events:
+                self._batch.extend(self._read_all([fd for fd, _ in events]))
+                continue
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+            self._sleep_for_batch(deadline)
+
+    def _read_all(self, fds: list[int]) -> list[can.Message]:
+        """Every frame waiting on the sockets ``fds`` (new nodes accepted), oldest first."""
+        frames = []
+        for fd in fds:
+            if fd == self._listener.fileno():
+                self._accept_all()
+                continue
+            sock = self._peers.get(fd)
+            for _ in range(_BATCH_MAX_FRAMES if sock is not None else 0):
+                try:
+                    packet, ancillary, _flags, _address = sock.recvmsg(_MAX_PACKET, _ANCILLARY)
+                except BlockingIOError:
+                    break
+                except OSError:
+                    packet = b""
+                if len(packet) < _HEADER.size:
+                    self._drop_peer(fd)  # end of file: that node has gone
+                    break
+                frames.append(decode_frame(packet, timestamp=_kernel_timestamp(ancillary)))
+        frames.sort(key=lambda msg: msg.timestamp)  # stable: one sender's frames keep their order
+        return frames
 
     def _sleep_for_batch(self, deadline: float | None) -> None:
         """Sleep ``batch_ms``, or less where the caller's deadline comes first."""

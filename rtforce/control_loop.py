@@ -54,6 +54,17 @@ class ControlLoop:
         self._handed = 0  # samples of the current segment already handed over as pieces
         self._alloc(1)
 
+    def warm_up(self) -> None:
+        """Run every law this loop calls once, on a scratch state: numba compiles (or loads)
+        them now, before a real-time loop's first deadline, not inside it."""
+        state = new_state()
+        correct_in_flight(state, 0.0)
+        expect_pending(state, 0.0)
+        controller_step(state, self.imp, self.system.loop, 0.0, 0.0, 0.0, 0.0)
+        rebase_state(state, 0.0)
+        hold_step(state, self.system.loop)
+        state_estimate(state, self.system.loop)
+
     def _alloc(self, n: int) -> None:
         self._ref = np.zeros(n)
         self._force = np.zeros(n)

@@ -76,25 +76,7 @@ class ControllerNode:
         self.stop_requested = False
         self._heartbeat_every = max(1, round(config.loop.rate_hz / config.runtime.heartbeat_hz))
         self._signalled = 0
-        self._warm_up()
-
-    def _warm_up(self) -> None:
-        """Compile the law (numba) before the first deadline, not inside it."""
-        from rtforce.laws import (
-            controller_step,
-            correct_in_flight,
-            expect_pending,
-            hold_step,
-            new_state,
-            rebase_state,
-        )
-
-        state = new_state()
-        correct_in_flight(state, 0.0)
-        expect_pending(state, 0.0)
-        controller_step(state, self.loop.imp, self.system.loop, 0.0, 0.0, 0.0, 0.0)
-        rebase_state(state, 0.0)
-        hold_step(state, self.system.loop)
+        self.loop.warm_up()  # compile the laws before the first deadline, not inside it
 
     # ------------------------------------------------------------------ cycle
     def cycle(self, frame: Any, *, excused: bool = False) -> None:

@@ -57,21 +57,34 @@ def start_hil(*args: str) -> subprocess.Popen:
     return subprocess.Popen(hil_command(*args), stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
 
+def run_bus_spec(process: subprocess.Popen) -> str:
+    """The bus of a starting ``rtforce hil --bus auto|hub`` run, read from its progress lines:
+    its private local bus (``local:DIR``), its hub (``remote:URL``), or vcan0 where it exists."""
+    from tests.vcan_support import VCAN_CHANNEL, have_vcan
+
+    if have_vcan():
+        return f"socketcan:{VCAN_CHANNEL}"  # auto: vcan0, which hil does not announce
+    for line in process.stderr:
+        if "private local bus in " in line:
+            return "local:" + line.split("private local bus in ", 1)[1].strip()
+        if "python-can-remote hub on" in line:
+            return "remote:" + line.split("hub on ")[1].split()[0]  # ws://127.0.0.1:PORT/TOKEN
+    raise AssertionError("rtforce hil named no bus before it ended")
+
+
 def wait_for_loop(process: subprocess.Popen, timeout: float = 120.0) -> None:
-    """Block until the controller of ``rtforce hil --bus hub`` runs its loop (its heartbeat on
-    the hub says ``running``), or the run has ended already (a stall tripped it and ``rtforce
-    hil`` closed the hub): the caller's fault then finds nothing to act on, and it tries again."""
+    """Block until the controller of ``rtforce hil`` runs its loop (its heartbeat on the run's
+    bus says ``running``), or the run has ended already (a stall tripped it and ``rtforce hil``
+    closed its bus): the caller's fault then finds nothing to act on, and it tries again."""
     from bus.codec import FrameReceiver
+    from bus.errors import BusError
     from bus.transport import open_bus
 
     deadline = time.monotonic() + timeout
-    url = None
-    for line in process.stderr:
-        if "python-can-remote hub on" in line:
-            url = line.split("hub on ")[1].split()[0]  # ws://127.0.0.1:PORT/TOKEN
-            break
-    assert url is not None, "rtforce hil started no hub"
-    bus = open_bus(f"remote:{url}")
+    try:
+        bus = open_bus(run_bus_spec(process))
+    except (BusError, can.CanError, OSError):
+        return  # the run's bus is gone already: it ended before its loop was seen running
     try:
         status = FrameReceiver(["ControllerStatus"])
         while time.monotonic() < deadline:
@@ -79,6 +92,8 @@ def wait_for_loop(process: subprocess.Popen, timeout: float = 120.0) -> None:
                 msg = bus.recv(timeout=0.5)
             except can.CanOperationError:
                 return  # the hub is gone: the run ended before its loop was seen running
+            if msg is None and process.poll() is not None:
+                return  # the run ended (its local bus just goes quiet)
             frame = status.accept(msg) if msg is not None else None
             if frame is not None and str(frame.signals["state"]) == "running":
                 return

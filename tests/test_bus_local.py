@@ -3,6 +3,7 @@ python-can's tools on it through the ``rtforce_local`` entry point."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import shutil
 import signal
@@ -501,3 +502,19 @@ def test_a_batching_listener_keeps_up_with_a_lockstep_pace(run_dir: Path) -> Non
     finally:
         sender.shutdown()
         listener.shutdown()
+
+
+def test_a_batching_listener_hands_out_two_senders_frames_in_bus_order(run_dir: Path) -> None:
+    """A log is in the order the frames went on the bus, not one connection after the other."""
+    senders = [LocalBus(str(run_dir)) for _ in range(2)]
+    listener = LocalBus(str(run_dir), batch_ms=50)
+    try:
+        assert all(sender.peer_count == 2 for sender in senders)
+        for i in range(300):
+            senders[i % 3 == 0].send(frame(data=i.to_bytes(2, "little")))
+        got = [listener.recv(RECV_TIMEOUT_S) for _ in range(300)]
+        assert [int.from_bytes(m.data, "little") for m in got] == list(range(300))
+        assert all(a.timestamp <= b.timestamp for a, b in itertools.pairwise(got))
+    finally:
+        for node in (*senders, listener):
+            node.shutdown()

@@ -1,5 +1,6 @@
-"""The safety case, end to end: each fault injected into a real ``rtforce hil`` run (hub, plant
-emulator, controller and supervisor as separate processes), its detection, its reaction, the
+"""The safety case, end to end: each fault injected into a real ``rtforce hil`` run on the default
+bus (vcan0 where it exists, else the private local bus; plant emulator, controller and supervisor
+as separate processes), its detection, its reaction, the
 reaction measured (``record``: docs/safety.md is made from these), and a complete record.
 
 Real time on this shared 2-core VM: the hypervisor stalls every process now and then, and with
@@ -43,7 +44,7 @@ from tests.stall_support import STALL_TRIPS as TRIPS_A_STALL_CAUSES
 from tests.stall_support import StallSeen, retry_while_stalled, seen_in_hil_report
 
 pytestmark = pytest.mark.slow
-BUS = "hub"
+BUS = "auto"  # the bus a user gets: vcan0 where it exists, else the private local bus
 PERIOD_MS = 1e3 / Config().loop.rate_hz
 ATTEMPTS = 4
 # the safe stops a machine stall (or a late loop) can cause on its own
@@ -271,7 +272,7 @@ def test_signal_to_hil_stops_every_process_safely_with_a_complete_record(tmp_pat
     record(
         f"{name} to rtforce hil",
         reaction=(
-            "forwarded to the controller as SIGTERM: user_stop, safe state; plant, logger, hub stopped "
+            "forwarded to the controller as SIGTERM: user_stop, safe state; plant and logger stopped "
             "in order; report written; exit 128 + signal"
         ),
         bus=BUS, mode=mode, inject=f"kill -{name[3:]} <hil>", detection="user_stop",
@@ -576,8 +577,8 @@ def test_flood_of_highest_priority_frames(tmp_path):
     record(
         "flood of ID 0x000 frames (2 per frame, 2 s)",
         reaction=(
-            "rejected as unknown IDs; the loop goes on (the hub has no arbitration: on a real CAN bus "
-            "see the text)"
+            "rejected as unknown IDs; the loop goes on (the local bus has no arbitration: on a real CAN "
+            "bus see the text)"
         ),
         bus=BUS, mode="realtime", inject="--faults tx.flood=2@0.5+2", detection="unknown_id",
         outcome=_faults(report)[0] if report["faults"] else "completed",

@@ -64,15 +64,17 @@ def test_invalid_gains_are_refused() -> None:
     assert screen.screen(positions).tolist() == [True, False, False, False]
 
 
-def _screen_never_passes_a_refusal(n: int, seed: int, config: Config) -> tuple[int, int]:
+def _screen_never_passes_a_refusal(n: int, seed: int, config: Config, workers: int = 1) -> tuple[int, int]:
+    """The certificate of every candidate the screen passes (on ``workers`` processes)."""
+    from rtforce.stability.screen_parallel import verdict_stream
+
     screen = SwarmScreen(config)
-    gate = StabilityGate(config)
     positions = _candidates(n, seed)
     passed = screen.screen(positions)
+    rows = [(*p, None) for p in positions[passed]]
+    verdicts = verdict_stream(rows, config, cross_check=False, workers=workers)
     refused = [
-        (tuple(p), v.reason)
-        for p in positions[passed]
-        if not (v := gate.check(*p, cross_check=False)).accepted
+        (tuple(p), v["reason"]) for p, v in zip(positions[passed], verdicts, strict=True) if not v["accepted"]
     ]
     # a refusal is solved again by a fresh gate: the certificate's answer for one candidate has
     # been seen to change between runs (once in ~1,500 on a loaded host; cause not isolated), and
@@ -91,12 +93,13 @@ def test_screen_is_conservative_on_a_sample() -> None:
 
 @pytest.mark.slow
 def test_screen_is_conservative_on_thousands_of_candidates() -> None:
-    """3000 log-uniform candidates at the default stiffness, 500 each at the envelope's ends."""
-    passed, _ = _screen_never_passes_a_refusal(3000, seed=12, config=Config())
+    """3000 log-uniform candidates at the default stiffness, 500 each at the envelope's ends
+    (certified on a pool of 2, as check-gains --csv does)."""
+    passed, _ = _screen_never_passes_a_refusal(3000, seed=12, config=Config(), workers=2)
     assert passed > 1000
     for k_env, seed in ((200.0, 13), (5000.0, 14)):
         config = Config().with_values("model", k_env=k_env).with_values("plant", k_env=k_env)
-        _screen_never_passes_a_refusal(500, seed=seed, config=config)
+        _screen_never_passes_a_refusal(500, seed=seed, config=config, workers=2)
 
 
 def test_screen_refusals_are_mostly_certificate_refusals() -> None:

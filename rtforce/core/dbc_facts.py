@@ -3,10 +3,11 @@
 :mod:`bus.frames` loads ``bus/rtforce.dbc`` with cantools, whose import (python-can with it) costs
 about 0.1 s of CPU: a tenth of a warm ``rtforce simulate``. Here every signal's facts (scale,
 range, unit, value table) are written, on first use, to one JSON file in the compile cache's
-folder (:func:`rtforce.core.jit.cache_folder`), named by the sha256 of the DBC, of bus/frames.py
-and of this module: an edit of any of them reads the DBC afresh. With the cache off, or a file
-that cannot be read or written, :mod:`bus.frames` answers. A signal the file does not hold (one
-without a range, or without a value table) is asked of :mod:`bus.frames`, which raises its error.
+folder (:func:`rtforce.core.jit.cache_folder`), named by the sha256 of the DBC, of bus/frames.py,
+of bus/signal_facts.py and of this module: an edit of any of them reads the DBC afresh. With the
+cache off, or a file that cannot be read or written, :mod:`bus.frames` answers. A signal the file
+does not hold (one without a range, or without a value table) is asked of :mod:`bus.frames`,
+which raises its error.
 """
 
 from __future__ import annotations
@@ -17,25 +18,15 @@ import hashlib
 import importlib.util
 import json
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bus.signal_facts import SignalFacts
 from rtforce.core.jit import cache_folder
 
 __all__ = ["SignalFacts", "signal_facts", "value_names"]
 
 _FORMAT = 1
-
-
-@dataclass(frozen=True, slots=True)
-class SignalFacts:
-    """One signal's physical scale and the range the frame can carry, in its unit (bus.frames')."""
-
-    scale: float
-    minimum: float
-    maximum: float
-    unit: str
 
 
 def signal_facts(message_name: str, signal_name: str) -> SignalFacts:
@@ -44,8 +35,7 @@ def signal_facts(message_name: str, signal_name: str) -> SignalFacts:
     if facts is None:
         from bus import frames
 
-        found = frames.signal_facts(message_name, signal_name)
-        return SignalFacts(found.scale, found.minimum, found.maximum, found.unit)
+        return frames.signal_facts(message_name, signal_name)
     return SignalFacts(*facts)
 
 
@@ -100,12 +90,14 @@ def _read_dbc() -> dict[str, Any]:
 
 
 def _source_files() -> tuple[Path, ...] | None:
-    """The DBC, bus/frames.py and this module, found without importing bus.frames (cantools)."""
+    """The DBC, bus/frames.py, bus/signal_facts.py and this module, found without importing
+    bus.frames (cantools)."""
     spec = importlib.util.find_spec("bus.frames")
     if spec is None or not spec.origin:
         return None
     frames_file = Path(spec.origin)
-    return (frames_file.with_name("rtforce.dbc"), frames_file, Path(__file__))  # bus.frames.DEFAULT_DBC
+    dbc = frames_file.with_name("rtforce.dbc")  # bus.frames.DEFAULT_DBC
+    return (dbc, frames_file, frames_file.with_name("signal_facts.py"), Path(__file__))
 
 
 def _digest(paths: tuple[Path, ...]) -> str | None:
