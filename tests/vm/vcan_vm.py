@@ -63,9 +63,17 @@ FORWARDED_PREFIXES = ("RTFORCE_", "PYTHON")
 # QEMU 7.2's TCG crashes numpy's AVX2 (x86-64-v3) kernels: measured segfaults in np.unique (inside
 # cvxpy's canonicalization) and elsewhere, none with these disabled; numpy's baseline kernels remain
 GUEST_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
-# Each guest process would compile the laws for ~20 s under TCG: with the compile cache (rtforce/jit.py)
-# the first compiles and the rest load in ~5 s. Its folder is on the guest's tmpfs, gone with the VM.
-GUEST_NUMBA = {"NUMBA_CACHE_DIR": "/tmp/rtforce-numba-cache"}
+# Each guest process would compile the laws for ~20 s under TCG. The guest's numba compiles for a
+# generic x86-64 CPU instead of its own, and the host compiles that code first (a few commands,
+# ~20 s), into a folder the guest reads through its root (its writes go to the tmpfs overlay):
+# under emulation the guest then loads every law, the simulator and the screen and compiles none.
+GUEST_NUMBA_CPU = "generic"
+WARM_UP_COMMANDS = (  # what compiles every njit function of rtforce.core.jit.JITTED_MODULES
+    ("simulate", "--gains", "0.01,0.1,9.263", "--duration", "0.2"),
+    ("tune", "--offline", "--seed", "1", "--no-gate", "--config", "{pso}"),
+    ("hil", "--mode", "lockstep", "--duration", "0.2", "--report", "{report}"),
+)
+WARM_UP_PSO = "[pso]\nparticles = 4\niterations = 2\n"
 NINEP = "trans=virtio,version=9p2000.L,msize=512000"
 XZ_MAGIC = b"\xfd7zXZ\x00"
 GZIP_MAGIC = b"\x1f\x8b\x08"
@@ -465,12 +473,31 @@ def fill_initramfs(stage: Path, modules: Path) -> None:
 # --- the run --------------------------------------------------------------------------------
 
 
-def guest_env(extra: Sequence[str]) -> dict[str, str]:
+def prepare_guest_numba(cache: Path, cwd: Path) -> dict[str, str]:
+    """The guest's numba settings: a folder of code compiled here for a generic CPU (made now,
+    by :data:`WARM_UP_COMMANDS` run in ``cwd``), which the guest loads instead of compiling."""
+    folder = cache / f"numba-{GUEST_NUMBA_CPU}"
+    settings = {"NUMBA_CACHE_DIR": str(folder), "NUMBA_CPU_NAME": GUEST_NUMBA_CPU}
+    env = {**os.environ, **settings, "RTFORCE_CERTIFICATE_STORE": "0"}
+    t0 = time.monotonic()
+    with locked(cache / f".numba-{GUEST_NUMBA_CPU}.lock"), tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "pso.toml").write_text(WARM_UP_PSO)
+        for command in WARM_UP_COMMANDS:
+            argv = [a.format(pso=f"{tmp}/pso.toml", report=f"{tmp}/report") for a in command]
+            done = subprocess.run([sys.executable, "-m", "rtforce.cli.main", *argv], cwd=cwd, env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+            if done.returncode != 0:  # the guest compiles what is missing, slowly: say so, go on
+                log(f"warm-up 'rtforce {' '.join(argv)}' failed ({done.returncode}): {done.stderr[-300:]}")
+    log(f"numba code for the guest ({GUEST_NUMBA_CPU} CPU) in {folder}: {time.monotonic() - t0:.1f} s")
+    return settings
+
+
+def guest_env(extra: Sequence[str], numba: dict[str, str]) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items()
            if k in FORWARDED_ENV or k.startswith(FORWARDED_PREFIXES)}  # fmt: skip
     env["RTFORCE_REQUIRE_VCAN"] = "1"
     env.update(GUEST_NUMPY)
-    env.update(GUEST_NUMBA)
+    env.update(numba)
     for item in extra:
         key, sep, value = item.partition("=")
         if not sep:
@@ -514,8 +541,8 @@ def write_systemd_overlay(out: Path, kdir: Path, vcan: str) -> None:
     (out / "systemd-job.sh").write_text(SYSTEMD_JOB)
 
 
-def write_job(out: Path, args: argparse.Namespace) -> None:
-    lines = [f"export {k}={shlex.quote(v)}" for k, v in guest_env(args.env).items()]
+def write_job(out: Path, args: argparse.Namespace, numba: dict[str, str]) -> None:
+    lines = [f"export {k}={shlex.quote(v)}" for k, v in guest_env(args.env, numba).items()]
     lines += [f"cd -- {shlex.quote(str(args.cwd))} || exit 126", f"exec {shlex.join(args.cmd)}"]
     (out / "job.sh").write_text("\n".join(lines) + "\n")
     (out / "vm.env").write_text(f"VCAN={shlex.quote(args.vcan)}\nCWD={shlex.quote(str(args.cwd))}\n")
@@ -576,7 +603,7 @@ class Tail(threading.Thread):
 def run_vm(kdir: Path, initramfs: Path, args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="rtforce-vm-") as tmp:
         out = Path(tmp)
-        write_job(out, args)
+        write_job(out, args, prepare_guest_numba(args.cache, args.cwd))
         if args.init == "systemd":
             write_systemd_overlay(out, kdir, args.vcan)
         tail = Tail(out)
