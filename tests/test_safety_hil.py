@@ -42,9 +42,11 @@ from tests.safety_support import (
 )
 from tests.stall_support import STALL_TRIPS as TRIPS_A_STALL_CAUSES
 from tests.stall_support import StallSeen, retry_while_stalled, seen_in_hil_report
+from tests.vcan_support import VCAN_CHANNEL, have_vcan
 
 pytestmark = pytest.mark.slow
 BUS = "auto"  # the bus a user gets: vcan0 where it exists, else the private local bus
+BUS_NAME = VCAN_CHANNEL if have_vcan() else "local"  # what the records name
 PERIOD_MS = 1e3 / Config().loop.rate_hz
 ATTEMPTS = 4
 # the safe stops a machine stall (or a late loop) can cause on its own
@@ -160,7 +162,7 @@ def test_force_frames_lost_controller_goes_safe_within_force_timeout_periods(tmp
             "0 V from the first cycle without a frame; safe state (3 x 0 V, status safe) at "
             "force_timeout_periods; the drive then latches 0 V"
         ),
-        bus=BUS, mode="realtime", inject="--faults rx.cut=1.0", detection="force_timeout",
+        bus=BUS_NAME, mode="realtime", inject="--faults rx.cut=1.0", detection="force_timeout",
         first_zero_volt_cycles=1, safe_state_cycles=blind + 1, limit_periods=3,
         drive_latched_periods=report["plant"]["protection"]["periods_to_zero_after_disarm"],
     )  # fmt: skip
@@ -179,7 +181,7 @@ def test_killed_plant_controller_goes_safe_and_the_report_says_why(tmp_path, con
     record(
         "plant process killed (kill -9)",
         reaction="as force frames lost; report.json names force_timeout and the plant exit status -9",
-        bus=BUS, mode="realtime", inject="kill -9 plant", detection="force_timeout",
+        bus=BUS_NAME, mode="realtime", inject="kill -9 plant", detection="force_timeout",
         first_zero_volt_cycles=1, safe_state_cycles=blind + 1, limit_periods=3,
         report=[f"{f['source']}: {f['fault']}" for f in report["faults"]],
     )  # fmt: skip
@@ -205,7 +207,7 @@ def test_commands_lost_drive_applies_0_volt_and_latches_its_watchdog(tmp_path, d
             "drive: 0 V from the first tick without a command (missing_command = zero), WATCHDOG_FAULT "
             "latched at watchdog_periods; controller: holds, stops on the drive status"
         ),
-        bus=BUS, mode="realtime", inject="--faults tx.cut=1.0", detection="drive watchdog",
+        bus=BUS_NAME, mode="realtime", inject="--faults tx.cut=1.0", detection="drive watchdog",
         first_zero_volt_periods=1, drive_latched_periods=watchdog["periods_to_zero"], limit_periods=3,
         controller_fault=_faults(report)[0],
     )  # fmt: skip
@@ -231,7 +233,7 @@ def test_killed_controller_drive_watchdog_drops_to_0_volt(tmp_path, drive_under_
             "drive: 0 V from the first tick without a command, WATCHDOG_FAULT latched; the record up to"
             " the last streamed piece is kept"
         ),
-        bus=BUS, mode="realtime", inject="kill -9 controller", detection="drive watchdog",
+        bus=BUS_NAME, mode="realtime", inject="kill -9 controller", detection="drive watchdog",
         first_zero_volt_periods=1, drive_latched_periods=watchdog["periods_to_zero"], limit_periods=3,
         status_frame_after_ms=round(1e3 * (tripped - last_command), 1), samples_kept=report["samples"],
     )  # fmt: skip
@@ -275,7 +277,7 @@ def test_signal_to_hil_stops_every_process_safely_with_a_complete_record(tmp_pat
             "forwarded to the controller as SIGTERM: user_stop, safe state; plant and logger stopped "
             "in order; report written; exit 128 + signal"
         ),
-        bus=BUS, mode=mode, inject=f"kill -{name[3:]} <hil>", detection="user_stop",
+        bus=BUS_NAME, mode=mode, inject=f"kill -{name[3:]} <hil>", detection="user_stop",
         safe_state_ms=round(1e3 * (safe_at - sent), 1), exit_code=rc,
     )  # fmt: skip
 
@@ -305,7 +307,7 @@ def test_force_reading_beyond_the_limit_safe_state_in_the_same_cycle(tmp_path):
     record(
         "force reading beyond [safety] force_limit",
         reaction="the cycle that reads it sends the safe state instead of a command",
-        bus=BUS, mode="realtime", inject="--plant-faults tx.force=500@6", detection="sensor_fault",
+        bus=BUS_NAME, mode="realtime", inject="--plant-faults tx.force=500@6", detection="sensor_fault",
         safe_state_cycles=0, commands_after_bad_frame=acting,
     )  # fmt: skip
 
@@ -358,7 +360,7 @@ def test_stuck_force_reading_is_found_while_the_commands_push(tmp_path):
             "safe state once stuck_cycles readings should have moved (latched commands, "
             ">= stuck_motion)"
         ),
-        bus=BUS, mode="realtime", inject="--faults rx.stuck=0.9", detection="sensor_fault",
+        bus=BUS_NAME, mode="realtime", inject="--faults rx.stuck=0.9", detection="sensor_fault",
         frozen_from_sample=onset, safe_state_cycles_after_the_push_began=len(force) - 1000,
         fresh_readings_after_the_push_began=fresh_after_step,
         should_have_moved_n=should_have_moved_n, limit_cycles=stuck_cycles,
@@ -398,7 +400,7 @@ def test_unstable_gains_without_the_gate_the_safety_layer_holds_the_band(tmp_pat
             "the hybrid layer holds the band; without it the following-error limit, without that the "
             "force limit, stops the run"
         ),
-        bus=BUS, mode="lockstep", inject=f"--gains {gains}", detection="hybrid layer",
+        bus=BUS_NAME, mode="lockstep", inject=f"--gains {gains}", detection="hybrid layer",
         excursion_beyond_band_n=held["max_excursion_beyond_band_after_entry"],
         without_hybrid=f"band_excursion after {stops['band'][1]} cycles",
         without_hybrid_and_band_limit=f"sensor_fault (force limit) after {stops['limit'][1]} cycles",
@@ -420,7 +422,7 @@ def test_heavy_loss_stops_on_communication_quality(tmp_path):
             "blind cycles hold 0 V; safe state when fewer than comm_quality_min of the last window "
             "cycles had a fresh frame"
         ),
-        bus=BUS, mode="realtime", inject="--faults rx.drop=0.45", detection="comm_quality",
+        bus=BUS_NAME, mode="realtime", inject="--faults rx.drop=0.45", detection="comm_quality",
         safe_state_cycles=report["cycles"],
         limit=f"> {round(window * (1 - Config().safety.comm_quality_min))} of {window} cycles",
     )  # fmt: skip
@@ -439,7 +441,8 @@ def test_frames_delayed_by_two_periods_show_late_commands_the_law_acts_on(tmp_pa
     record(
         "force frames 2 periods late",
         reaction="every frame shows an older command applied: the law predicts from it and acts",
-        bus=BUS, mode="realtime", inject="--faults rx.delay=0.002", detection="late commands (counter lags)",
+        bus=BUS_NAME, mode="realtime", inject="--faults rx.delay=0.002",
+        detection="late commands (counter lags)",
         outcome=_faults(report)[0] if report["faults"] else "completed", cycles=report["cycles"],
         late_commands=report["frames"]["late_commands"],
         excursion_beyond_band_n=report.get("max_excursion_beyond_band_after_entry"),
@@ -472,7 +475,8 @@ def test_random_loss_of_5_percent_both_ways_for_30_seconds(tmp_path):
             "blind cycles (0 V), drive 0 V on a missing tick, late commands acted on; the band is kept or a"
             " named trip stops the run"
         ),
-        bus=BUS, mode="realtime", inject="--faults drop=0.05", detection="blind cycles (0 V), comm_quality",
+        bus=BUS_NAME, mode="realtime", inject="--faults drop=0.05",
+        detection="blind cycles (0 V), comm_quality",
         cycles=report["cycles"], outcome=faults[0] if faults else "completed",
         excursion_beyond_band_n=excursion, lost_rx=injected_rx["dropped"], lost_tx=injected_tx["dropped"],
         late_commands=report["frames"]["late_commands"],
@@ -497,7 +501,7 @@ def test_random_loss_of_5_percent_both_ways_for_30_seconds_in_lockstep_keeps_the
     record(
         "5 % random loss, both directions, 30 s (lockstep)",
         reaction="every lost frame re-sent: the run completes, the band is kept",
-        bus=BUS, mode="lockstep", inject="--faults drop=0.05", detection="answer missing",
+        bus=BUS_NAME, mode="lockstep", inject="--faults drop=0.05", detection="answer missing",
         cycles=report["cycles"], excursion_beyond_band_n=report["max_excursion_beyond_band_after_entry"],
         lost_rx=lost["rx"]["dropped"], lost_tx=lost["tx"]["dropped"], resent=report["frames"]["resent"],
     )  # fmt: skip
@@ -531,7 +535,7 @@ def test_bad_frames_both_ways_are_each_rejected_and_counted(tmp_path):
     c = report["injected"]["controller"]["rx"]
     record(
         "corrupted, cut, foreign, duplicated, reordered frames",
-        bus=BUS, mode="realtime", inject=f"--faults rx.{{{BAD}}} (both nodes)", detection="E2E check",
+        bus=BUS_NAME, mode="realtime", inject=f"--faults rx.{{{BAD}}} (both nodes)", detection="E2E check",
         reaction="frame discarded: the cycle holds 0 V (controller) / 0 V for the tick (drive)",
         corrupted=c["corrupted"], resized=c["resized"], foreign=c["foreign"], duplicated=c["duplicated"],
         accepted_bad=0, excursion_beyond_band_n=report["max_excursion_beyond_band_after_entry"],
@@ -558,7 +562,7 @@ def test_lockstep_with_bad_frames_and_loss_is_still_the_simulation_sample_by_sam
     np.testing.assert_array_equal(got["command"][run], expected.command[0])
     record(
         "lockstep: loss and bad frames both ways",
-        bus=BUS, mode="lockstep", inject=f"--faults {spec} (both nodes)", detection="answer missing",
+        bus=BUS_NAME, mode="lockstep", inject=f"--faults {spec} (both nodes)", detection="answer missing",
         reaction="the same command frame again; the plant repeats its answer (no second tick)",
         resent=report["frames"]["resent"], republished=report["plant"]["republished"],
         equal_to_simulation=True,
@@ -580,7 +584,7 @@ def test_flood_of_highest_priority_frames(tmp_path):
             "rejected as unknown IDs; the loop goes on (the local bus has no arbitration: on a real CAN "
             "bus see the text)"
         ),
-        bus=BUS, mode="realtime", inject="--faults tx.flood=2@0.5+2", detection="unknown_id",
+        bus=BUS_NAME, mode="realtime", inject="--faults tx.flood=2@0.5+2", detection="unknown_id",
         outcome=_faults(report)[0] if report["faults"] else "completed",
         flood_frames=injected(report, "controller", "tx", "flood"),
         excursion_beyond_band_n=report.get("max_excursion_beyond_band_after_entry"),
