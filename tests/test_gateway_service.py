@@ -91,19 +91,23 @@ VM_TOLERANT = (
 )
 
 
+def _log_count(spec: str) -> int:
+    """Bus-log files kept: they reach back past the controller's last commands, which in the
+    emulated VM come 6-7 s before the plant stops talking (nine files of RUN_S/2: 13.5 s)."""
+    return LOG_COUNT if spec.startswith("remote:") else 3 * LOG_COUNT
+
+
 def _config(folder: Path, spec: str, rate: float, supervisor: bool) -> Path:
     frames_per_s = 2 * rate + 40  # command + force each cycle, heartbeats and drive status
-    # ~45 bytes a candump line. The run rotates (the plant talks from the gateway's checks on), and
-    # the LOG_COUNT files kept still reach back past the controller's last commands: the plant
-    # goes on talking until the service has stopped, seconds later in the emulated VM
-    seconds_per_file = RUN_S / 2 if spec.startswith("remote:") else 2 * RUN_S
-    max_bytes = max(1024, int(frames_per_s * 45 * seconds_per_file))
+    # ~45 bytes a candump line; a file holds RUN_S/2 of traffic, so the run itself rotates however
+    # soon the service started (its checks once took long enough in the VM to fill a larger file)
+    max_bytes = max(1024, int(frames_per_s * 45 * RUN_S / 2))
     path = folder / "gateway.toml"
     path.write_text(
         ("" if spec.startswith("remote:") else VM_TOLERANT) + f"[loop]\nrate_hz = {rate}\n[gateway]\n"
         f'bus = "{spec}"\nbitrate = 500000\ngains_file = "gains.json"\nlog_dir = "logs"\n'
         f'status_file = "run/status.json"\nstatus_interval = {STATUS_INTERVAL}\nlog_max_bytes = {max_bytes}\n'
-        f"log_count = {LOG_COUNT}\nsupervisor = {'true' if supervisor else 'false'}\n"
+        f"log_count = {_log_count(spec)}\nsupervisor = {'true' if supervisor else 'false'}\n"
     )
     return path
 
@@ -189,7 +193,7 @@ def _check_safe_state_and_logs(tmp_path: Path, status: dict, rate: float) -> lis
 
 def _check_logs(tmp_path: Path, status: dict, rate: float) -> list[tuple[str, dict]]:
     files = log_files(tmp_path / "logs", "bus.log")
-    assert 1 <= len(files) <= LOG_COUNT
+    assert 1 <= len(files) <= _log_count(status["bus"])
     assert status["logs"]["rotations"] >= 1 and status["logs"]["files"] == len(files)
     if status["bus"].startswith("remote:"):  # TCP: nothing lost; vcan in the emulated VM may drop
         assert status["logs"]["has_every_controller_frame"] is True

@@ -7,11 +7,13 @@ sysusers.d, the unit with can0 replaced by vcan0, /opt/rtforce/{src,venv}, /etc/
 plant emulator on vcan0 as the drive, and checks, through systemctl:
 
 1. vcan0 is up and networkd configured it;
-2. ``systemctl start``: the status file says running, as user rtforce, SCHED_FIFO granted;
+2. ``systemctl start``: the status file says running, as user rtforce, SCHED_FIFO granted, the
+   compiled laws kept in the unit's CacheDirectory (/var/cache/rtforce);
 3. ``systemctl stop``: exit 0, the status file says stopped (user_stop), the last VoltageCommand
    on the bus (the gateway's bus log and an independent candump) is 0 V in mode safe;
-4. ``systemctl kill --kill-whom=main -s SIGKILL``: systemd restarts it (Restart=on-failure):
-   NRestarts 1, a new MainPID, nothing of the killed service left in its cgroup;
+4. ``systemctl kill --kill-whom=main -s SIGKILL`` while its loop runs: systemd restarts it
+   (Restart=on-failure): NRestarts 1, a new MainPID, nothing of the killed service left in its
+   cgroup, and the new one runs its loop again;
 5. ``systemd-analyze security``: printed, and its exposure no higher than EXPOSURE_MAX.
 
 Prints one line per check and ``systemd checks: N passed, F failed``; exits 1 when any failed.
@@ -47,6 +49,7 @@ START_TIMEOUT_S = 900.0  # Python, the gate re-check (cvxpy) and the law's compi
 ETC = Path("/etc/rtforce")
 STATUS = Path("/run/rtforce/status.json")
 LOGS = Path("/var/log/rtforce")
+CACHE = Path("/var/cache/rtforce")  # the unit's CacheDirectory: NUMBA_CACHE_DIR
 # systemd 252's `systemd-analyze security` exposure of deploy/systemd/rtforce-gateway.service (1.9 before
 # PrivateMounts=, IPAddressDeny=, ProcSubset=, SystemCallFilter=~@privileged)
 EXPOSURE_MAX = 1.5
@@ -206,6 +209,8 @@ def check_start(c: Checks) -> bool:
     c.check("status file pid is the MainPID", str(read_status().get("pid")) == pid)
     rt = json.dumps(read_status().get("rt_setup", {}))
     c.check("real time granted by the unit", "FIFO" in rt.upper(), rt[:200])
+    compiled = sorted(CACHE.glob("rtforce/*/**/*.nbi"))
+    c.check("compiled laws kept in the unit's CacheDirectory", bool(compiled), f"{len(compiled)} in {CACHE}")
     return True
 
 
@@ -244,13 +249,27 @@ def _logged_candump(path: Path) -> list[tuple[str, dict]]:
     return _logged(folder)
 
 
+def _running_as(pid: str) -> bool:
+    """Whether the service with MainPID ``pid`` reaches its running loop (status file) in time."""
+    return wait_for(
+        lambda: (
+            (status := read_status()).get("state") == "running"
+            and str(status.get("pid")) == pid
+            and status.get("cycles", 0) > 0
+        ),
+        START_TIMEOUT_S,
+        every=2.0,
+    )
+
+
 def check_restart_after_sigkill(c: Checks) -> None:
     subprocess.run(["systemctl", "reset-failed", UNIT], capture_output=True)  # a failed start's limit
     started = subprocess.run(["systemctl", "start", UNIT], capture_output=True, text=True)
     if not c.check("systemctl start (again)", started.returncode == 0, started.stderr.strip()):
         return
     old = prop("MainPID")
-    time.sleep(5.0)  # into its start-up checks, the controller spawned
+    # killed while it controls (its loop running), not during its start-up checks
+    c.check("running before the kill", _running_as(old), f"MainPID {old}: state {read_status().get('state')}")
     killed = subprocess.run(["systemctl", "kill", "--kill-whom=main", "--signal=SIGKILL", UNIT],
                             capture_output=True, text=True)  # fmt: skip
     c.check("systemctl kill -s SIGKILL (main)", killed.returncode == 0, killed.stderr.strip())
@@ -258,6 +277,11 @@ def check_restart_after_sigkill(c: Checks) -> None:
     new = prop("MainPID")
     c.check("restarted per Restart=on-failure", restarted and prop("ActiveState") == "active",
             f"NRestarts {prop('NRestarts')}, MainPID {old} -> {new}")  # fmt: skip
+    c.check(
+        "the restarted service controls again",
+        _running_as(new),
+        f"MainPID {new}: state {read_status().get('state')}, cycles {read_status().get('cycles')}",
+    )
     cgroup = prop("ControlGroup")
     group = Path("/sys/fs/cgroup", cgroup.lstrip("/"), "cgroup.procs")
     pids = group.read_text().split() if cgroup and group.exists() else []
