@@ -26,7 +26,7 @@ import numpy as np
 
 from rtforce.core.config import Config
 from rtforce.stability.store import STORE_VARIABLE
-from rtforce.sweep import Environment, make_tasks, run_pool, run_ray
+from rtforce.sweep import Environment, local_ray_options, make_tasks, run_pool, run_ray
 
 
 def _grid(count: int) -> list[Environment]:
@@ -58,10 +58,7 @@ def _on_running_ray(tasks, workers: int):
     import ray
 
     def run() -> tuple[float, list[dict]]:
-        options = {"include_dashboard": False, "num_cpus": workers, "log_to_driver": False}
-        if os.environ.get("PYTHONPATH"):
-            options["runtime_env"] = {"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}}
-        ray.init(logging_level=logging.WARNING, **options)
+        ray.init(logging_level=logging.WARNING, log_to_driver=False, **local_ray_options(workers))
         try:
             return _timed(lambda: run_ray(tasks, "running", workers=workers))
         finally:

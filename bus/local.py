@@ -445,16 +445,10 @@ class LocalBus(can.BusABC):
                 continue
             sock = self._peers.get(fd)
             for _ in range(_BATCH_MAX_FRAMES if sock is not None else 0):
-                try:
-                    packet, ancillary, _flags, _address = sock.recvmsg(_MAX_PACKET, _ANCILLARY)
-                except BlockingIOError:
+                msg = self._receive_from(fd, sock)
+                if msg is None:
                     break
-                except OSError:
-                    packet = b""
-                if len(packet) < _HEADER.size:
-                    self._drop_peer(fd)  # end of file: that node has gone
-                    break
-                frames.append(decode_frame(packet, timestamp=_kernel_timestamp(ancillary)))
+                frames.append(msg)
         frames.sort(key=lambda msg: msg.timestamp)  # stable: one sender's frames keep their order
         return frames
 
@@ -489,19 +483,26 @@ class LocalBus(can.BusABC):
             # one frame per readiness: the level-triggered poll reports a socket again while
             # frames wait, which costs less than a refused recv() once it is empty
             self._ready.pop()
-            try:
-                packet, ancillary, _flags, _address = sock.recvmsg(_MAX_PACKET, _ANCILLARY)
-            except BlockingIOError:
-                continue
-            except OSError:
-                packet, ancillary = b"", []
-            if len(packet) < _HEADER.size:
-                self._drop_peer(fd)  # end of file: that node has gone
-                continue
-            # no channel on the frame: a log then names the bus by its own channel, not by
-            # the run directory's path (which may hold blanks, and means nothing later)
-            return decode_frame(packet, timestamp=_kernel_timestamp(ancillary))
+            msg = self._receive_from(fd, sock)
+            if msg is not None:
+                return msg
         return None
+
+    def _receive_from(self, fd: int, sock: socket.socket) -> can.Message | None:
+        """The next frame waiting on ``sock``, stamped with its send time; None when none waits,
+        or when that node has gone (its connection is then dropped)."""
+        try:
+            packet, ancillary, _flags, _address = sock.recvmsg(_MAX_PACKET, _ANCILLARY)
+        except BlockingIOError:
+            return None
+        except OSError:
+            packet, ancillary = b"", []
+        if len(packet) < _HEADER.size:
+            self._drop_peer(fd)  # end of file: that node has gone
+            return None
+        # no channel on the frame: a log then names the bus by its own channel, not by
+        # the run directory's path (which may hold blanks, and means nothing later)
+        return decode_frame(packet, timestamp=_kernel_timestamp(ancillary))
 
     def fileno(self) -> int:
         """A descriptor that is readable when a frame (or a new node) is waiting."""

@@ -35,6 +35,7 @@ __all__ = [
     "certification_cells",
     "environment_config",
     "gain_memory",
+    "local_ray_options",
     "make_tasks",
     "parse_environments",
     "run_pool",
@@ -254,6 +255,15 @@ def run_pool(tasks: Sequence[Task], workers: int, progress: Progress | None = No
     return sorted(rows, key=lambda row: row["index"])
 
 
+def local_ray_options(workers: int | None) -> dict[str, Any]:
+    """``ray.init`` options of a local Ray cluster of ``workers`` CPUs (None: all) started by this
+    process: no dashboard, and its workers import the same rtforce as this process."""
+    options: dict[str, Any] = {"include_dashboard": False, "num_cpus": workers}
+    if os.environ.get("PYTHONPATH"):
+        options["runtime_env"] = {"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}}
+    return options
+
+
 def run_ray(
     tasks: Sequence[Task], address: str, workers: int | None = None, progress: Progress | None = None
 ) -> list[dict]:
@@ -268,9 +278,7 @@ def run_ray(
 
     options: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
     if address == "auto":
-        options |= {"include_dashboard": False, "num_cpus": workers}
-        if os.environ.get("PYTHONPATH"):  # the local workers import the same rtforce as this process
-            options["runtime_env"] = {"env_vars": {"PYTHONPATH": os.environ["PYTHONPATH"]}}
+        options |= local_ray_options(workers)
     else:
         options["address"] = address
     started = not ray.is_initialized()

@@ -261,14 +261,14 @@ def test_an_edit_of_the_certificate_code_misses(store, monkeypatch):
 def test_the_code_digest_follows_the_source_of_every_certificate_module(tmp_path, monkeypatch):
     before = code_digest.__wrapped__()
     assert before == code_digest()
-    real_origin = store_module._origin
+    real_origin = jit.module_origin
     copy = tmp_path / "lmi.py"
     copy.write_text(real_origin("rtforce.stability.lmi").read_text() + "\n# an edit\n")
 
     def edited(name: str) -> Path:
         return copy if name == "rtforce.stability.lmi" else real_origin(name)
 
-    monkeypatch.setattr(store_module, "_origin", edited)
+    monkeypatch.setattr(jit, "module_origin", edited)
     assert code_digest.__wrapped__() != before
     assert {"rtforce.stability.gate", "rtforce.stability.lmi", "rtforce.stability.model"} <= set(
         store_module.CODE_MODULES

@@ -30,7 +30,7 @@ import os
 import shutil
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,9 @@ __all__ = [
     "cache_folder",
     "cache_state",
     "data_folder",
+    "module_origin",
     "njit",
+    "sources_digest",
 ]
 
 CACHE_ENV = "RTFORCE_NUMBA_CACHE"
@@ -153,25 +155,30 @@ def _cache_root() -> Path | None:
 
 @functools.cache
 def _source_digest() -> str | None:
-    """sha256 of the jitted modules' source and of the installs that compile them; None if unreadable.
+    """sha256 of the jitted modules' source and of the installs that compile them; None if unreadable."""
+    modules = (__name__, *JITTED_MODULES)  # this module too: how the functions compile
+    digest = sources_digest(f"{sys.version}\0{sys.platform}\0", _COMPILER_PACKAGES, modules)
+    return None if digest is None else digest[:32]
 
-    An install is identified by its package file's path, size and modification time: a new
-    version (or a rebuild of the same one) is a new key, and numba is not imported to find it.
-    """
-    digest = hashlib.sha256(f"{sys.version}\0{sys.platform}\0".encode())
+
+def sources_digest(seed: str, packages: Sequence[str], modules: Sequence[str]) -> str | None:
+    """sha256 of ``seed``, of the installs of ``packages`` and of the source of ``modules``; None
+    when one cannot be found or read. Nothing is imported to find them: an install is its package
+    file's path, size and modification time (a new version, or a rebuild, is a new digest)."""
+    digest = hashlib.sha256(seed.encode())
     try:
-        for name in _COMPILER_PACKAGES:
-            origin = _origin(name)
+        for name in packages:
+            origin = module_origin(name)
             stat = origin.stat()
             digest.update(f"{name}\0{origin}\0{stat.st_size}\0{stat.st_mtime_ns}\0".encode())
-        for name in (__name__, *JITTED_MODULES):  # this module too: how the functions compile
-            digest.update(name.encode() + b"\0" + _origin(name).read_bytes() + b"\0")
-    except (ImportError, OSError):
+        for name in modules:
+            digest.update(name.encode() + b"\0" + module_origin(name).read_bytes() + b"\0")
+    except (ImportError, OSError, ValueError):
         return None
-    return digest.hexdigest()[:32]
+    return digest.hexdigest()
 
 
-def _origin(module_name: str) -> Path:
+def module_origin(module_name: str) -> Path:
     """The file a module would be loaded from, without importing it (its parents are imported)."""
     spec = importlib.util.find_spec(module_name)
     if spec is None or not spec.origin or not spec.has_location:

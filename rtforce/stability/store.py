@@ -30,7 +30,8 @@ cvxpy and clarabel. An edit of the gate is a new key.
 
 Where: ``certificates/`` in the compile cache's folder (:func:`rtforce.core.jit.data_folder`), one
 small JSON file per key, named by the key's sha256; off when that cache is off
-(``RTFORCE_NUMBA_CACHE=0``) or has no folder. Writes go to a temporary file renamed into place
+(``RTFORCE_NUMBA_CACHE=0``) or has no folder. ``$RTFORCE_CERTIFICATE_STORE`` overrides both: a
+folder of its own, or ``0`` for no store. Writes go to a temporary file renamed into place
 (``os.replace``), so processes that write at once (a sweep's pool) never leave a torn entry: a
 reader sees the old file or the new one. At most :data:`MAX_ENTRIES` entries are kept (the least
 recently used go first), and the folder goes with its digest folder when the compile cache prunes
@@ -44,7 +45,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
-import importlib.util
 import json
 import math
 import os
@@ -58,7 +58,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rtforce.core.config import Config
-from rtforce.core.jit import data_folder
+from rtforce.core.jit import data_folder, sources_digest
 from rtforce.stability.model import N_STATES
 from rtforce.stability.verdicts import REVERIFIED_SOURCE, STORED_REJECTION_SOURCE
 
@@ -107,27 +107,9 @@ _SOLVER_PACKAGES = ("cvxpy", "clarabel")  # their install: a new solver may answ
 
 @functools.cache
 def code_digest() -> str | None:
-    """sha256 of :data:`CODE_MODULES`' source and of the solvers' installs; None if unreadable.
-
-    Found without importing them (an install: its package file's path, size and mtime)."""
-    digest = hashlib.sha256(f"rtforce certificate store {FORMAT}\0".encode())
-    try:
-        for name in _SOLVER_PACKAGES:
-            origin = _origin(name)
-            stat = origin.stat()
-            digest.update(f"{name}\0{origin}\0{stat.st_size}\0{stat.st_mtime_ns}\0".encode())
-        for name in CODE_MODULES:
-            digest.update(name.encode() + b"\0" + _origin(name).read_bytes() + b"\0")
-    except (ImportError, OSError, ValueError):
-        return None
-    return digest.hexdigest()
-
-
-def _origin(module_name: str) -> Path:
-    spec = importlib.util.find_spec(module_name)
-    if spec is None or not spec.origin or not spec.has_location:
-        raise ImportError(f"no source file for {module_name}", name=module_name)
-    return Path(spec.origin)
+    """sha256 of :data:`CODE_MODULES`' source and of the solvers' installs; None if unreadable
+    (found without importing them: :func:`rtforce.core.jit.sources_digest`)."""
+    return sources_digest(f"rtforce certificate store {FORMAT}\0", _SOLVER_PACKAGES, CODE_MODULES)
 
 
 def _exact(value: Any) -> Any:
