@@ -42,8 +42,10 @@ __all__ = [
     "AUTO",
     "DEFAULT_CONNECT_TIMEOUT_S",
     "LISTENER_BATCH_MS",
+    "LISTENER_RCVBUF_BYTES",
     "LOCAL",
     "BusSpec",
+    "enlarge_receive_buffer",
     "log_channel_name",
     "open_bus",
     "open_listener",
@@ -207,6 +209,10 @@ def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
 
 #: How long a listening node on the local bus lets frames gather before it reads them.
 LISTENER_BATCH_MS: Final = 20.0
+#: A SocketCAN listener's receive buffer: a CAN frame takes ~1 kB of it in the kernel, so the
+#: default (rmem_default, ~200 kB) holds ~0.1 s of a 1 kHz loop's traffic, and a logger that
+#: lost the CPU for longer lost frames (seen on an emulated CPU); 4 MiB holds seconds of it.
+LISTENER_RCVBUF_BYTES: Final = 4 * 1024 * 1024
 
 
 def open_listener(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
@@ -217,7 +223,29 @@ def open_listener(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
     bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
     if bus_spec.interface == LOCAL:
         kwargs.setdefault("batch_ms", LISTENER_BATCH_MS)
-    return open_bus(bus_spec, **kwargs)
+    bus = open_bus(bus_spec, **kwargs)
+    if bus_spec.interface == "socketcan":
+        enlarge_receive_buffer(bus, LISTENER_RCVBUF_BYTES)
+    return bus
+
+
+def enlarge_receive_buffer(bus: can.BusABC, size: int) -> int:
+    """Ask for a receive buffer of ``size`` bytes on a socket bus (SO_RCVBUFFORCE where permitted,
+    else SO_RCVBUF, which the kernel caps at net.core.rmem_max); the size granted, 0 if none."""
+    import socket
+
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return 0
+    for option in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if option is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size)
+            break
+        except OSError:  # EPERM: no CAP_NET_ADMIN for the forced size
+            continue
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
 
 def _hint(bus_spec: BusSpec) -> str:

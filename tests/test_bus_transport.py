@@ -593,3 +593,37 @@ def test_an_interface_that_fails_to_open_raises_a_bus_error_from_it(monkeypatch,
     with pytest.raises(expected, match=r"cannot open socketcand:127\.0\.0\.1: ") as caught:
         open_bus("socketcand:127.0.0.1")
     assert caught.value.__cause__ is raised
+
+
+class TestListenerReceiveBuffer:
+    """A SocketCAN logger's buffer holds seconds of traffic, not the kernel's default ~0.1 s."""
+
+    def test_a_socket_bus_gets_the_buffer_asked_for(self):
+        import socket
+
+        from bus.transport import LISTENER_RCVBUF_BYTES, enlarge_receive_buffer
+
+        class SocketBus:  # what python-can's SocketcanBus exposes: its socket
+            def __init__(self) -> None:
+                self.socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+
+        bus = SocketBus()
+        try:
+            before = bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            granted = enlarge_receive_buffer(bus, LISTENER_RCVBUF_BYTES)
+            assert granted == bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            if os.geteuid() == 0:  # SO_RCVBUFFORCE: the kernel doubles what it grants
+                assert granted >= LISTENER_RCVBUF_BYTES > before
+            else:  # SO_RCVBUF, capped at net.core.rmem_max
+                assert granted >= before
+        finally:
+            bus.socket.close()
+
+    def test_a_bus_without_a_socket_is_left_alone(self):
+        from bus.transport import enlarge_receive_buffer
+
+        bus = can.Bus(interface="virtual", channel="rcvbuf-test")
+        try:
+            assert enlarge_receive_buffer(bus, 1 << 22) == 0
+        finally:
+            bus.shutdown()

@@ -37,6 +37,7 @@ SUBCOMMANDS = (
     "certify",
     "gateway",
     "sweep",
+    "compile",
 )
 
 

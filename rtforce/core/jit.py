@@ -41,6 +41,7 @@ __all__ = [
     "cache_folder",
     "cache_state",
     "data_folder",
+    "has_cached_code",
     "module_origin",
     "njit",
     "sources_digest",
@@ -86,6 +87,19 @@ def njit(function: Callable[..., Any]) -> Callable[..., Any]:
             return dispatcher
         dispatcher._cache = cache  # what Dispatcher.enable_caching does with numba's own cache
     return dispatcher
+
+
+def has_cached_code(dispatcher: Any) -> bool:
+    """Whether a function made by :func:`njit` has compiled code in this process or in the cache.
+
+    A function that only other compiled functions call is not loaded when they load from the
+    cache (their code includes it), so its own signatures stay empty: its cache index answers.
+    """
+    if dispatcher.signatures:
+        return True
+    cache = getattr(dispatcher, "_cache", None)
+    index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
+    return index is not None and os.path.exists(index)
 
 
 @functools.cache

@@ -9,10 +9,10 @@ non-zero when N == 0, when any test failed or errored, or when pytest collected 
 handed to pytest, so the (slow, emulated) VM does not import the rest of the suite;
 arguments, when given, replace that file list (e.g. a single test file).
 
-Then, in a second VM boot with systemd as PID 1 (``vcan_vm.py --init systemd``), the gateway's
-unit under a real systemd: tests/vm/gateway_systemd_check.py. It prints
-``gateway under systemd: N checks passed`` and fails when any check failed or none ran. It runs
-only with the default file list (not when arguments are given) and not under
+Beside it, in a second VM with systemd as PID 1 (``vcan_vm.py --init systemd``), the gateway's
+unit under a real systemd: tests/vm/gateway_systemd_check.py (``RTFORCE_VM_SERIAL=1``: after it).
+It prints ``gateway under systemd: N checks passed`` and fails when any check failed or none ran.
+It runs only with the default file list (not when arguments are given) and not under
 ``RTFORCE_VM_SYSTEMD=0``.
 
 Usage: .venv/bin/python tests/vm/vcan_ci.py [PYTEST_ARGS...]
@@ -66,7 +66,7 @@ def vcan_test_files() -> list[str]:
 def run_pytest(junit: Path, extra: list[str]) -> tuple[int, str]:
     """Run the vcan set natively or in the VM; (pytest's exit code, where it ran)."""
     pytest = [sys.executable, "-m", "pytest", "-q", "-m", "vcan", "-p", "no:cacheprovider",
-              f"--junitxml={junit}", *extra]  # fmt: skip
+              "--durations=8", f"--junitxml={junit}", *extra]  # fmt: skip
     env = {**os.environ, "RTFORCE_REQUIRE_VCAN": "1"}
     if have_vcan():
         print(f"vcan: {VCAN_CHANNEL} exists, running natively", flush=True)
@@ -92,19 +92,26 @@ def verdict(rc: int, counts: Counts | None) -> str | None:
     return None
 
 
-def run_systemd_check() -> int:
-    """tests/vm/gateway_systemd_check.py in a VM with systemd as PID 1; 0 when every check passed."""
+def start_systemd_check() -> tuple[subprocess.Popen, Path]:
+    """tests/vm/gateway_systemd_check.py in a VM with systemd as PID 1, started; its output goes
+    to a file (it runs beside the vcan VM: their lines would interleave)."""
     vm = [sys.executable, str(ROOT / "tests/vm/vcan_vm.py"), "--init", "systemd",
           "--timeout", str(SYSTEMD_TIMEOUT_S), "--cwd", str(ROOT), "--",
           sys.executable, str(ROOT / "tests/vm/gateway_systemd_check.py")]  # fmt: skip
-    print("systemd: the gateway's unit in a VM with systemd as PID 1", flush=True)
-    process = subprocess.Popen(vm, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    output = []
-    for line in process.stdout or ():
-        sys.stdout.write(line)
-        output.append(line)
+    print("systemd: the gateway's unit in a VM with systemd as PID 1 (beside the vcan tests)", flush=True)
+    output = Path(tempfile.mkstemp(prefix="rtforce-systemd-", suffix=".log")[1])
+    with output.open("w") as sink:
+        process = subprocess.Popen(vm, cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT, text=True)
+    return process, output
+
+
+def finish_systemd_check(process: subprocess.Popen, output: Path) -> int:
+    """Wait for the systemd check, print what it printed; 0 when every check passed."""
     rc = process.wait()
-    found = SYSTEMD_COUNTS.search("".join(output))
+    text = output.read_text(errors="replace")
+    output.unlink(missing_ok=True)
+    sys.stdout.write(text)
+    found = SYSTEMD_COUNTS.search(text)
     passed, failed = (int(found[1]), int(found[2])) if found else (0, None)
     print(f"gateway under systemd: {passed} checks passed (VM; failed {failed if found else '?'}, rc {rc})")
     if rc != 0 or not found or failed or not passed:
@@ -115,10 +122,15 @@ def run_systemd_check() -> int:
 
 
 def main() -> int:
+    """The vcan tests and, beside them (each VM is one process: on two cores they overlap), the
+    systemd check. ``RTFORCE_VM_SERIAL=1`` runs the check after the tests instead."""
+    systemd = not sys.argv[1:] and os.environ.get("RTFORCE_VM_SYSTEMD", "1") != "0"
+    serial = os.environ.get("RTFORCE_VM_SERIAL", "0") == "1"
+    started = start_systemd_check() if systemd and not serial else None
     vcan_rc = run_vcan_tests()
-    if sys.argv[1:] or os.environ.get("RTFORCE_VM_SYSTEMD", "1") == "0":
-        return vcan_rc
-    systemd_rc = run_systemd_check()
+    if systemd and started is None:
+        started = start_systemd_check()
+    systemd_rc = finish_systemd_check(*started) if started else 0
     return vcan_rc or systemd_rc
 
 

@@ -64,16 +64,11 @@ FORWARDED_PREFIXES = ("RTFORCE_", "PYTHON")
 # cvxpy's canonicalization) and elsewhere, none with these disabled; numpy's baseline kernels remain
 GUEST_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
 # Each guest process would compile the laws for ~20 s under TCG. The guest's numba compiles for a
-# generic x86-64 CPU instead of its own, and the host compiles that code first (a few commands,
-# ~20 s), into a folder the guest reads through its root (its writes go to the tmpfs overlay):
+# generic x86-64 CPU instead of its own, and the host compiles that code first (`rtforce compile`,
+# ~10 s), into a folder the guest reads through its root (its writes go to the tmpfs overlay):
 # under emulation the guest then loads every law, the simulator and the screen and compiles none.
 GUEST_NUMBA_CPU = "generic"
-WARM_UP_COMMANDS = (  # what compiles every njit function of rtforce.core.jit.JITTED_MODULES
-    ("simulate", "--gains", "0.01,0.1,9.263", "--duration", "0.2"),
-    ("tune", "--offline", "--seed", "1", "--no-gate", "--config", "{pso}"),
-    ("hil", "--mode", "lockstep", "--duration", "0.2", "--report", "{report}"),
-)
-WARM_UP_PSO = "[pso]\nparticles = 4\niterations = 2\n"
+WARM_UP_COMMANDS = (("compile",),)  # rtforce compile: every njit function of JITTED_MODULES
 NINEP = "trans=virtio,version=9p2000.L,msize=512000"
 XZ_MAGIC = b"\xfd7zXZ\x00"
 GZIP_MAGIC = b"\x1f\x8b\x08"
@@ -480,10 +475,8 @@ def prepare_guest_numba(cache: Path, cwd: Path) -> dict[str, str]:
     settings = {"NUMBA_CACHE_DIR": str(folder), "NUMBA_CPU_NAME": GUEST_NUMBA_CPU}
     env = {**os.environ, **settings, "RTFORCE_CERTIFICATE_STORE": "0"}
     t0 = time.monotonic()
-    with locked(cache / f".numba-{GUEST_NUMBA_CPU}.lock"), tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / "pso.toml").write_text(WARM_UP_PSO)
-        for command in WARM_UP_COMMANDS:
-            argv = [a.format(pso=f"{tmp}/pso.toml", report=f"{tmp}/report") for a in command]
+    with locked(cache / f".numba-{GUEST_NUMBA_CPU}.lock"):
+        for argv in WARM_UP_COMMANDS:
             done = subprocess.run([sys.executable, "-m", "rtforce.cli.main", *argv], cwd=cwd, env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
             if done.returncode != 0:  # the guest compiles what is missing, slowly: say so, go on
