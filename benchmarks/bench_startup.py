@@ -2,9 +2,11 @@
 
 Each command runs as its own process, as a user runs it: ``python -m rtforce.cli.main ...``.
 Cold is the first run with an empty compile cache (a fresh ``NUMBA_CACHE_DIR``), warm the runs
-after it (median). The floor is a process that only imports numba and scipy.linalg, which
-every command that simulates needs. Goals (issue 12): simulate <= 0.6 s warm; tune --offline
-(gate on) <= 1.0 s warm and <= 5 s cold; the first progress line within 1 s.
+after it (median); installed is the first run after an install that compiled ahead of time (the
+README's install runs ``rtforce compile``: a fresh cache filled by it, no certificate stored yet).
+The floor is a process that only imports numba and scipy.linalg, which every command that
+simulates needs. Goals (issue 12): simulate <= 0.6 s warm; tune --offline (gate on) <= 1.0 s warm
+and <= 5 s cold (the first run after install); the first progress line within 1 s.
 
 CPU time (user + system of the child) is what the goals mean on a quiet machine: on a loaded one
 the wall time also counts the waits for a core. The breakdown then says where a warm
@@ -132,11 +134,21 @@ def _cli(arguments: list[str]) -> list[str]:
     return [sys.executable, "-m", "rtforce.cli.main", *arguments]
 
 
-def _measure(arguments: list[str], repeat: int) -> tuple[Run, list[Run]]:
+def _measure(arguments: list[str], repeat: int) -> tuple[Run, Run, list[Run]]:
+    """Cold, installed (after ``rtforce compile`` into a fresh cache) and warm runs of a command."""
     with tempfile.TemporaryDirectory(prefix="rtforce-bench-cache-") as folder:
         cold = _run(_cli(arguments), Path(folder))
         warm = [_run(_cli(arguments), Path(folder)) for _ in range(repeat)]
-    return cold, warm
+    with tempfile.TemporaryDirectory(prefix="rtforce-bench-cache-") as folder:
+        _run(_cli(["compile"]), Path(folder))
+        installed = _run(_cli(arguments), Path(folder))
+    return cold, installed, warm
+
+
+def _compile_run() -> Run:
+    """``rtforce compile`` into an empty cache: what the install adds."""
+    with tempfile.TemporaryDirectory(prefix="rtforce-bench-cache-") as folder:
+        return _run(_cli(["compile"]), Path(folder))
 
 
 def _first_line(runs: list[Run]) -> str:
@@ -182,9 +194,14 @@ def main() -> None:
     rows = []
     warm_cpu = {}
     for label, arguments in COMMANDS.items():
-        cold, warm = _measure(arguments, args.repeat)
+        cold, installed, warm = _measure(arguments, args.repeat)
         warm_goal, cold_goal = GOALS_S.get(label, (None, None))
-        for run, runs, goal in (("cold", [cold], cold_goal), ("warm", warm, warm_goal)):
+        runs_of = (
+            ("cold", [cold], cold_goal),
+            ("installed", [installed], cold_goal),
+            ("warm", warm, warm_goal),
+        )
+        for run, runs, goal in runs_of:
             wall, cpu = _median(runs, "wall_s"), _median(runs, "cpu_s")
             name = label if run == "cold" else ""
             ratios = (
@@ -199,6 +216,11 @@ def main() -> None:
     widths = [max(len(str(row[i])) for row in (header, *rows)) for i in range(len(header))]
     for row in (header, *rows):
         print("  ".join(str(cell).ljust(width) for cell, width in zip(row, widths, strict=True)))
+    compiled = _compile_run()
+    print(
+        f"the install's rtforce compile (empty cache): wall {compiled.wall_s:.2f} s, "
+        f"cpu {compiled.cpu_s:.2f} s"
+    )
     gated, ungated = warm_cpu["tune --offline (gate on)"], warm_cpu["tune --offline --no-gate"]
     print(
         f"the gate (cvxpy import and screening) in warm tune: {gated - ungated:.2f} s cpu, "

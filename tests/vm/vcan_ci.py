@@ -33,8 +33,8 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from tests.vcan_support import VCAN_CHANNEL, have_vcan  # noqa: E402
 
-VM_TIMEOUT_S = 1500  # the goal is < 5 min; this bound only keeps a hung VM from eating CI
-SYSTEMD_TIMEOUT_S = 1500
+VM_TIMEOUT_S = 2400  # beside the tiers at nice 19 a VM took 14 min; this bound only stops a hung one
+SYSTEMD_TIMEOUT_S = 2400
 SYSTEMD_COUNTS = re.compile(r"^systemd checks: (\d+) passed, (\d+) failed", re.MULTILINE)
 PYTEST_NO_TESTS = 5
 VCAN_USE = re.compile(r"vcan_support|mark\.vcan\b")
