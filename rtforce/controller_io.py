@@ -129,6 +129,11 @@ class ControllerIO:
                 return
             self.stash(msg)
 
+    def receive_pending(self) -> None:
+        """Stash every frame already waiting on the bus, without waiting."""
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            self.stash(msg)
+
     def take_newest_measurement(self) -> Any:
         """Check every stashed frame; return the newest force frame (or None)."""
         newest = None

@@ -24,9 +24,10 @@ from rtforce.core.runtime import FixedRateScheduler
 from rtforce.safety_monitor import Stopped
 
 if TYPE_CHECKING:
+    from rtforce.controller_io import ControllerIO
     from rtforce.controller_node import ControllerNode
 
-__all__ = ["PHASE_WINDOW", "rephase", "run_lockstep", "run_realtime"]
+__all__ = ["PHASE_WINDOW", "frame_at_wake", "rephase", "run_lockstep", "run_realtime"]
 
 _NS = 1_000_000_000
 PHASE_WINDOW = 500  # cycles over which the real-time loop checks its phase to the frames
@@ -54,7 +55,7 @@ def wait_first_measurement(node: ControllerNode) -> tuple[Any, int]:
 def run_realtime(node: ControllerNode) -> None:
     """Cycle at ``[loop] rate_hz`` until a :class:`Stopped` ends the run."""
     config, io = node.config, node.io
-    frame, first_arrival_ns = wait_first_measurement(node)
+    _, first_arrival_ns = wait_first_measurement(node)  # its frame is old by the first wake
     node.next_segment(wait=False)
     scheduler = FixedRateScheduler(
         config.loop.rate_hz, spin_s=config.runtime.spin_us * 1e-6, sleep=io.receive_for
@@ -71,18 +72,29 @@ def run_realtime(node: ControllerNode) -> None:
         node.stalls.wake(timing.wake_ns)
         node.stats.record_wake(timing.period_error_ns, timing.lateness_ns, timing.missed)
         node.check_signal()
-        if frame is None:
-            frame = io.take_newest_measurement() or io.wait_for_frame(start + grace_ns)
+        frame = frame_at_wake(io, start + grace_ns)
         if frame is not None and not timing.missed:
             leads[count] = start - io.newest_arrival_ns
             count += 1
         node.cycle(frame, excused=timing.missed > 0)
-        frame = None
         node.stats.record_cycle_ns(time.monotonic_ns() - start)
         node.after_cycle(wait=False)
         if count == PHASE_WINDOW:
             rephase(node, scheduler, leads, offset)
             count = 0
+
+
+def frame_at_wake(io: ControllerIO, grace_until_ns: int) -> Any:
+    """The newest force frame at a wake, or None if none comes by ``grace_until_ns``.
+
+    The loop wakes ``phase_offset`` of a period after the frames arrive, so each comes during
+    the spin before the wake, which reads nothing: it is read now. Taking what was stashed
+    before the spin would take the frame of the period before (a sample of delay more), and a
+    loop that does so once stays so: each frame then waits out the next spin (a main-job run
+    had 100 to 150 late commands and 5 % more fitness, in about half the runs).
+    """
+    io.receive_pending()
+    return io.take_newest_measurement() or io.wait_for_frame(grace_until_ns)
 
 
 def rephase(node: ControllerNode, scheduler: FixedRateScheduler, leads: array, offset: int) -> None:

@@ -443,6 +443,21 @@ class _Grid:
         self.shifts.append(delta_ns)
 
 
+def test_the_wake_takes_the_frame_that_came_during_the_spin(wire):
+    """A frame read before the spin and a newer one waiting on the bus at the wake: the cycle
+    gets the newer. (Taking the stashed one put the loop a sample behind, and it stayed so.)"""
+    spec, listener = wire
+    node = node_on(spec)
+    codec = FrameCodec()
+    reading = {"force": 1.0, "position": 1e-3, "applied_command_counter": 0}
+    listener.send(codec.encode("ForceMeasurement", reading))
+    node.io.receive_for(0.05)  # the loop's sleep before its spin: read and stashed
+    listener.send(codec.encode("ForceMeasurement", {**reading, "force": 2.0}))  # during the spin
+    frame = drivers.frame_at_wake(node.io, time.monotonic_ns() + node.period_ns)
+    assert float(frame.signals["force"]) == 2.0
+    assert drivers.frame_at_wake(node.io, time.monotonic_ns() + node.period_ns // 10) is None
+
+
 @pytest.mark.parametrize(
     "late_us, moved_us",
     # 400 us late: 400 us earlier; 850 us late (the newest frame is nearly a period old): the
