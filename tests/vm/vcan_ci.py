@@ -9,8 +9,8 @@ non-zero when N == 0, when any test failed or errored, or when pytest collected 
 handed to pytest, so the (slow, emulated) VM does not import the rest of the suite;
 arguments, when given, replace that file list (e.g. a single test file).
 
-Beside it, in a second VM with systemd as PID 1 (``vcan_vm.py --init systemd``), the gateway's
-unit under a real systemd: tests/vm/gateway_systemd_check.py (``RTFORCE_VM_SERIAL=1``: after it).
+Then, in a second VM with systemd as PID 1 (``vcan_vm.py --init systemd``), the gateway's unit
+under a real systemd: tests/vm/gateway_systemd_check.py (``RTFORCE_VM_CONCURRENT=1``: beside it).
 It prints ``gateway under systemd: N checks passed`` and fails when any check failed or none ran.
 It runs only with the default file list (not when arguments are given) and not under
 ``RTFORCE_VM_SYSTEMD=0``.
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from tests.vcan_support import VCAN_CHANNEL, have_vcan  # noqa: E402
 
-VM_TIMEOUT_S = 2400  # beside the tiers at nice 19 a VM took 14 min; this bound only stops a hung one
+VM_TIMEOUT_S = 2400  # beside the tiers at nice 19 a VM took 15 min; this bound only stops a hung one
 SYSTEMD_TIMEOUT_S = 2400
 SYSTEMD_COUNTS = re.compile(r"^systemd checks: (\d+) passed, (\d+) failed", re.MULTILINE)
 PYTEST_NO_TESTS = 5
@@ -94,11 +94,11 @@ def verdict(rc: int, counts: Counts | None) -> str | None:
 
 def start_systemd_check() -> tuple[subprocess.Popen, Path]:
     """tests/vm/gateway_systemd_check.py in a VM with systemd as PID 1, started; its output goes
-    to a file (it runs beside the vcan VM: their lines would interleave)."""
+    to a file (beside the vcan VM their lines would interleave), printed when it ends."""
     vm = [sys.executable, str(ROOT / "tests/vm/vcan_vm.py"), "--init", "systemd",
           "--timeout", str(SYSTEMD_TIMEOUT_S), "--cwd", str(ROOT), "--",
           sys.executable, str(ROOT / "tests/vm/gateway_systemd_check.py")]  # fmt: skip
-    print("systemd: the gateway's unit in a VM with systemd as PID 1 (beside the vcan tests)", flush=True)
+    print("systemd: the gateway's unit in a VM with systemd as PID 1", flush=True)
     output = Path(tempfile.mkstemp(prefix="rtforce-systemd-", suffix=".log")[1])
     with output.open("w") as sink:
         process = subprocess.Popen(vm, cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT, text=True)
@@ -122,11 +122,12 @@ def finish_systemd_check(process: subprocess.Popen, output: Path) -> int:
 
 
 def main() -> int:
-    """The vcan tests and, beside them (each VM is one process: on two cores they overlap), the
-    systemd check. ``RTFORCE_VM_SERIAL=1`` runs the check after the tests instead."""
+    """The vcan tests, then the systemd check; ``RTFORCE_VM_CONCURRENT=1`` boots the check's VM
+    beside the tests' (each guest then runs at about half speed: its timing-bound checks may
+    fail where a single guest's pass)."""
     systemd = not sys.argv[1:] and os.environ.get("RTFORCE_VM_SYSTEMD", "1") != "0"
-    serial = os.environ.get("RTFORCE_VM_SERIAL", "0") == "1"
-    started = start_systemd_check() if systemd and not serial else None
+    concurrent = os.environ.get("RTFORCE_VM_CONCURRENT", "0") == "1"
+    started = start_systemd_check() if systemd and concurrent else None
     vcan_rc = run_vcan_tests()
     if systemd and started is None:
         started = start_systemd_check()
