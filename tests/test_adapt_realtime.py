@@ -31,6 +31,14 @@ def _run(folder, config_file) -> tuple[Path, dict] | StallSeen:
     report = read_report(folder)
     if not report["faults"]:
         assert result.returncode == 0, result.stderr
+        refused = [e for e in report["events"] if e["kind"] == "retune_refused"]
+        seen = seen_in_hil_report(report)
+        if refused and seen.gap_ms is not None and seen.gap_ms >= A_REAL_STALL_MS:
+            # a stall in the window skews the stiffness estimate's spread, and with it the interval
+            # the re-tune must certify: seen once on a loaded CI host, refused, then re-tuned a
+            # window later. Without such a gap a refusal fails the checks below.
+            why = f"re-tune refused at {refused[0]['t']} s (k estimate {refused[0]['k_estimate']:.0f})"
+            return StallSeen(f"completed; {why}", seen.node, seen.gap_ms)
         return folder, report
     seen = seen_in_hil_report(report)
     fault = report["faults"][0]["fault"]

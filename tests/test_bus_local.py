@@ -350,6 +350,7 @@ def _wait_for_sockets(directory: Path, count: int, timeout: float = 30.0) -> Non
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_can_logger_records_and_can_player_replays(
     run_dir: Path, tmp_path: Path, tool_env: dict[str, str]
 ) -> None:

@@ -90,6 +90,7 @@ def store(tmp_path: Path) -> CertificateStore:
     return CertificateStore(tmp_path / "certificates")
 
 
+@pytest.mark.slow
 def test_a_fresh_process_reuses_stored_certificates_without_cvxpy(tmp_path):
     env = _environment(tmp_path / "cache")
     first = _probe(env)

@@ -54,10 +54,12 @@ def _imported(script: str, argv: list[str]) -> list[str]:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_help_imports_no_heavy_library():
     assert _imported(IMPORTED_AFTER, ["simulate", "--help"]) == []
 
 
+@pytest.mark.slow
 def test_simulate_imports_no_plotting_and_no_gate():
     argv = ["simulate", "--gains", "0.01,0.1,9.263", "--json", os.devnull]
     assert _imported(IMPORTED_AFTER, argv) == ["numba", "scipy.linalg"]
@@ -73,11 +75,13 @@ def test_simulate_imports_no_plotting_and_no_gate():
     ],
     ids=lambda argv: " ".join(argv[:2]),
 )
+@pytest.mark.slow
 def test_a_long_command_says_what_it_does_before_any_heavy_import(argv, tmp_path):
     argv = [arg.format(tmp=tmp_path) for arg in argv]
     assert _imported(IMPORTED_AT_FIRST_LINE, argv) == []
 
 
+@pytest.mark.slow
 def test_tuning_without_the_gate_imports_no_cvxpy():
     argv = ["tune", "--offline", "--no-gate", "--json", os.devnull]
     assert _imported(IMPORTED_AFTER, argv) == ["numba", "scipy.linalg"]

@@ -96,6 +96,7 @@ def _edit_helper(project: Path, prefix: str) -> None:
     helper.write_text(helper.read_text().replace("x + 1.0", "x + 20.0"))
 
 
+@pytest.mark.slow
 def test_an_edited_helper_recompiles_its_cached_caller_in_the_next_process(project_copy, tmp_path):
     cache = tmp_path / "cache"
     assert _probe(project_copy, cache, "probe") == {"value": 4.0, "hits": 0}
@@ -105,6 +106,7 @@ def test_an_edited_helper_recompiles_its_cached_caller_in_the_next_process(proje
     assert _probe(project_copy, cache, "probe") == {"value": 42.0, "hits": 1}
 
 
+@pytest.mark.slow
 def test_numba_own_cache_keeps_the_helper_of_before_the_edit(project_copy, tmp_path):
     """The negative control: with numba's cache (keyed on the caller's file) the caller is stale."""
     cache = tmp_path / "cache"
@@ -131,6 +133,7 @@ def _compile_drive(env: dict[str, str]) -> dict:
     return json.loads(_run_python(COMPILE_DRIVE, env))
 
 
+@pytest.mark.slow
 def test_the_second_process_loads_the_drive_from_the_cache(tmp_path):
     env = _environment(tmp_path)
     first, second = _compile_drive(env), _compile_drive(env)
@@ -140,12 +143,14 @@ def test_the_second_process_loads_the_drive_from_the_cache(tmp_path):
     assert list(Path(first["folder"]).rglob("*.nbi"))
 
 
+@pytest.mark.slow
 def test_the_cache_is_off_when_turned_off(tmp_path):
     outcome = _compile_drive(_environment(tmp_path, **{jit.CACHE_ENV: "0"}))
     assert (outcome["folder"], outcome["misses"]) == ("None", 3)
     assert not list(tmp_path.rglob("*.nb*"))
 
 
+@pytest.mark.slow
 def test_the_default_folder_is_under_the_user_cache(tmp_path):
     env = _environment(tmp_path, XDG_CACHE_HOME=str(tmp_path / "user"))
     del env["NUMBA_CACHE_DIR"]
@@ -153,6 +158,7 @@ def test_the_default_folder_is_under_the_user_cache(tmp_path):
     assert folder.parent == tmp_path / "user" / "rtforce" / "numba"
 
 
+@pytest.mark.slow
 def test_processes_that_compile_at_once_leave_a_cache_the_next_one_loads(tmp_path):
     env = _environment(tmp_path)
     command = [sys.executable, "-c", COMPILE_DRIVE]
@@ -166,6 +172,7 @@ def test_processes_that_compile_at_once_leave_a_cache_the_next_one_loads(tmp_pat
     assert _compile_drive(env)["hits"] == 3
 
 
+@pytest.mark.slow
 def test_a_folder_that_cannot_be_made_means_no_cache(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
@@ -173,6 +180,7 @@ def test_a_folder_that_cannot_be_made_means_no_cache(tmp_path):
     assert (outcome["folder"], outcome["misses"]) == ("None", 3)
 
 
+@pytest.mark.slow
 def test_a_folder_lost_before_the_save_is_a_warning_not_an_error(tmp_path):
     """The folder is made at import; replaced by a file before the compile, the save fails."""
     code = (
@@ -244,6 +252,7 @@ def test_the_cache_state_says_whether_every_jitted_module_is_compiled(tmp_path, 
     assert jit.cache_state() == "off"
 
 
+@pytest.mark.slow
 def test_importing_the_jit_module_does_not_import_numba():
     code = f"import sys, {jit.__name__}; print('numba' in sys.modules)"
     assert _run_python(code, _environment(Path("/nonexistent"))).strip() == "False"

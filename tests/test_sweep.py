@@ -81,6 +81,7 @@ def _small_config(tmp_path) -> Config:
     return load_config(path)
 
 
+@pytest.mark.slow
 def test_the_pool_gives_what_tune_offline_gives(tmp_path) -> None:
     """Two tasks on a pool of two spawned processes, each equal to `rtforce tune --offline`."""
     tasks = make_tasks(_small_config(tmp_path), parse_environments("700,1500"), [3])
