@@ -15,9 +15,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import time
+from typing import TYPE_CHECKING
 
 from rtforce.cli.common import add_config_argument, collection_paused, config_from_args, progress
 from rtforce.core.errors import UsageError
+
+if TYPE_CHECKING:
+    from rtforce.core.config import Config
 
 __all__ = ["jitted_functions", "register"]
 
@@ -68,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _exercise(config: object) -> None:
+def _exercise(config: Config) -> None:
     """Call every jitted function the commands call, as they call it (the same argument types)."""
     from rtforce.control_loop import ControlLoop
     from rtforce.simulate import simulate
