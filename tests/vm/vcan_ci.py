@@ -25,6 +25,7 @@ import re
 import subprocess
 import sys
 import tempfile
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import NamedTuple
@@ -94,7 +95,8 @@ def verdict(rc: int, counts: Counts | None) -> str | None:
 
 def start_systemd_check() -> tuple[subprocess.Popen, Path]:
     """tests/vm/gateway_systemd_check.py in a VM with systemd as PID 1, started; its output goes
-    to a file (beside the vcan VM their lines would interleave), printed when it ends."""
+    to a file (beside the vcan VM their lines would interleave), which :func:`finish_systemd_check`
+    prints."""
     vm = [sys.executable, str(ROOT / "tests/vm/vcan_vm.py"), "--init", "systemd",
           "--timeout", str(SYSTEMD_TIMEOUT_S), "--cwd", str(ROOT), "--",
           sys.executable, str(ROOT / "tests/vm/gateway_systemd_check.py")]  # fmt: skip
@@ -106,11 +108,22 @@ def start_systemd_check() -> tuple[subprocess.Popen, Path]:
 
 
 def finish_systemd_check(process: subprocess.Popen, output: Path) -> int:
-    """Wait for the systemd check, print what it printed; 0 when every check passed."""
-    rc = process.wait()
-    text = output.read_text(errors="replace")
+    """Wait for the systemd check, printing its output as it comes (what it printed before, at
+    once); 0 when every check passed."""
+    parts = []
+    with output.open(errors="replace") as log:
+        while True:
+            ended = process.poll() is not None
+            if part := log.read():
+                sys.stdout.write(part)
+                sys.stdout.flush()
+                parts.append(part)
+            if ended:
+                break
+            time.sleep(0.5)
+    rc = process.returncode
     output.unlink(missing_ok=True)
-    sys.stdout.write(text)
+    text = "".join(parts)
     found = SYSTEMD_COUNTS.search(text)
     passed, failed = (int(found[1]), int(found[2])) if found else (0, None)
     print(f"gateway under systemd: {passed} checks passed (VM; failed {failed if found else '?'}, rc {rc})")
