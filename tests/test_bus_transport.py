@@ -385,7 +385,8 @@ def test_hub_refuses_a_client_without_the_token(hub: Hub) -> None:
     token = hub.url.rsplit("/", 1)[1]
     base = f"ws://127.0.0.1:{hub.port}"
     assert _websocket_status(f"{base}/") == 403
-    assert _websocket_status(f"{base}/{token[:-1]}x") == 403
+    wrong_last = "y" if token.endswith("x") else "x"
+    assert _websocket_status(f"{base}/{token[:-1]}{wrong_last}") == 403
     assert _websocket_status(f"{base}/rtforce") == 403
     with pytest.raises(BusUnavailableError, match="403"):
         open_bus(f"remote:{base}/")
