@@ -48,11 +48,17 @@ def test_compile_into_an_empty_cache_leaves_a_tune_nothing_to_compile(tmp_path):
     compiled, total = map(int, COUNT.search(done.stdout).groups())
     assert compiled == total == _njit_decorators()
     assert "not called" not in done.stdout
+    assert "built ahead of time" in done.stdout
 
     again = rtforce("compile", env=env)
     assert again.returncode == 0, again.stderr
-    assert "loading them to check" in again.stderr
-    assert COUNT.search(again.stdout).groups() == (str(total), str(total))
+    assert f"{total} of {total} functions (" in again.stdout and "compiled ahead of time" in again.stdout
+
+    no_module = rtforce("compile", env={**env, jit.AOT_ENV: "0"})
+    assert no_module.returncode == 0, no_module.stderr
+    assert "loading them to check" in no_module.stderr
+    assert COUNT.search(no_module.stdout).groups() == (str(total), str(total))
+    assert "nothing built ahead of time" in no_module.stdout
 
     pso = tmp_path / "pso.toml"
     pso.write_text("[pso]\nparticles = 4\niterations = 2\n")

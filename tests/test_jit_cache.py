@@ -17,6 +17,7 @@ import pytest
 from numba.core.caching import IndexDataCacheFile
 
 import rtforce.core.jit as jit
+from rtforce.core.aot import AheadOfTimeFunction
 
 PROJECT_PACKAGES = ("rtforce", "firmware_model", "bus")
 ROOT = Path(jit.__file__).resolve().parents[len(jit.__name__.split(".")) - 1]
@@ -305,7 +306,8 @@ def test_jitted_functions_read_project_globals_only_from_listed_modules(module_n
     """A constant imported from an unlisted module would be frozen into the cached code unkeyed."""
     module = __import__(module_name, fromlist=["_"])
     imported = _imported_from(module)
-    jitted = [f for f in vars(module).values() if isinstance(f, numba.core.registry.CPUDispatcher)]
+    kinds = (numba.core.registry.CPUDispatcher, AheadOfTimeFunction)  # the latter: built by rtforce compile
+    jitted = [f for f in vars(module).values() if isinstance(f, kinds)]
     assert jitted
     for function in jitted:
         for name in _code_names(function.py_func.__code__) & imported.keys():

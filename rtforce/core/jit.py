@@ -3,7 +3,7 @@
 numba's own cache keys a compiled function on its own file only: a caller cached before an edit of
 a helper it calls from another module keeps the old helper. Here every cached function is keyed on
 one digest of the source of all of :data:`JITTED_MODULES` (and of this module) and of the installed
-python, numpy, numba and llvmlite. The digest names the cache folder, so an edit of any of those
+python ABI, numpy, numba and llvmlite. The digest names the cache folder, so an edit of any of those
 modules compiles afresh into a new folder; the folders not used recently are pruned
 (:data:`KEPT_FOLDERS` are kept).
 
@@ -18,26 +18,33 @@ Other data kept between runs beside the compiled code (the stability gate's cert
 :mod:`rtforce.stability.store`) lives in a sub-folder, :func:`data_folder`: it goes with its
 digest folder when that is pruned, and is off when the cache is.
 
-numba itself is imported on the first :func:`njit`: :func:`cache_state` answers without it.
+numba itself is imported on the first :func:`njit`, unless ``rtforce compile`` built the functions
+ahead of time for this digest (:mod:`rtforce.core.aot`): then it is imported only if a call needs
+a signature the module lacks. :func:`cache_state` answers without it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import importlib.util
 import os
 import shutil
 import sys
+import sysconfig
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "AOT_ENV",
     "CACHE_ENV",
     "JITTED_MODULES",
     "KEPT_FOLDERS",
+    "ahead_of_time_folder",
+    "ahead_of_time_state",
     "cache_folder",
     "cache_state",
     "data_folder",
@@ -45,9 +52,12 @@ __all__ = [
     "module_origin",
     "njit",
     "sources_digest",
+    "write_atomically",
 ]
 
 CACHE_ENV = "RTFORCE_NUMBA_CACHE"
+#: ``RTFORCE_AOT=0``: ignore the module compiled ahead of time (numba compiles, from its cache).
+AOT_ENV = "RTFORCE_AOT"
 #: Every module that defines a function with :func:`njit`: their source is the cache's key.
 JITTED_MODULES: tuple[str, ...] = (
     "rtforce.core.drive",
@@ -63,21 +73,93 @@ KEPT_FOLDERS = 8
 #: The installed packages whose build the compiled code depends on (beyond python itself).
 _COMPILER_PACKAGES = ("numba", "llvmlite", "numpy")
 _OFF_VALUES = frozenset({"0", "false", "no", "off"})
+_ahead_of_time_functions: list[Any] = []  # every AheadOfTimeFunction made, for _switch_to_numba
+_numba_only = False  # set by _switch_to_numba
+#: The call that made this process leave the module compiled ahead of time for numba (None: none did).
+numba_switch_reason: str | None = None
 
 
 def njit(function: Callable[..., Any]) -> Callable[..., Any]:
     """``numba.njit(function)``, cached on disk under :func:`cache_folder` unless that is None.
 
+    Where ``rtforce compile`` built this digest's module ahead of time (:mod:`rtforce.core.aot`),
+    the function comes from it instead and numba is not imported, unless a call needs a signature
+    that the module does not have.
+
     ``function`` must be defined in one of :data:`JITTED_MODULES` (ValueError otherwise), so that
     an edit of its module changes the cache's key.
     """
-    import numba
-
     if function.__module__ not in JITTED_MODULES:
         raise ValueError(
             f"{function.__module__}.{function.__qualname__}: a jitted function's module must be listed "
             f"in {__name__}.JITTED_MODULES, which the compile cache is keyed on"
         )
+    compiled = None if _numba_only else _ahead_of_time()
+    if compiled is None:
+        return _numba_dispatcher(function)
+    from rtforce.core.aot import AheadOfTimeFunction
+
+    wrapper = AheadOfTimeFunction(
+        function, compiled.get(f"{function.__module__}.{function.__qualname__}", ()), _switch_to_numba
+    )
+    _ahead_of_time_functions.append(wrapper)
+    return wrapper
+
+
+def ahead_of_time_state() -> str:
+    """ "loaded" (this process runs the module compiled ahead of time), "numba" (it compiles with
+    numba: there is no module for this digest, or it is off, or a call needed numba) or "unused"
+    (no jitted function made yet)."""
+    if _numba_only or (_ahead_of_time.cache_info().currsize and _ahead_of_time() is None):
+        return "numba"
+    return "loaded" if _ahead_of_time_functions else "unused"
+
+
+def ahead_of_time_folder() -> Path | None:
+    """Where ``rtforce compile`` puts the module compiled ahead of time (None: cache off)."""
+    from rtforce.core.aot import FOLDER
+
+    folder = _cache_location()
+    return None if folder is None else folder / FOLDER
+
+
+@functools.cache
+def _ahead_of_time() -> dict[str, Any] | None:
+    """This digest's module compiled ahead of time, by function, or None (none, or turned off)."""
+    if os.environ.get(AOT_ENV, "").strip().lower() in _OFF_VALUES:
+        return None
+    folder = ahead_of_time_folder()
+    if folder is None or not folder.is_dir():
+        return None
+    from rtforce.core.aot import load
+
+    compiled = load(folder)
+    if compiled is not None:
+        cache_folder()  # marked as used, so that the pruning keeps it
+    return compiled
+
+
+def _switch_to_numba(why: str) -> None:
+    """Leave the module compiled ahead of time for numba, in the whole process: every function gets
+    its dispatcher, and the jitted modules' globals name the dispatchers, which numba needs to
+    compile a caller. A function made after this is numba's from the start."""
+    global _numba_only, numba_switch_reason
+    _numba_only, numba_switch_reason = True, why
+    for wrapper in _ahead_of_time_functions:
+        if wrapper.dispatcher is None:
+            wrapper.dispatcher = _numba_dispatcher(wrapper.py_func)
+    from rtforce.core.aot import AheadOfTimeFunction
+
+    for name in JITTED_MODULES:
+        module = sys.modules.get(name)
+        for attribute, value in list(vars(module).items()) if module is not None else ():
+            if isinstance(value, AheadOfTimeFunction):
+                setattr(module, attribute, value.jit())
+
+
+def _numba_dispatcher(function: Callable[..., Any]) -> Any:
+    import numba
+
     dispatcher = numba.njit(function)
     folder = cache_folder()
     if folder is not None:
@@ -89,15 +171,24 @@ def njit(function: Callable[..., Any]) -> Callable[..., Any]:
     return dispatcher
 
 
-def has_cached_code(dispatcher: Any) -> bool:
-    """Whether a function made by :func:`njit` has compiled code in this process or in the cache.
+def has_cached_code(function: Any) -> bool:
+    """Whether a function made by :func:`njit` has compiled code: ahead of time, in this process
+    or in the cache.
 
     A function that only other compiled functions call is not loaded when they load from the
     cache (their code includes it), so its own signatures stay empty: its cache index answers.
     """
-    if dispatcher.signatures:
+    from rtforce.core.aot import AheadOfTimeFunction
+
+    if isinstance(function, AheadOfTimeFunction):
+        if function.variants:
+            return True
+        function = function.dispatcher
+        if function is None:
+            return False
+    if function.signatures:
         return True
-    cache = getattr(dispatcher, "_cache", None)
+    cache = getattr(function, "_cache", None)
     index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
     return index is not None and os.path.exists(index)
 
@@ -125,6 +216,20 @@ def data_folder(name: str) -> Path | None:
     :func:`cache_folder`), and numba is not imported."""
     folder = _cache_location()
     return None if folder is None else folder / name
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Write a data file under a temporary name and rename it into place (processes that write at
+    once never leave a torn file); a failure leaves no file and raises nothing: the data is then
+    made again by whoever reads it next."""
+    temporary = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary.write_text(text, encoding="utf-8")
+        os.replace(temporary, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            temporary.unlink(missing_ok=True)
 
 
 def cache_state() -> str:
@@ -170,21 +275,25 @@ def _cache_root() -> Path | None:
 @functools.cache
 def _source_digest() -> str | None:
     """sha256 of the jitted modules' source and of the installs that compile them; None if unreadable."""
-    modules = (__name__, *JITTED_MODULES)  # this module too: how the functions compile
-    digest = sources_digest(f"{sys.version}\0{sys.platform}\0", _COMPILER_PACKAGES, modules)
+    modules = (__name__, "rtforce.core.aot", *JITTED_MODULES)  # these two: how the functions compile
+    # the interpreter's ABI (cpython-311-x86_64-linux-gnu), not its patch release: numba's own
+    # cache and an extension module both serve any 3.11.x; the service's Debian python shares it
+    abi = sysconfig.get_config_var("EXT_SUFFIX") or sys.implementation.cache_tag
+    digest = sources_digest(f"{abi}\0{sys.platform}\0", _COMPILER_PACKAGES, modules)
     return None if digest is None else digest[:32]
 
 
 def sources_digest(seed: str, packages: Sequence[str], modules: Sequence[str]) -> str | None:
     """sha256 of ``seed``, of the installs of ``packages`` and of the source of ``modules``; None
     when one cannot be found or read. Nothing is imported to find them: an install is its package
-    file's path, size and modification time (a new version, or a rebuild, is a new digest)."""
+    file's size and modification time (a new version, or a rebuild, is a new digest). Not its
+    path: the same files seen at another path (a bind mount, the CI guest's /opt/rtforce) compile
+    to the same code, and share it."""
     digest = hashlib.sha256(seed.encode())
     try:
         for name in packages:
-            origin = module_origin(name)
-            stat = origin.stat()
-            digest.update(f"{name}\0{origin}\0{stat.st_size}\0{stat.st_mtime_ns}\0".encode())
+            stat = module_origin(name).stat()
+            digest.update(f"{name}\0{stat.st_size}\0{stat.st_mtime_ns}\0".encode())
         for name in modules:
             digest.update(name.encode() + b"\0" + module_origin(name).read_bytes() + b"\0")
     except (ImportError, OSError, ValueError):
