@@ -1,12 +1,15 @@
-"""Start-up of the commands: wall and CPU cold (empty compile cache) and warm, and the first progress line.
+"""Start-up of the commands (wall and CPU: cold, numba cache, installed, warm) and the first progress line.
 
 Each command runs as its own process, as a user runs it: ``python -m rtforce.cli.main ...``.
-Cold is the first run with an empty compile cache (a fresh ``NUMBA_CACHE_DIR``), warm the runs
-after it (median); installed is the first run after an install that compiled ahead of time (the
-README's install runs ``rtforce compile``: a fresh cache filled by it, no certificate stored yet).
-The floor is a process that only imports numba and scipy.linalg, which every command that
-simulates needs. Goals (issue 12): simulate <= 0.6 s warm; tune --offline (gate on) <= 1.0 s warm
-and <= 5 s cold (the first run after install); the first progress line within 1 s.
+Cold is the first run with an empty compile cache (a fresh ``NUMBA_CACHE_DIR``: numba compiles);
+"numba cache" the runs after it (median), which load numba's cached code; installed is the first
+run after an install (the README's install runs ``rtforce compile``: a fresh cache filled by it,
+with the module compiled ahead of time, no certificate stored yet), and warm the runs after that
+(median): no numba imported. Two floors: a process that imports numba and scipy.linalg (what a run
+from the numba cache needs) and one that imports numpy and scipy.linalg (a run from the module;
+a warm simulate needs only numpy, a warm tune scipy.linalg too, for its certificate's check).
+Goals (issue 12): simulate <= 0.6 s warm; tune --offline (gate on) <= 1.0 s warm and <= 5 s cold
+(the first run after install); the first progress line within 1 s.
 
 CPU time (user + system of the child) is what the goals mean on a quiet machine: on a loaded one
 the wall time also counts the waits for a core. The breakdown then says where a warm
@@ -41,9 +44,12 @@ GOALS_S = {  # (warm, cold) goals of issue 12
     "tune --offline (gate on)": (1.0, 5.0),
 }
 FIRST_LINE_GOAL_S = 1.0
-# numba and scipy.linalg (every command that simulates needs them) imported as rtforce's start
-# imports them: one BLAS thread, collection paused, the objects frozen out of the exit's collections.
-FLOOR = [sys.executable, "-c", "import gc; gc.disable(); import numba, scipy.linalg; gc.freeze()"]
+# What a command that simulates imports before any of its own work, as rtforce's start imports it:
+# one BLAS thread, collection paused, the objects frozen out of the exit's collections.
+FLOORS = {
+    "numba, scipy.linalg (a run from the numba cache)": "numba, scipy.linalg",
+    "numpy, scipy.linalg (a run from the module compiled ahead of time)": "numpy, scipy.linalg",
+}
 FLOOR_ENV = dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1")
 # A warm `rtforce simulate`, phase by phase in one process (CPU s): prints one JSON object.
 BREAKDOWN = f"""
@@ -60,29 +66,27 @@ mark("python start")
 gc.disable()
 import numpy
 mark("import numpy")
-import numba
-mark("import numba")
-import scipy.linalg
-mark("import scipy.linalg")
 from rtforce.cli.main import _build_parser
 _build_parser()
 from rtforce.core.config import load_config
 config = load_config(None)
 mark("command line and configuration")
+from rtforce.core.jit import ahead_of_time_folder
+from rtforce.core.aot import load
+load(ahead_of_time_folder())
+mark("the module compiled ahead of time loaded")
 from rtforce.simulate import simulate
 from rtforce.system import build_system
 system = build_system(config)
 mark("rtforce modules, the system")
-from numba.core.registry import cpu_target
-from numba.core.runtime import rtsys
-rtsys.initialize(cpu_target.target_context)
-mark("numba runtime (NRT) start")
 simulate(system, ({GAINS}))
-LOADS, RUN = "compiled laws loaded (first run less the second)", "the run (a 2 s window, monitor, metrics)"
-mark(LOADS)
+FIRST, RUN = "the first run's extra (first run less the second)", "the run (a 2 s window, monitor, metrics)"
+mark(FIRST)
 simulate(system, ({GAINS}))
 mark(RUN)
-phases[LOADS] -= phases[RUN]
+phases[FIRST] -= phases[RUN]
+assert "numba" not in sys.modules, "the breakdown ran with numba: no module compiled ahead of time"
+assert "scipy.linalg" not in sys.modules, "a warm simulate imported scipy.linalg"
 gc.freeze()
 print(json.dumps(phases))
 """
@@ -96,9 +100,11 @@ class Run:
 
 
 def _breakdown(repeat: int, cache: Path) -> dict[str, float]:
-    """The median CPU per phase of ``repeat`` warm processes (the cache filled by a first one)."""
+    """The median CPU per phase of ``repeat`` warm processes (after ``rtforce compile`` and a first one)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(cache)}
     env.pop("RTFORCE_NUMBA_CACHE", None)
+    env.pop("RTFORCE_AOT", None)
+    _run(_cli(["compile"]), cache)
     runs = []
     for _ in range(repeat + 1):
         done = subprocess.run(
@@ -110,8 +116,10 @@ def _breakdown(repeat: int, cache: Path) -> dict[str, float]:
 
 
 def _run(command: list[str], cache: Path, extra_env: dict[str, str] | None = None) -> Run:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(cache), **(extra_env or {})}
-    env.pop("RTFORCE_NUMBA_CACHE", None)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(cache)}
+    for name in ("RTFORCE_NUMBA_CACHE", "RTFORCE_AOT"):
+        env.pop(name, None)
+    env.update(extra_env or {})
     cpu_before = _children_cpu_s()
     start = time.perf_counter()
     process = subprocess.Popen(
@@ -134,15 +142,17 @@ def _cli(arguments: list[str]) -> list[str]:
     return [sys.executable, "-m", "rtforce.cli.main", *arguments]
 
 
-def _measure(arguments: list[str], repeat: int) -> tuple[Run, Run, list[Run]]:
-    """Cold, installed (after ``rtforce compile`` into a fresh cache) and warm runs of a command."""
+def _measure(arguments: list[str], repeat: int) -> dict[str, list[Run]]:
+    """A command's runs: cold and from the numba cache (a fresh cache), then installed (after
+    ``rtforce compile`` into another fresh cache) and warm."""
     with tempfile.TemporaryDirectory(prefix="rtforce-bench-cache-") as folder:
         cold = _run(_cli(arguments), Path(folder))
-        warm = [_run(_cli(arguments), Path(folder)) for _ in range(repeat)]
+        from_cache = [_run(_cli(arguments), Path(folder)) for _ in range(repeat)]
     with tempfile.TemporaryDirectory(prefix="rtforce-bench-cache-") as folder:
         _run(_cli(["compile"]), Path(folder))
         installed = _run(_cli(arguments), Path(folder))
-    return cold, installed, warm
+        warm = [_run(_cli(arguments), Path(folder)) for _ in range(repeat)]
+    return {"cold": [cold], "numba cache": from_cache, "installed": [installed], "warm": warm}
 
 
 def _compile_run() -> Run:
@@ -172,13 +182,17 @@ def main() -> None:
     )
     args = parser.parse_args()
     print(f"load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    floors = {}
     with tempfile.TemporaryDirectory() as folder:
-        floor = [_run(FLOOR, Path(folder), FLOOR_ENV) for _ in range(args.repeat)]
-    floor_wall, floor_cpu = _median(floor, "wall_s"), _median(floor, "cpu_s")
-    print(
-        f"floor (a process importing numba and scipy.linalg): wall {floor_wall:.2f} s, cpu {floor_cpu:.2f} s"
-    )
-    print("seconds; wall and cpu (user + system) of the process; warm: median of the warm runs")
+        for label, modules in FLOORS.items():
+            code = f"import gc; gc.disable(); import {modules}; gc.freeze()"
+            runs = [_run([sys.executable, "-c", code], Path(folder), FLOOR_ENV) for _ in range(args.repeat)]
+            floors[label] = (_median(runs, "wall_s"), _median(runs, "cpu_s"))
+            wall, cpu = floors[label]
+            print(f"floor, a process importing {label}: wall {wall:.2f} s, cpu {cpu:.2f} s")
+    # a run from the numba cache against the first floor, one from the module against the second
+    floor_of = {"cold": 0, "numba cache": 0, "installed": 1, "warm": 1}
+    print("seconds; wall and cpu (user + system) of the process; numba cache and warm: medians")
     header = (
         "command",
         "run",
@@ -194,25 +208,22 @@ def main() -> None:
     rows = []
     warm_cpu = {}
     for label, arguments in COMMANDS.items():
-        cold, installed, warm = _measure(arguments, args.repeat)
+        measured = _measure(arguments, args.repeat)
         warm_goal, cold_goal = GOALS_S.get(label, (None, None))
-        runs_of = (
-            ("cold", [cold], cold_goal),
-            ("installed", [installed], cold_goal),
-            ("warm", warm, warm_goal),
-        )
-        for run, runs, goal in runs_of:
+        goals = {"installed": cold_goal, "warm": warm_goal}
+        for run, runs in measured.items():
             wall, cpu = _median(runs, "wall_s"), _median(runs, "cpu_s")
+            floor_wall, floor_cpu = list(floors.values())[floor_of[run]]
             name = label if run == "cold" else ""
             ratios = (
                 f"{wall / floor_wall:.2f}",
                 f"{cpu / floor_cpu:.2f}",
-                _against(wall, goal),
-                _against(cpu, goal),
+                _against(wall, goals.get(run)),
+                _against(cpu, goals.get(run)),
             )
             load = f"{os.getloadavg()[0]:.1f}"
             rows.append((name, run, load, f"{wall:.2f}", f"{cpu:.2f}", _first_line(runs), *ratios))
-        warm_cpu[label] = _median(warm, "cpu_s")
+        warm_cpu[label] = _median(measured["warm"], "cpu_s")
     widths = [max(len(str(row[i])) for row in (header, *rows)) for i in range(len(header))]
     for row in (header, *rows):
         print("  ".join(str(cell).ljust(width) for cell, width in zip(row, widths, strict=True)))

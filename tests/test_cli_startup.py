@@ -24,6 +24,10 @@ except SystemExit:
     pass
 print(json.dumps([name for name in json.loads(sys.argv[2]) if name in sys.modules]))
 """
+# A warm simulate: numba only where the laws are not compiled ahead of time (rtforce compile,
+# rtforce/core/aot.py); scipy.linalg not at all, since the plant's discretization is stored (and a
+# tune without the gate needs no more). numba itself imports scipy, not scipy.linalg.
+SIMULATING = {"loaded": [], "numba": ["numba"]}
 # Stops at the first progress line and prints which of HEAVY were imported by then.
 IMPORTED_AT_FIRST_LINE = """
 import json, sys
@@ -39,8 +43,12 @@ main(json.loads(sys.argv[1]))
 """
 
 
-def _imported(script: str, argv: list[str]) -> list[str]:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+def _imported(script: str, argv: list[str], env: dict[str, str] | None = None, *, warm: bool = False) -> list:
+    """Which of HEAVY ``script`` found imported; ``warm``: in a second run, after one that may
+    have filled the caches (the compiled laws, the plant's discretization)."""
+    if warm:
+        _imported(script, argv, env)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
     done = subprocess.run(
         [sys.executable, "-c", script, json.dumps(argv), json.dumps(HEAVY)],
         cwd=ROOT,
@@ -59,10 +67,12 @@ def test_help_imports_no_heavy_library():
     assert _imported(IMPORTED_AFTER, ["simulate", "--help"]) == []
 
 
+@pytest.mark.parametrize("laws", ["ahead of time if built", "numba"])
 @pytest.mark.slow
-def test_simulate_imports_no_plotting_and_no_gate():
+def test_simulate_imports_no_plotting_and_no_gate(laws):
     argv = ["simulate", "--gains", "0.01,0.1,9.263", "--json", os.devnull]
-    assert _imported(IMPORTED_AFTER, argv) == ["numba", "scipy.linalg"]
+    env = {"RTFORCE_AOT": "0"} if laws == "numba" else {}
+    assert _imported(IMPORTED_AFTER, argv, env, warm=True) == SIMULATING[_laws_state(env)]
 
 
 @pytest.mark.parametrize(
@@ -81,10 +91,20 @@ def test_a_long_command_says_what_it_does_before_any_heavy_import(argv, tmp_path
     assert _imported(IMPORTED_AT_FIRST_LINE, argv) == []
 
 
+@pytest.mark.parametrize("laws", ["ahead of time if built", "numba"])
 @pytest.mark.slow
-def test_tuning_without_the_gate_imports_no_cvxpy():
+def test_tuning_without_the_gate_imports_no_cvxpy(laws):
     argv = ["tune", "--offline", "--no-gate", "--json", os.devnull]
-    assert _imported(IMPORTED_AFTER, argv) == ["numba", "scipy.linalg"]
+    env = {"RTFORCE_AOT": "0"} if laws == "numba" else {}
+    assert _imported(IMPORTED_AFTER, argv, env, warm=True) == SIMULATING[_laws_state(env)]
+
+
+def _laws_state(env: dict[str, str]) -> str:
+    """ "loaded" or "numba": how this environment's processes get the compiled laws."""
+    code = "from rtforce import laws\nfrom rtforce.core import jit\nprint(jit.ahead_of_time_state())"
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env={**os.environ, **env},
+                          capture_output=True, text=True, timeout=TIMEOUT_S, check=True)  # fmt: skip
+    return done.stdout.strip()
 
 
 # What run() leaves for main(): the BLAS thread variables as main() sees them.

@@ -44,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--duration", type=duration, metavar="S", help="seconds (default: one window)")
     parser.add_argument("--json", metavar="OUT", help="write the metrics as JSON ('-' = stdout)")
     parser.add_argument("--plot", metavar="OUT.png", help="write a plot of force, command and mode")
-    parser.set_defaults(handler=_run)
+    parser.set_defaults(handler=_run, exits_without_teardown=True)
 
 
 def _run(args: argparse.Namespace) -> int:

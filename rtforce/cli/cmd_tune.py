@@ -34,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--json", metavar="OUT", help="write the result as JSON ('-' = stdout)")
     parser.add_argument("--plot", metavar="OUT.png", help="write the convergence plot")
-    parser.set_defaults(handler=_run)
+    parser.set_defaults(handler=_run, exits_without_teardown=True)
 
 
 def _progress(iteration: int, iterations: int, best: float) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import gc
 import importlib
 import os
@@ -58,11 +59,19 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Set by :func:`main` when a command that closes everything it writes has returned its code: the
+#: process then ends after the exit handlers, without the interpreter's teardown.
+_exit_status_without_teardown: list[int] = []
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.handler(args) or 0)
+        code = int(args.handler(args) or 0)
+        if getattr(args, "exits_without_teardown", False):
+            _exit_status_without_teardown[:] = [code]
+        return code
     except UsageError as err:
         print(f"rtforce {args.command}: error: {err}", file=sys.stderr)
         return 2
@@ -71,18 +80,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+def _end_without_teardown() -> None:
+    if not _exit_status_without_teardown:
+        return
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe: nothing more can reach it
+            stream.flush()
+    os._exit(_exit_status_without_teardown[0])
+
+
 def run() -> None:
     """The ``rtforce`` process: one BLAS thread (:data:`BLAS_THREAD_VARIABLES`, set before numpy
-    loads), :func:`main`, then exit without the interpreter's last collections.
+    loads), :func:`main`, then exit without the interpreter's last collections and teardown.
 
     At exit python collects every object left, numba's compiled code among them: 0.15 to 0.3 s
     of CPU after a simulation (a fifth to a third of a warm ``rtforce simulate``). The process
     is ending, so the objects alive then are frozen out of those collections, after every other
-    exit handler (files and pools are closed as before), and the system frees them.
+    exit handler (files and pools are closed as before), and the system frees them. A command
+    whose parser sets ``exits_without_teardown`` (it closes every file it writes before it
+    returns: simulate, tune) also skips the teardown of the modules, numba's and llvmlite's
+    objects among them (about 0.04 s of a warm simulate): after the last exit handler the
+    process flushes stdout and stderr and ends with its code. A command that raised ends the
+    usual way.
     """
     for name in BLAS_THREAD_VARIABLES:
         os.environ.setdefault(name, "1")
-    atexit.register(gc.freeze)  # registered first, runs last
+    atexit.register(_end_without_teardown)  # registered first, runs last
+    atexit.register(gc.freeze)
     sys.exit(main())
 
 
