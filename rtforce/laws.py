@@ -38,10 +38,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
 
 from rtforce.core.dbc_facts import value_names
 from rtforce.core.jit import njit
+from rtforce.core.physics import batched_expm
 from rtforce.stiffness import ESTIMATOR_PARAMS, ESTIMATOR_SIZE, stiffness_estimate, stiffness_update
 
 __all__ = [
@@ -128,7 +128,7 @@ def impedance_coefficients(mass: float, spring: float, damper: float, ts: float)
     aug[1, 0] = -spring / mass
     aug[1, 1] = -damper / mass
     aug[1, 2] = 1.0 / mass
-    phi = expm(aug * ts)
+    phi = batched_expm((aug * ts)[None])[0]
     return np.array([phi[0, 0], phi[0, 1], phi[1, 0], phi[1, 1], phi[0, 2], phi[1, 2]])
 
 

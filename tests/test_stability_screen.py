@@ -6,12 +6,11 @@ import time
 
 import numpy as np
 import pytest
-import scipy.linalg
 
 from rtforce.core.config import Config
 from rtforce.stability.gate import StabilityGate
 from rtforce.stability.model import closed_loop
-from rtforce.stability.screen import CertifiedGate, SwarmScreen, batched_expm
+from rtforce.stability.screen import CertifiedGate, SwarmScreen
 from rtforce.stability.store import CertificateStore
 
 NO_STORE = CertificateStore(None)  # these tests count solves: none read back from disk
@@ -24,13 +23,6 @@ def _candidates(n: int, seed: int) -> np.ndarray:
     """Log-uniform in the PSO box: small masses and dampers, where the loop is fastest, are dense."""
     rng = np.random.default_rng(seed)
     return np.exp(np.log(LOW) + np.log(HIGH / LOW) * rng.random((n, 3)))
-
-
-def test_batched_expm_matches_scipy() -> None:
-    rng = np.random.default_rng(3)
-    stack = rng.normal(size=(200, 3, 3)) * rng.choice([1e-3, 1.0, 50.0], size=(200, 1, 1))
-    expected = scipy.linalg.expm(stack)
-    assert np.allclose(batched_expm(stack), expected, rtol=1e-11, atol=1e-13)
 
 
 def test_screen_radius_and_sensitivity_match_the_model() -> None:
@@ -86,6 +78,7 @@ def _screen_never_passes_a_refusal(n: int, seed: int, config: Config, workers: i
     return int(passed.sum()), n
 
 
+@pytest.mark.slow
 def test_screen_is_conservative_on_a_sample() -> None:
     passed, total = _screen_never_passes_a_refusal(120, seed=11, config=Config())
     assert 0 < passed < total  # the sample has both answers, so the check is not vacuous

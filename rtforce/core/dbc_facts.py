@@ -17,12 +17,11 @@ import functools
 import hashlib
 import importlib.util
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from bus.signal_facts import SignalFacts
-from rtforce.core.jit import cache_folder
+from rtforce.core.jit import cache_folder, write_atomically
 
 __all__ = ["SignalFacts", "signal_facts", "value_names"]
 
@@ -65,7 +64,7 @@ def _facts() -> dict[str, Any]:
     except (OSError, ValueError):
         pass
     facts = _read_dbc()
-    _write_atomically(path, json.dumps(facts))
+    write_atomically(path, json.dumps(facts))
     return facts
 
 
@@ -109,14 +108,3 @@ def _digest(paths: tuple[Path, ...]) -> str | None:
     except OSError:
         return None
     return digest.hexdigest()[:32]
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    """Write under a temporary name and rename into place; a failure leaves no file (the DBC answers)."""
-    temporary = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
-        temporary.write_text(text, encoding="utf-8")
-        os.replace(temporary, path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            temporary.unlink(missing_ok=True)

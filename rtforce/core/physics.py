@@ -20,11 +20,12 @@ discretized exactly: zero-order hold through the matrix exponential, never forwa
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.linalg import expm
 
 from rtforce.core.jit import njit
 
@@ -35,6 +36,7 @@ __all__ = [
     "PLANT_MODELS",
     "DiscretePlant",
     "MotorParameters",
+    "batched_expm",
     "configured_plant",
     "discretize",
     "motor_parameters",
@@ -46,6 +48,8 @@ _KM = 31.4e-3  # N m / A
 _B = 0.1e-3  # N m s
 _J = 6.8e-8  # kg m^2
 _EQ8_S_COEFF = 0.0433  # s coefficient of eq. (8)
+_EXPM_NORM_LIMIT = 2.0**64  # batched_expm: beyond it, NaN
+_DISCRETIZATIONS = "discretizations"  # the folder of _stored_expm, in the compile cache's
 
 
 @dataclass(frozen=True)
@@ -135,8 +139,67 @@ def discretize(motor: MotorParameters, ts: float) -> DiscretePlant:
     augmented = np.zeros((n + 1, n + 1))
     augmented[:n, :n] = a
     augmented[:n, n] = bu
-    phi = expm(augmented * ts)
+    phi = _stored_expm(augmented * ts)
     return DiscretePlant(ad=phi[:n, :n].copy(), bd=phi[:n, n].copy(), ts=ts, motor=replace(motor))
+
+
+def _stored_expm(matrix: np.ndarray) -> np.ndarray:
+    """``scipy.linalg.expm(matrix)``, kept in the compile cache's folder (``discretizations/``).
+
+    The motor is stiff (``table1``'s electrical pole is near -2e10 rad/s), where scipy's
+    structure-aware Pade approximant is 100 times more accurate than :func:`batched_expm`; but
+    importing scipy.linalg is half of a warm ``rtforce simulate``, which discretizes the same
+    motor at the same rate every time. So the answer is computed once and read back, bit for
+    bit (JSON keeps a float's shortest exact repr), keyed on the matrix's exact entries. A store
+    that cannot be read or written means scipy computes it, never an error.
+    """
+    from rtforce.core.jit import data_folder, write_atomically
+
+    key = hashlib.sha256(json.dumps([list(matrix.shape), matrix.ravel().tolist()]).encode()).hexdigest()[:32]
+    folder = data_folder(_DISCRETIZATIONS)
+    path = None if folder is None else folder / f"{key}.json"
+    try:
+        if path is not None:
+            stored = np.array(json.loads(path.read_text()), dtype=float)
+            if stored.shape == matrix.shape and np.all(np.isfinite(stored)):
+                return stored
+    except (OSError, ValueError, TypeError):
+        pass  # not stored yet, or unreadable: computed below
+    from scipy.linalg import expm
+
+    phi = expm(matrix)
+    if path is not None and np.all(np.isfinite(phi)):
+        write_atomically(path, json.dumps(phi.tolist()))
+    return phi
+
+
+def batched_expm(m: np.ndarray, order: int = 14) -> np.ndarray:
+    """expm of each stacked matrix (n, k, k): Taylor series after scaling by 2^-s, then s squarings.
+
+    Each row gets its own s (norm of the scaled row <= 1/2, so the order-14 remainder is < 1e-17
+    relative); NaN rows stay NaN, and so does a row whose norm exceeds 2^64 (a mass of 1e-300 kg:
+    the 1000 squarings it would take leave no correct digit). About 20x faster than
+    ``scipy.linalg.expm`` on stacks of 3x3, and agrees with it to 1e-13 relative or better where
+    the matrix is not stiff (the impedance filter's: tests/test_plant.py). The impedance filter
+    and the swarm screen use it, not scipy's: importing scipy.linalg is half of a warm
+    ``rtforce simulate`` (docs/performance.md).
+    """
+    norm = np.max(np.sum(np.abs(m), axis=2), axis=1)
+    finite = np.isfinite(norm) & (norm <= _EXPM_NORM_LIMIT)
+    squarings = np.zeros(len(m), dtype=int)
+    squarings[finite] = np.maximum(0, np.ceil(np.log2(np.maximum(norm[finite], 1e-300) * 2.0))).astype(int)
+    scaled = m * np.ldexp(1.0, -squarings)[:, None, None]
+    scaled[~finite] = 0.0  # answered NaN below: no overflow on the way
+    eye = np.broadcast_to(np.eye(m.shape[-1]), m.shape)
+    result, term = eye.copy(), eye.copy()
+    for k in range(1, order + 1):
+        term = term @ scaled / k
+        result = result + term
+    for step in range(int(squarings.max(initial=0))):
+        more = squarings > step
+        result[more] = result[more] @ result[more]
+    result[~finite] = np.nan
+    return result
 
 
 def configured_plant(config: Config) -> DiscretePlant:

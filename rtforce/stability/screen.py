@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rtforce.core.config import Config
-from rtforce.core.physics import configured_plant
+from rtforce.core.physics import batched_expm, configured_plant
 from rtforce.stability.model import N_STATES
 from rtforce.stability.store import (
     CertificateStore,
@@ -160,29 +160,6 @@ class SwarmScreen:
         response = 1.0 + np.sum(residues[:, None, :] / (z[:, :, None] - poles[:, None, :]), axis=2)
         peak = np.max(np.abs(response), axis=1)
         return np.where(np.isfinite(peak), peak, np.inf)
-
-
-def batched_expm(m: np.ndarray, order: int = 14) -> np.ndarray:
-    """expm of each stacked matrix (n, k, k): Taylor series after scaling by 2^-s, then s squarings.
-
-    Each row gets its own s (norm of the scaled row <= 1/2, so the order-14 remainder is < 1e-17
-    relative); NaN rows stay NaN. About 20x faster than ``scipy.linalg.expm`` on stacks of 3x3.
-    """
-    norm = np.max(np.sum(np.abs(m), axis=2), axis=1)
-    finite = np.isfinite(norm)
-    squarings = np.zeros(len(m), dtype=int)
-    squarings[finite] = np.maximum(0, np.ceil(np.log2(np.maximum(norm[finite], 1e-300) * 2.0))).astype(int)
-    scaled = m * np.ldexp(1.0, -squarings)[:, None, None]
-    eye = np.broadcast_to(np.eye(m.shape[-1]), m.shape)
-    result, term = eye.copy(), eye.copy()
-    for k in range(1, order + 1):
-        term = term @ scaled / k
-        result = result + term
-    for step in range(int(squarings.max(initial=0))):
-        more = squarings > step
-        result[more] = result[more] @ result[more]
-    result[~finite] = np.nan
-    return result
 
 
 class CertifiedGate:
