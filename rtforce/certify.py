@@ -280,7 +280,12 @@ def _certified_interval(
 
 
 def recheck(config: Config, gains: tuple[float, float, float]) -> dict[str, Any]:
-    """The gate's verdict now (no python-control cross-check): JSON-ready dict."""
-    from rtforce.stability.gate import StabilityGate
+    """The gate's verdict now (no python-control cross-check), JSON-ready, with its
+    ``certificate_source``: solved, or a certificate solved before for the same gains and
+    configuration, read from the certificate store and proved again in float64 against the LMIs
+    (:class:`~rtforce.stability.screen.CertifiedGate`; no cvxpy then: a restarted gateway re-checks
+    in milliseconds)."""
+    from rtforce.stability.screen import CertifiedGate
 
-    return StabilityGate(config).check(*gains, cross_check=False).to_json()
+    verdict = CertifiedGate(config).certify(gains)
+    return {**verdict.to_json(), "certificate_source": verdict.certificate_source}

@@ -131,7 +131,8 @@ def test_the_store_variable_turns_the_store_off_or_names_its_folder(tmp_path, mo
     assert CertificateStore.default().folder == tmp_path / "campaign-store"
     gate = CertifiedGate(Config())
     assert gate.certify(ACCEPTED).certificate_source == SOLVED_SOURCE
-    assert len(_entries(tmp_path / "campaign-store")) == 1 and not (tmp_path / "cache").exists()
+    assert len(_entries(tmp_path / "campaign-store")) == 1
+    assert not list((tmp_path / "cache").rglob("certificates"))  # the cache holds no certificate
     assert CertifiedGate(Config()).certify(ACCEPTED).certificate_source == REVERIFIED_SOURCE
 
 
@@ -348,3 +349,16 @@ def _perturb_matrix(entry: dict, name: str, relative: float) -> None:
     matrix = _matrices(entry, name)
     noise = np.random.default_rng(0).normal(size=matrix.shape)
     _set_matrix(entry, name, matrix + relative * np.max(np.abs(matrix)) * (noise + noise.T))
+
+
+def test_the_gateways_recheck_solves_once_then_proves_the_stored_certificate(tmp_path, monkeypatch):
+    from rtforce.certify import recheck
+
+    monkeypatch.setenv(STORE_VARIABLE, str(tmp_path / "store"))
+    first, second = recheck(Config(), ACCEPTED), recheck(Config(), ACCEPTED)
+    assert (first["certificate_source"], second["certificate_source"]) == (SOLVED_SOURCE, REVERIFIED_SOURCE)
+    assert _without_timings(first) == {**_without_timings(second), "certificate_source": SOLVED_SOURCE}
+    assert first["accepted"] and first["gamma"] == second["gamma"]
+    path = _only_entry(tmp_path / "store")
+    _edit(path, lambda e: e["verdict"].update(gamma=1.0))  # a better gamma claimed: solved again
+    assert recheck(Config(), ACCEPTED)["certificate_source"] == SOLVED_SOURCE

@@ -149,6 +149,7 @@ def test_gateway_refuses_a_missing_bus(certified, tmp_path, capsys):
     assert "no network interface vcan7" in line and "ip link add dev vcan7 type vcan" in line
 
 
+@pytest.mark.slow
 def test_gateway_waits_bus_wait_for_the_bus_then_refuses(certified, tmp_path, capsys):
     config = _gateway_toml(tmp_path, bus="socketcan:vcan7")
     config.write_text(config.read_text() + "bus_wait = 0.6\n")
@@ -271,7 +272,7 @@ def test_bit_rate_as_iproute2_and_sysfs_report_it(tmp_path):
     assert can0 == {"kind": "can", "bitrate": 500000, "state": "ERROR-ACTIVE"}
     assert vcan0 == {"kind": "vcan", "bitrate": None, "state": None}
     assert check_bitrate("vcan0", 500000, root=tmp_path, details=vcan0) == (
-        "bit rate: not reported (vcan has no bit rate)"
+        "not reported (vcan has no bit rate)"
     )
     assert "500000 bit/s (ip -details; as configured), CAN state ERROR-ACTIVE" in check_bitrate(
         "can0", 500000, root=tmp_path, details=can0
@@ -289,7 +290,7 @@ def test_bit_rate_of_a_real_non_can_interface_is_not_reported():
     """Through the real `ip` command: lo exists everywhere and has no CAN bit timing."""
     if shutil.which("ip") is None and not Path("/usr/sbin/ip").exists():
         pytest.skip("no ip command (iproute2) here")
-    assert check_bitrate("lo", 500000).startswith("bit rate: not reported (the interface says none)")
+    assert check_bitrate("lo", 500000).startswith("not reported (the interface says none)")
 
 
 # --- bus log, status file, monitor ---------------------------------------------------------------

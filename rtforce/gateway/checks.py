@@ -159,7 +159,7 @@ def check_bitrate(
         why = (
             "vcan has no bit rate" if kind == "vcan" or name.startswith("vcan") else "the interface says none"
         )
-        return f"bit rate: not reported ({why}){suffix}"
+        return f"not reported ({why}){suffix}"
     if expected and actual != expected:
         raise UsageError(
             f"bus socketcan:{name}: runs at {actual} bit/s, [gateway] bitrate is {expected}; set it: "
@@ -167,4 +167,4 @@ def check_bitrate(
             "(or [CAN] BitRate= in deploy/systemd-networkd/80-can0.network)"
         )
     checked = "as configured" if expected else "not checked: [gateway] bitrate = 0"
-    return f"bit rate: {actual} bit/s ({where}; {checked}){suffix}"
+    return f"{actual} bit/s ({where}; {checked}){suffix}"

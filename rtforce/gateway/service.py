@@ -212,7 +212,8 @@ class Gateway:
         )
 
     def _gate_check(self) -> None:
-        """The stability gate re-run on the gains, in a one-shot process (cvxpy never stays here)."""
+        """The stability gate re-run on the gains, in a one-shot process (cvxpy never stays here):
+        solved, or the certificate store's matrices for them proved again (:func:`recheck`)."""
         verdict = _in_fresh_process(recheck, self.config, self.cert.gains)
         if not verdict["accepted"]:
             raise UsageError(
@@ -221,7 +222,8 @@ class Gateway:
         self._passed(
             "gate re-check",
             f"certified (||S||inf <= {verdict['gamma']:.4f}, "
-            f"modulus margin >= {verdict['modulus_margin']:.4f}; {verdict['check_ms']:.0f} ms)",
+            f"modulus margin >= {verdict['modulus_margin']:.4f}; {verdict['certificate_source']}, "
+            f"{verdict['check_ms']:.0f} ms)",
         )
         self._gate_passed = True
 
