@@ -66,6 +66,7 @@ class HilOptions:
     dbc: Path | None = None
     faults: str | None = None  # the controller's bus (tx: its commands; rx: force, plant status)
     plant_faults: str | None = None  # the plant's bus (tx: force, status; rx: commands)
+    plot: bool = True  # force.png in the report folder
 
 
 class _SignalForwarder:
@@ -335,7 +336,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
             report.update(_adaptation_report(config, adaptation))
         report["processes"] = processes
         report["wall_s"] = time.monotonic() - started
-        _write_outputs(report_dir, report, segments, config)
+        _write_outputs(report_dir, report, segments, config, plot=options.plot)
     if options.memory is not None and "memory" in adaptation:
         from rtforce.gain_memory import save_memory
 
@@ -537,7 +538,9 @@ def _faults(
     return faults
 
 
-def _write_outputs(report_dir: Path, report: dict, segments: list[SegmentResult], config: Config) -> None:
+def _write_outputs(
+    report_dir: Path, report: dict, segments: list[SegmentResult], config: Config, *, plot: bool
+) -> None:
     plant_json = report_dir / "plant.json"
     if plant_json.exists():
         with contextlib.suppress(ValueError, OSError):
@@ -546,7 +549,7 @@ def _write_outputs(report_dir: Path, report: dict, segments: list[SegmentResult]
     if note := host_stall(report, config):
         report["host_stall"] = note
     write_atomic(report_dir / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
-    if segments:
+    if segments and plot:
         _plot(report_dir / "force.png", segments, config, report)
 
 

@@ -55,11 +55,14 @@ def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     out = tmp_path / "run"
     seconds = 2.0 if bus == "hub" else 0.4  # the CI VM emulates its CPU: keep its run short
     on_socketcan = bus.startswith("socketcan:")
+    # the emulated VM also skips the plot (matplotlib's import and its font cache there: tens of s)
+    no_plot = ["--no-plot"] if on_socketcan else []
     with candump_capture(tmp_path / "candump.log") if on_socketcan else contextlib.nullcontext() as capture:
         result = rtforce("hil", "--bus", bus, "--mode", "lockstep", "--gains", PAPER,
                          "--duration", str(seconds), "--report", str(out), "--config", str(config_file),
-                         timeout=900)  # fmt: skip
+                         *no_plot, timeout=900)  # fmt: skip
     assert result.returncode == 0, result.stderr
+    assert (out / "force.png").exists() != bool(no_plot)
     if on_socketcan:  # the same run, as can-utils saw it on the wire, decodes with the DBC alone
         decoded = cantools_decode(capture)
         assert "Unknown frame id" not in decoded

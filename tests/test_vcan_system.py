@@ -107,6 +107,7 @@ def test_realtime_hil_over_vcan_at_a_low_rate(tmp_path):
             str(out),
             "--config",
             str(config),
+            "--no-plot",  # matplotlib in the emulated VM: tens of seconds, nothing the bus shows
             timeout=900,
         )
         report = read_report(out)

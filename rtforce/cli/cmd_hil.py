@@ -44,6 +44,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--report", default="out", metavar="DIR", help="report folder (default: out)")
     parser.add_argument("--dbc", metavar="PATH", help="frame definitions (default: bus/rtforce.dbc)")
     parser.add_argument(
+        "--no-plot",
+        action="store_true",
+        help="no force.png in the report folder (report.json and traces only)",
+    )
+    parser.add_argument(
         "--no-gate", action="store_true", help="with --tune: do not screen particles with the gate"
     )
     parser.add_argument(
@@ -100,7 +105,7 @@ def _run(args: argparse.Namespace) -> int:
         bus=args.bus, mode=args.mode, duration=args.duration, tune=args.tune, adapt=args.adapt,
         memory=Path(args.memory) if args.memory else None, seed=args.seed,
         gains=gains, report_dir=Path(args.report), dbc=Path(args.dbc) if args.dbc else None,
-        faults=args.faults, plant_faults=args.plant_faults,
+        faults=args.faults, plant_faults=args.plant_faults, plot=not args.no_plot,
     )  # fmt: skip
     try:
         report = run_hil(config, options, screen=screen, progress=_progress)
