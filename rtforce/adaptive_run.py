@@ -116,6 +116,7 @@ def adaptation_settings(config: Config) -> AdaptationSettings:
         refine_windows=config.adapt.refine_windows,
         refine_spread=config.adapt.refine_spread,
         refine_after_recall=config.adapt.refine_after_recall,
+        drift=config.adapt.drift,
         pso=config.pso,
     )
 

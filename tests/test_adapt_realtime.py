@@ -21,6 +21,11 @@ k_env = 1000.0
 k_env_schedule = [[{CHANGE_S}, 3000.0]]
 [sensor]
 force_noise_std = 0.02
+[adapt]
+# the estimate must find the change. The second window scores 1.21-1.27 x the first by its own
+# reference (3 runs), near the 30 % fitness drift, which a loaded CI host once crossed (re-tuned
+# at 4 s for the same spring): no drift test here
+drift = 10.0
 """
 A_REAL_STALL_MS = 10.0  # a band excursion counts as a stall only after a gap this long (10 periods)
 

@@ -203,6 +203,9 @@ class AdaptConfig:
         0.25, _range(0.0, 1.0, open_lo=True), "refining box: each re-tuned gain x (1 -/+ this)"
     )
     refine_after_recall: bool = _spec(False, None, "refine recalled gains on the loop too")
+    drift: float = _spec(
+        0.3, _range(0.0, 100.0, open_lo=True), "a window's fitness this share above the gains' best: a change"
+    )
 
 
 @dataclass(frozen=True)
