@@ -396,6 +396,7 @@ def test_filters_apply_on_the_local_bus(run_dir: Path) -> None:
         assert node.recv(0.05) is None
 
 
+@pytest.mark.slow
 def test_send_in_one_thread_while_a_notifier_receives_in_another(run_dir: Path) -> None:
     with LocalBus(str(run_dir)) as node:
         heard = can.BufferedReader()

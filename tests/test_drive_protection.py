@@ -190,6 +190,7 @@ def _attack_unarmed(wire: _Wire) -> list[float]:
     return [float(wire.attack()["force"]) for _ in range(3000)]
 
 
+@pytest.mark.slow
 def test_the_12_volt_attack_gets_0_volt_within_2_periods_of_the_drive_force_limit() -> None:
     config = Config().with_values("firmware", force_limit=60.0)
     report, forces = _run_plant("drive-attack-force", config, _attack_unarmed)

@@ -111,6 +111,7 @@ def test_a_stiffer_spring_recalls_its_certified_gains_from_the_next_window_plann
     assert sent.impedance == WindowPlanner(Config(), STIFF, _Link()).impedance  # coefficients of its gains
 
 
+@pytest.mark.slow
 def test_a_return_recalls_the_entry_of_that_environment_and_one_beyond_the_envelope_keeps_the_gains():
     memory = GainMemory()
     memory.remember(_entry(STIFF, 2625.0, 3375.0, 3000.0))

@@ -25,6 +25,7 @@ def _metrics(config: Config, particles: np.ndarray, *, hybrid: bool) -> dict:
     return tracking_metrics(simulate_swarm(system, particles), config)
 
 
+@pytest.mark.slow
 def test_band_holds_with_the_layer_and_breaks_without(particles):
     config = Config()
     on = _metrics(config, particles, hybrid=True)

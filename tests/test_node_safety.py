@@ -382,6 +382,7 @@ def test_lockstep_in_this_process_is_the_simulation_sample_by_sample(wire):
     np.testing.assert_array_equal(node.loop._command[:300], expected.command[0])
 
 
+@pytest.mark.slow
 def test_lockstep_recovers_every_lost_frame_by_re_sending_the_same_command(wire):
     """Loss both ways: every command is applied exactly once, as without loss."""
     spec, _ = wire
@@ -414,6 +415,7 @@ _SENSOR = st.sampled_from(["", "rx.stuck=0.05", "rx.force={f}@0.1", "rx.force={f
     level=st.floats(-838.0, 838.0),
     seed=st.integers(0, 2**16),
 )
+@pytest.mark.slow
 def test_no_run_ever_puts_a_non_finite_or_out_of_limit_voltage_on_the_wire(
     wire, gains, hybrid, faults, sensor, level, seed
 ):

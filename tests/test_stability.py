@@ -247,6 +247,7 @@ def test_no_false_accepts_in_the_pso_box(gate, gains):
 
 
 # each example also computes python-control's margins (~0.1 s): 20, a new draw every run
+@pytest.mark.slow
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(gains_in_box)
 def test_certified_margins_never_exceed_python_controls(gate, gains):
