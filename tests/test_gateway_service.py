@@ -191,6 +191,25 @@ def _check_safe_state_and_logs(tmp_path: Path, status: dict, rate: float) -> lis
         ) from err
 
 
+def check_stop_frames(frames: list[tuple[str, dict]], rate: float, *, exact_heartbeat: bool) -> None:
+    """The bus log of a run stopped into the safe state: the safe state sent 3 times, the last
+    heartbeat safe or stopped, and while running a heartbeat every rate/heartbeat_hz cycles
+    (count-based, no timing assumed; multiples unless ``exact_heartbeat``: the service's own
+    socket may drop a frame in the emulated VM). Also the systemd check's (tests/vm/)."""
+    commands = [s for name, s in frames if name == "VoltageCommand"]
+    heartbeats = [s for name, s in frames if name == "ControllerStatus"]
+    assert commands[-1]["voltage_cmd"] == 0.0 and str(commands[-1]["controller_mode"]) == "safe", commands[-1]
+    assert all(c["voltage_cmd"] == 0.0 for c in commands[-3:]), commands[-3:]  # the safe state, 3 times
+    assert str(heartbeats[-1]["state"]) in ("safe", "stopped"), heartbeats[-1]
+    running = [h["cycle_count"] for h in heartbeats if str(h["state"]) == "running"]
+    every = round(rate / 10.0)
+    steps = {b - a for a, b in itertools.pairwise(running)}
+    regular = len(running) >= 2 and all(d > 0 and d % every == 0 for d in steps)
+    assert regular, (len(running), sorted(steps)[:5])
+    if exact_heartbeat:
+        assert steps <= {every}, sorted(steps)[:5]
+
+
 def _check_logs(tmp_path: Path, status: dict, rate: float) -> list[tuple[str, dict]]:
     files = log_files(tmp_path / "logs", "bus.log")
     assert 1 <= len(files) <= _log_count(status["bus"])
@@ -198,18 +217,7 @@ def _check_logs(tmp_path: Path, status: dict, rate: float) -> list[tuple[str, di
     if status["bus"].startswith("remote:"):  # TCP: nothing lost; vcan in the emulated VM may drop
         assert status["logs"]["has_every_controller_frame"] is True
     frames = _logged(tmp_path / "logs")
-    commands = [s for name, s in frames if name == "VoltageCommand"]
-    heartbeats = [s for name, s in frames if name == "ControllerStatus"]
-    assert commands[-1]["voltage_cmd"] == 0.0 and str(commands[-1]["controller_mode"]) == "safe"
-    assert all(c["voltage_cmd"] == 0.0 for c in commands[-3:])  # the safe state is sent 3 times
-    assert str(heartbeats[-1]["state"]) in ("safe", "stopped")
-    # the heartbeat: every rate/heartbeat_hz cycles while running (count-based, no timing assumed)
-    # (multiples: the service's own socket may drop a frame in the emulated VM)
-    running = [h["cycle_count"] for h in heartbeats if str(h["state"]) == "running"]
-    every = round(rate / 10.0)
-    assert running and all((b - a) % every == 0 and b > a for a, b in itertools.pairwise(running))
-    if status["bus"].startswith("remote:"):
-        assert {b - a for a, b in itertools.pairwise(running)} <= {every}
+    check_stop_frames(frames, rate, exact_heartbeat=status["bus"].startswith("remote:"))
     assert status["last_command"]["voltage_cmd"] == 0.0 and status["heartbeat"]["state"] in (
         "safe",
         "stopped",
@@ -244,7 +252,7 @@ def test_gateway_runs_and_stops_into_the_safe_state_on_sigterm(tmp_path, bus, ra
         ):
             assert f"rtforce gateway: {check}" in out, out + err
         if bus != "hub":
-            assert "bit rate: not reported (vcan has no bit rate)" in out
+            assert "rtforce gateway: bit rate: not reported (vcan has no bit rate)" in out
             assert "safety: UNSAFE, allowed by --allow-unsafe" in out and status["unsafe"]
         else:
             assert status["unsafe"] == []

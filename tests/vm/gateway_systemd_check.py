@@ -7,10 +7,13 @@ sysusers.d, the unit with can0 replaced by vcan0, /opt/rtforce/{src,venv}, /etc/
 plant emulator on vcan0 as the drive, and checks, through systemctl:
 
 1. vcan0 is up and networkd configured it;
-2. ``systemctl start``: the status file says running, as user rtforce, SCHED_FIFO granted, the
-   compiled laws kept in the unit's CacheDirectory (/var/cache/rtforce);
+2. ``systemctl start``: the status file says running, as user rtforce, SCHED_FIFO granted, its
+   processes running the laws compiled ahead of time from the unit's CacheDirectory
+   (/var/cache/rtforce, filled as the install step does), none of them with numba loaded;
 3. ``systemctl stop``: exit 0, the status file says stopped (user_stop), the last VoltageCommand
-   on the bus (the gateway's bus log and an independent candump) is 0 V in mode safe;
+   on the bus (the gateway's bus log and an independent candump) is 0 V in mode safe, sent three
+   times, the journal has the start-up checks' lines and the SIGTERM's, the heartbeat came every
+   10 cycles (what tests/test_gateway_service.py checks over the hub, here on SocketCAN);
 4. ``systemctl kill --kill-whom=main -s SIGKILL`` while its loop runs: systemd restarts it
    (Restart=on-failure): NRestarts 1, a new MainPID, nothing of the killed service left in its
    cgroup (whether the new one controls depends on the drive: its watchdog latches 0 V when the
@@ -20,7 +23,9 @@ plant emulator on vcan0 as the drive, and checks, through systemctl:
 Prints one line per check and ``systemd checks: N passed, F failed``; exits 1 when any failed.
 VM-only departures from the shipped unit, in one drop-in: ``--allow-unsafe`` (the emulated CPU
 stalls longer than a deployment's trip thresholds allow: tests/test_gateway_service.py's
-VM_TOLERANT) and the guest's numpy/PYTHONPATH environment.
+VM_TOLERANT), ``TimeoutStopSec=`` VM_STOP_TIMEOUT_S instead of 30 s (a guest starved by the CI's
+slow tier once took longer than 30 s to act on the SIGTERM, and systemd killed it) and the
+guest's numpy/PYTHONPATH environment.
 """
 
 from __future__ import annotations
@@ -39,14 +44,16 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-from tests.test_gateway_service import VM_TOLERANT, _certify, _logged  # noqa: E402
+from rtforce.core.aot import MODULE_NAME as AOT_MODULE  # noqa: E402
+from tests.test_gateway_service import VM_TOLERANT, _certify, _logged, check_stop_frames  # noqa: E402
 
 UNIT = "rtforce-gateway.service"
 CHANNEL = "vcan0"
 RATE_HZ = 100.0
 GAINS = "0.01,0.1,50"  # the committed 100 Hz certificate's gains (tests/data/gateway_gains_100hz.json)
 RUN_S = 3.0
-START_TIMEOUT_S = 900.0  # Python, the gate re-check (cvxpy) and the law's compile, emulated
+VM_STOP_TIMEOUT_S = 180  # the unit's 30 s is a deployment's; the emulated guest is starved at times
+START_TIMEOUT_S = 900.0  # Python and the gate re-check (cvxpy), emulated
 ETC = Path("/etc/rtforce")
 STATUS = Path("/run/rtforce/status.json")
 LOGS = Path("/var/log/rtforce")
@@ -118,7 +125,7 @@ def install() -> None:
     (dropin / "vm-check.conf").write_text(
         "[Service]\nExecStart=\n"
         "ExecStart=/opt/rtforce/venv/bin/rtforce gateway --config /etc/rtforce/gateway.toml --allow-unsafe\n"
-        + env
+        f"TimeoutStopSec={VM_STOP_TIMEOUT_S}\n" + env
     )
     ETC.mkdir(exist_ok=True)
     config = ETC / "gateway.toml"
@@ -131,7 +138,22 @@ def install() -> None:
         f'log_dir = "{LOGS}"\nstatus_file = "{STATUS}"\nstatus_interval = 0.2\nrequire_rt = true\n'
     )
     _certify(config, GAINS, ETC / "gains.json", f"socketcan:{CHANNEL}")
+    install_compiled_code()
     subprocess.run(["systemctl", "daemon-reload"], check=True)
+
+
+def install_compiled_code() -> None:
+    """/var/cache/rtforce as docs/deployment.md's install step (``rtforce compile`` as user
+    rtforce) leaves it. Under the emulated CPU that build takes minutes, so the code comes from the
+    host, which built it for a generic x86-64 from the same sources and packages into the guest's
+    NUMBA_CACHE_DIR (tests/vm/vcan_vm.py): the same digest folder (rtforce/core/jit.py)."""
+    source = Path(os.environ.get("NUMBA_CACHE_DIR", "/nonexistent")) / "rtforce"
+    if not source.is_dir():  # the service then compiles at its first start, slowly: check_start says so
+        print(f"systemd check: no compiled code at {source} to install", flush=True)
+        return
+    shutil.copytree(source, CACHE / "rtforce", dirs_exist_ok=True)
+    subprocess.run(["chown", "-R", "rtforce:rtforce", str(CACHE)], check=True)
+    CACHE.chmod(0o750)
 
 
 def install_venv(opt: Path) -> None:
@@ -210,9 +232,27 @@ def check_start(c: Checks) -> bool:
     c.check("status file pid is the MainPID", str(read_status().get("pid")) == pid)
     rt = json.dumps(read_status().get("rt_setup", {}))
     c.check("real time granted by the unit", "FIFO" in rt.upper(), rt[:200])
-    compiled = sorted(CACHE.glob("rtforce/*/**/*.nbi"))
-    c.check("compiled laws kept in the unit's CacheDirectory", bool(compiled), f"{len(compiled)} in {CACHE}")
+    maps = {pid: _mapped_files(pid) for pid in _unit_pids()}
+    with_module = [pid for pid, files in maps.items() if any(AOT_MODULE in f for f in files)]
+    with_numba = [pid for pid, files in maps.items() if any("/numba/" in f for f in files)]
+    c.check("the laws compiled ahead of time, no numba", bool(with_module) and not with_numba,
+            f"the module in {len(with_module)} of {len(maps)} processes, numba in {len(with_numba)}: "
+            f"{sorted({f for pid in with_module for f in maps[pid] if AOT_MODULE in f})}")  # fmt: skip
     return True
+
+
+def _unit_pids() -> list[str]:
+    cgroup = prop("ControlGroup")
+    group = Path("/sys/fs/cgroup", cgroup.lstrip("/"), "cgroup.procs")
+    return group.read_text().split() if cgroup and group.exists() else []
+
+
+def _mapped_files(pid: str) -> set[str]:
+    try:
+        lines = Path("/proc", pid, "maps").read_text().splitlines()
+    except OSError:  # gone meanwhile
+        return set()
+    return {line.split(maxsplit=5)[5] for line in lines if len(line.split(maxsplit=5)) == 6}
 
 
 def last_command(frames: list[tuple[str, dict]]) -> dict:
@@ -232,11 +272,40 @@ def check_stop(c: Checks, candump_log: Path) -> None:
     fault = status.get("exit", {}).get("fault")
     c.check("status file says stopped (user_stop)", status.get("state") == "stopped" and fault == "user_stop",
             f"state {status.get('state')}, fault {fault}")  # fmt: skip
-    logged = last_command(_logged(LOGS))
+    frames = _logged(LOGS)
+    logged = last_command(frames)
     c.check("bus log: last VoltageCommand 0 V, safe", is_safe_zero(logged), str(logged))
+    check_stopped_run(c, status, frames)
     time.sleep(1.0)  # candump's own buffering
     witnessed = last_command(_logged_candump(candump_log))
     c.check("candump: last VoltageCommand 0 V, safe", is_safe_zero(witnessed), str(witnessed))
+
+
+def check_stopped_run(c: Checks, status: dict, frames: list[tuple[str, dict]]) -> None:
+    """What tests/test_gateway_service.py checks of a SIGTERM-stopped run over the hub, here on
+    SocketCAN: the journal's start-up lines, the safe state sent three times, the heartbeat."""
+    journal = run("journalctl", "-b", "-u", UNIT, "--no-pager", "-o", "cat")
+    lines = ("bit rate: not reported (vcan has no bit rate)", "safety: UNSAFE, allowed by --allow-unsafe",
+             "gate re-check: certified", "SIGTERM: stopping the controller into the safe state")  # fmt: skip
+    missing = [line for line in lines if f"rtforce gateway: {line}" not in journal]
+    c.check(
+        "journal: the start-up checks and the SIGTERM", not missing, f"missing {missing}" if missing else ""
+    )
+    try:
+        check_stop_frames(frames, RATE_HZ, exact_heartbeat=False)
+        failure = ""
+    except AssertionError as err:
+        failure = f"not so: {err}"
+    c.check("bus log: the safe state sent 3 times, a heartbeat every 10 cycles", not failure, failure)
+    accepted = status.get("frames", {}).get("accepted", {}).get("ForceMeasurement", 0)
+    cycles = status.get("cycles", 0)
+    gains, rate = status.get("gains", {}), status.get("rate_hz")
+    as_configured = gains.get("damper") == float(GAINS.split(",")[2]) and rate == RATE_HZ
+    counted = (
+        accepted > 0 and cycles == status.get("exit", {}).get("cycles") and cycles > RUN_S * RATE_HZ * 0.5
+    )
+    c.check("status: forces accepted, gains and rate as configured", counted and as_configured,
+            f"accepted {accepted}, cycles {cycles}, gains {gains}, rate {rate}")  # fmt: skip
 
 
 def is_safe_zero(command: dict) -> bool:
@@ -279,8 +348,7 @@ def check_restart_after_sigkill(c: Checks) -> None:
     c.check("restarted per Restart=on-failure", restarted and prop("ActiveState") == "active",
             f"NRestarts {prop('NRestarts')}, MainPID {old} -> {new}")  # fmt: skip
     cgroup = prop("ControlGroup")
-    group = Path("/sys/fs/cgroup", cgroup.lstrip("/"), "cgroup.procs")
-    pids = group.read_text().split() if cgroup and group.exists() else []
+    pids = _unit_pids()
     c.check("nothing of the killed service left", bool(pids) and old not in pids, f"{cgroup}: procs {pids}")
     subprocess.run(["systemctl", "stop", UNIT], check=False)
     c.check("stopped again", prop("ActiveState") == "inactive", prop("ActiveState"))

@@ -39,6 +39,12 @@ SYSTEMD_TIMEOUT_S = 2400
 SYSTEMD_COUNTS = re.compile(r"^systemd checks: (\d+) passed, (\d+) failed", re.MULTILINE)
 PYTEST_NO_TESTS = 5
 VCAN_USE = re.compile(r"vcan_support|mark\.vcan\b")
+# Checked in the VM by the systemd check instead (the same gateway on vcan0, stopped by SIGTERM,
+# the same bus-log, heartbeat and start-up checks): the VM does not run it twice (~70 s there).
+# Natively on vcan0 it runs.
+IN_THE_SYSTEMD_CHECK = (
+    "tests/test_gateway_service.py::test_gateway_runs_and_stops_into_the_safe_state_on_sigterm[vcan]",
+)
 
 
 class Counts(NamedTuple):
@@ -64,8 +70,9 @@ def vcan_test_files() -> list[str]:
     return [str(f.relative_to(ROOT)) for f in files if VCAN_USE.search(f.read_text(errors="replace"))]
 
 
-def run_pytest(junit: Path, extra: list[str]) -> tuple[int, str]:
-    """Run the vcan set natively or in the VM; (pytest's exit code, where it ran)."""
+def run_pytest(junit: Path, extra: list[str], *, systemd_check: bool = False) -> tuple[int, str]:
+    """Run the vcan set natively or in the VM; (pytest's exit code, where it ran). In the VM,
+    with ``systemd_check``, the tests it covers (:data:`IN_THE_SYSTEMD_CHECK`) are left out."""
     pytest = [sys.executable, "-m", "pytest", "-q", "-m", "vcan", "-p", "no:cacheprovider",
               "--durations=8", f"--junitxml={junit}", *extra]  # fmt: skip
     env = {**os.environ, "RTFORCE_REQUIRE_VCAN": "1"}
@@ -73,6 +80,8 @@ def run_pytest(junit: Path, extra: list[str]) -> tuple[int, str]:
         print(f"vcan: {VCAN_CHANNEL} exists, running natively", flush=True)
         return subprocess.run(pytest, cwd=ROOT, env=env).returncode, "native"
     print(f"vcan: no {VCAN_CHANNEL} here, running in a VM (tests/vm/vcan_vm.py)", flush=True)
+    if systemd_check:
+        pytest += [f"--deselect={test}" for test in IN_THE_SYSTEMD_CHECK]
     vm = [sys.executable, str(ROOT / "tests/vm/vcan_vm.py"), "--timeout", str(VM_TIMEOUT_S),
           "--cwd", str(ROOT), "--share", str(junit.parent), "--", *pytest]  # fmt: skip
     return subprocess.run(vm, cwd=ROOT, env=env).returncode, "VM"
@@ -141,21 +150,21 @@ def main() -> int:
     systemd = not sys.argv[1:] and os.environ.get("RTFORCE_VM_SYSTEMD", "1") != "0"
     concurrent = os.environ.get("RTFORCE_VM_CONCURRENT", "0") == "1"
     started = start_systemd_check() if systemd and concurrent else None
-    vcan_rc = run_vcan_tests()
+    vcan_rc = run_vcan_tests(systemd_check=systemd)
     if systemd and started is None:
         started = start_systemd_check()
     systemd_rc = finish_systemd_check(*started) if started else 0
     return vcan_rc or systemd_rc
 
 
-def run_vcan_tests() -> int:
+def run_vcan_tests(*, systemd_check: bool) -> int:
     args = sys.argv[1:] or vcan_test_files()
     if not args:
         print("vcan tests run: 0\nvcan: FAILED: no test file uses tests.vcan_support", file=sys.stderr)
         return 1
     with tempfile.TemporaryDirectory(prefix="rtforce-vcan-") as tmp:
         junit = Path(tmp) / "vcan-junit.xml"
-        rc, where = run_pytest(junit, args)
+        rc, where = run_pytest(junit, args, systemd_check=systemd_check)
         counts = junit_counts(junit)
     ran = counts.passed if counts else 0
     print(f"vcan tests run: {ran} ({where}; failed {counts.failed if counts else '?'}, "

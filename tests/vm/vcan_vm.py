@@ -65,8 +65,9 @@ FORWARDED_PREFIXES = ("RTFORCE_", "PYTHON")
 GUEST_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
 # Each guest process would compile the laws for ~20 s under TCG. The guest's numba compiles for a
 # generic x86-64 CPU instead of its own, and the host compiles that code first (`rtforce compile`,
-# ~10 s), into a folder the guest reads through its root (its writes go to the tmpfs overlay):
-# under emulation the guest then loads every law, the simulator and the screen and compiles none.
+# ~20 s), into a folder the guest reads through its root (its writes go to the tmpfs overlay):
+# under emulation the guest then runs the module compiled ahead of time (generic x86-64 code too,
+# rtforce/core/aot.py), compiles nothing and imports no numba (~9 s a process under TCG).
 GUEST_NUMBA_CPU = "generic"
 WARM_UP_COMMANDS = (("compile",),)  # rtforce compile: every njit function of JITTED_MODULES
 NINEP = "trans=virtio,version=9p2000.L,msize=512000"
