@@ -2,9 +2,38 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
 import pytest
 
 from tests.stall_support import is_host_stall_skip
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class CompiledCache(NamedTuple):
+    env: dict[str, str]  # the environment whose NUMBA_CACHE_DIR holds the built code
+    first: subprocess.CompletedProcess  # `rtforce compile` into the empty cache
+
+
+@pytest.fixture(scope="session")
+def compiled_cache(tmp_path_factory: pytest.TempPathFactory) -> CompiledCache:
+    """``rtforce compile`` once into an empty cache, shared by tests/test_compile.py and
+    tests/test_aot.py (a build takes 15-20 s of CPU); the certificate store off."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path_factory.mktemp("numba-cache"))}
+    env["RTFORCE_CERTIFICATE_STORE"] = "0"
+    for name in ("RTFORCE_AOT", "RTFORCE_NUMBA_CACHE"):
+        env.pop(name, None)
+    first = subprocess.run(
+        [sys.executable, "-m", "rtforce.cli.main", "compile"], env=env, cwd=REPO,
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    return CompiledCache(env, first)
 
 
 def _skip_reason(report: pytest.TestReport) -> str:

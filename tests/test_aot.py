@@ -8,7 +8,6 @@ stand-in compiled functions. The slow ones build the real module into a fresh ca
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -124,17 +123,10 @@ print(jit.ahead_of_time_state(), jit.numba_switch_reason, "numba" in sys.modules
 
 
 @pytest.fixture(scope="module")
-def built_cache(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    cache = tmp_path_factory.mktemp("numba-cache")
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
-    env.pop("RTFORCE_AOT", None)
-    done = subprocess.run(
-        [sys.executable, "-m", "rtforce.cli.main", "compile"], env=env, cwd=REPO,
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr
-    assert "built ahead of time" in done.stdout, done.stdout
-    return env
+def built_cache(compiled_cache) -> dict[str, str]:
+    """The environment of a cache that ``rtforce compile`` built (tests/conftest.py)."""
+    assert "built ahead of time" in compiled_cache.first.stdout, compiled_cache.first.stdout
+    return compiled_cache.env
 
 
 def _python(code: str, env: dict[str, str], *args: str) -> str:
@@ -157,12 +149,8 @@ def test_the_simulator_runs_from_the_module_without_numba_and_equals_numba_bit_f
 
 
 @pytest.mark.slow
-def test_compile_reports_the_module_and_tune_runs_from_it(built_cache: dict[str, str]) -> None:
-    again = subprocess.run(
-        [sys.executable, "-m", "rtforce.cli.main", "compile"], env=built_cache, cwd=REPO,
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert again.returncode == 0 and "compiled ahead of time" in again.stdout, again.stdout
+def test_tune_runs_from_the_module_without_numba(built_cache: dict[str, str]) -> None:
+    """(tests/test_compile.py checks what a second ``rtforce compile`` reports.)"""
     tune = """
 import sys
 from rtforce.cli.main import main

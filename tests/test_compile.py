@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
@@ -39,11 +38,8 @@ def test_compile_refuses_when_the_cache_is_off(monkeypatch, capsys):
 
 
 @pytest.mark.slow
-def test_compile_into_an_empty_cache_leaves_a_tune_nothing_to_compile(tmp_path):
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path), "RTFORCE_CERTIFICATE_STORE": "0"}
-    env.pop(jit.CACHE_ENV, None)
-    done = rtforce("compile", env=env)
-    assert done.returncode == 0, done.stderr
+def test_compile_into_an_empty_cache_leaves_a_tune_nothing_to_compile(compiled_cache, tmp_path):
+    env, done = compiled_cache
     assert "compiling the control laws into" in done.stderr
     compiled, total = map(int, COUNT.search(done.stdout).groups())
     assert compiled == total == _njit_decorators()
