@@ -362,6 +362,13 @@ def check_security(c: Checks) -> None:
     c.check("systemd-analyze security exposure", score <= EXPOSURE_MAX, f"{score} (at most {EXPOSURE_MAX})")
 
 
+def print_start_up_times() -> None:
+    """The gateway's own lines of every start, with their times: where the emulated CPU's time goes."""
+    journal = run("journalctl", "-b", "-u", UNIT, "--no-pager", "-o", "short-monotonic")
+    lines = [line for line in journal.splitlines() if "rtforce gateway: " in line]
+    print("".join(line + "\n" for line in lines), end="", flush=True)
+
+
 def main() -> int:
     c = Checks()
     t0 = time.monotonic()
@@ -383,6 +390,7 @@ def main() -> int:
             process.send_signal(signal.SIGTERM)
             process.wait(30)
     check_security(c)
+    print_start_up_times()
     print(f"systemd checks: {c.passed} passed, {c.failed} failed ({time.monotonic() - t0:.0f} s)", flush=True)
     return 1 if c.failed or not c.passed else 0
 
