@@ -44,6 +44,12 @@ def _run(folder, config_file) -> tuple[Path, dict] | StallSeen:
             # window later. Without such a gap a refusal fails the checks below.
             why = f"re-tune refused at {refused[0]['t']} s (k estimate {refused[0]['k_estimate']:.0f})"
             return StallSeen(f"completed; {why}", seen.node, seen.gap_ms)
+        beyond = [w["max_excursion_beyond_band_after_entry"] for w in report["windows"]]
+        if max(beyond, default=0.0) > 0.0 and seen.gap_ms is not None:
+            # a node stalled 3 periods or more (StallLog's threshold: 0.8 mN beyond the band once
+            # came with plant ticks 3-7 ms late and 69 late commands): the band check needs a run
+            # whose loops kept time. Without such a gap an excursion fails the checks below.
+            return StallSeen(f"completed; {max(beyond):.4f} N beyond the band", seen.node, seen.gap_ms)
         return folder, report
     seen = seen_in_hil_report(report)
     fault = report["faults"][0]["fault"]
