@@ -102,6 +102,18 @@ def verdict(rc: int, counts: Counts | None) -> str | None:
     return None
 
 
+def prepare_systemd_vm() -> subprocess.Popen:
+    """The systemd VM's host set-up (its apt packages, kernel, initramfs: ``vcan_vm.py
+    --prepare-only``), started in the background while the vcan tests run (their VM's own
+    set-up first, so that the two never run apt-get at once); its output comes with
+    ``communicate()``."""
+    vm = [sys.executable, str(ROOT / "tests/vm/vcan_vm.py")]
+    if not have_vcan():
+        subprocess.run([*vm, "--prepare-only"], cwd=ROOT, check=False)
+    return subprocess.Popen([*vm, "--init", "systemd", "--prepare-only"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+
+
 def start_systemd_check() -> tuple[subprocess.Popen, Path]:
     """tests/vm/gateway_systemd_check.py in a VM with systemd as PID 1, started; its output goes
     to a file (beside the vcan VM their lines would interleave), which :func:`finish_systemd_check`
@@ -150,7 +162,10 @@ def main() -> int:
     systemd = not sys.argv[1:] and os.environ.get("RTFORCE_VM_SYSTEMD", "1") != "0"
     concurrent = os.environ.get("RTFORCE_VM_CONCURRENT", "0") == "1"
     started = start_systemd_check() if systemd and concurrent else None
+    preparing = prepare_systemd_vm() if systemd and started is None else None
     vcan_rc = run_vcan_tests(systemd_check=systemd)
+    if preparing is not None:
+        print(preparing.communicate()[0], end="", flush=True)
     if systemd and started is None:
         started = start_systemd_check()
     systemd_rc = finish_systemd_check(*started) if started else 0

@@ -63,13 +63,18 @@ FORWARDED_PREFIXES = ("RTFORCE_", "PYTHON")
 # QEMU 7.2's TCG crashes numpy's AVX2 (x86-64-v3) kernels: measured segfaults in np.unique (inside
 # cvxpy's canonicalization) and elsewhere, none with these disabled; numpy's baseline kernels remain
 GUEST_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
-# Each guest process would compile the laws for ~20 s under TCG. The guest's numba compiles for a
-# generic x86-64 CPU instead of its own, and the host compiles that code first (`rtforce compile`,
-# ~20 s), into a folder the guest reads through its root (its writes go to the tmpfs overlay):
-# under emulation the guest then runs the module compiled ahead of time (generic x86-64 code too,
-# rtforce/core/aot.py), compiles nothing and imports no numba (~9 s a process under TCG).
+# Each guest process would compile the laws for ~20 s under TCG. The guest runs the module that
+# `rtforce compile` builds ahead of time (generic x86-64 code, rtforce/core/aot.py) from a folder it
+# reads through its root (its writes go to the tmpfs overlay): it compiles nothing and imports no
+# numba (~9 s a process under TCG). That module is the host's own when the host ran `rtforce
+# compile` (as .ci/run does): copied, with the stored data beside it, not built twice (20-27 s of a
+# loaded CI host). Else the host builds it for the guest (WARM_UP_COMMANDS); the guest's numba, for
+# whatever the module lacks, compiles for a generic x86-64 CPU instead of its own.
 GUEST_NUMBA_CPU = "generic"
 WARM_UP_COMMANDS = (("compile",),)  # rtforce compile: every njit function of JITTED_MODULES
+# what the guest takes from the host's compile cache folder: the module, the stored data (not
+# numba's code, which is for the host's CPU, nor the certificate store, written while the tiers run)
+HOST_BUILT = ("aot", "discretizations", "dbc-facts-*.json")
 NINEP = "trans=virtio,version=9p2000.L,msize=512000"
 XZ_MAGIC = b"\xfd7zXZ\x00"
 GZIP_MAGIC = b"\x1f\x8b\x08"
@@ -477,6 +482,9 @@ def prepare_guest_numba(cache: Path, cwd: Path) -> dict[str, str]:
     env = {**os.environ, **settings, "RTFORCE_CERTIFICATE_STORE": "0"}
     t0 = time.monotonic()
     with locked(cache / f".numba-{GUEST_NUMBA_CPU}.lock"):
+        if copy_host_module(cwd, dict(os.environ), env):
+            log(f"the host's compiled module for the guest in {folder}: {time.monotonic() - t0:.1f} s")
+            return settings
         for argv in WARM_UP_COMMANDS:
             done = subprocess.run([sys.executable, "-m", "rtforce.cli.main", *argv], cwd=cwd, env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -484,6 +492,31 @@ def prepare_guest_numba(cache: Path, cwd: Path) -> dict[str, str]:
                 log(f"warm-up 'rtforce {' '.join(argv)}' failed ({done.returncode}): {done.stderr[-300:]}")
     log(f"numba code for the guest ({GUEST_NUMBA_CPU} CPU) in {folder}: {time.monotonic() - t0:.1f} s")
     return settings
+
+
+def _compile_cache_folder(cwd: Path, env: dict[str, str]) -> Path | None:
+    code = "from rtforce.core import jit; f = jit.data_folder('aot'); print(f.parent if f else '')"
+    done = subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True)
+    folder = done.stdout.strip()
+    return Path(folder) if done.returncode == 0 and folder else None
+
+
+def copy_host_module(cwd: Path, host_env: dict[str, str], guest_env: dict[str, str]) -> bool:
+    """Copy the host's module compiled ahead of time (and :data:`HOST_BUILT`'s data) into the
+    guest's compile cache folder, the same digest (sources, packages, ABI); False when the host
+    has built none (or it is the one it would replace)."""
+    host = _compile_cache_folder(cwd, host_env)
+    guest = _compile_cache_folder(cwd, guest_env)
+    if host is None or guest is None or host == guest or not (host / "aot").is_dir():
+        return False
+    guest.mkdir(parents=True, exist_ok=True)
+    for pattern in HOST_BUILT:
+        for item in host.glob(pattern):
+            if item.is_dir():
+                shutil.copytree(item, guest / item.name, dirs_exist_ok=True)
+            else:
+                shutil.copy2(item, guest / item.name)
+    return True
 
 
 def guest_env(extra: Sequence[str], numba: dict[str, str]) -> dict[str, str]:
