@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from rtforce.core.config import gains_problem
 from rtforce.core.errors import UsageError
+from rtforce.core.files import replace_atomically
 from rtforce.stability.verdicts import INTERVAL_VERDICT_KEYS
 
 __all__ = ["FORMAT", "VERSION", "GainMemory", "MemoryEntry", "load_memory", "save_memory"]
@@ -179,19 +178,10 @@ def load_memory(path: str | Path) -> GainMemory:
 
 
 def save_memory(memory: GainMemory, path: str | Path) -> None:
-    """Write ``memory`` atomically: a temporary file in the same folder, then renamed over ``path``."""
+    """Write ``memory`` atomically and durably (:func:`rtforce.core.files.replace_atomically`)."""
     path = Path(path)
     text = json.dumps(memory.to_json(), indent=2, allow_nan=False) + "\n"
     try:
-        fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        replace_atomically(path, text, durable=True)
     except OSError as err:
-        raise UsageError(f"gain memory {path}: cannot write: {err.strerror}") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    except OSError as err:
-        Path(temporary).unlink(missing_ok=True)
         raise UsageError(f"gain memory {path}: cannot write: {err.strerror}") from None

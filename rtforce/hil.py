@@ -38,10 +38,11 @@ from bus.transport import log_channel_name, parse_bus_spec, resolve_auto
 from rtforce.controller_process import controller_main
 from rtforce.core.config import Config, render_config
 from rtforce.core.errors import UsageError
+from rtforce.core.files import replace_atomically
 from rtforce.metrics import metrics_to_json, tracking_metrics_of
 from rtforce.plant_process import start_plant_process, stop_plant_process, tell_profile_clock
 from rtforce.protocol import ControllerReport, SegmentResult
-from rtforce.run_record import FlushingLog, PartialReport, TraceStream, samples_from_traces, write_atomic
+from rtforce.run_record import FlushingLog, PartialReport, TraceStream, samples_from_traces
 from rtforce.supervisor import ControllerGone, OnlineTuneResult, Supervisor
 
 __all__ = ["HilOptions", "run_hil"]
@@ -263,7 +264,7 @@ def run_hil(config: Config, options: HilOptions, *, screen: Any = None, progress
     report_dir = Path(options.report_dir)
     prepare_report_dir(report_dir)
     config_file = report_dir / "config.toml"
-    write_atomic(config_file, render_config(config, "effective configuration of this run"))
+    replace_atomically(config_file, render_config(config, "effective configuration of this run"))
     gains = options.gains or config.gains.initial
     tune: OnlineTuneResult | None = None
     controller_report: ControllerReport | None = None
@@ -548,7 +549,7 @@ def _write_outputs(
             report["injected"]["plant"] = report["plant"].get("injected", {})
     if note := host_stall(report, config):
         report["host_stall"] = note
-    write_atomic(report_dir / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+    replace_atomically(report_dir / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     if segments and plot:
         _plot(report_dir / "force.png", segments, config, report)
 

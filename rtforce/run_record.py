@@ -8,7 +8,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -18,6 +17,7 @@ from typing import Any
 import can
 import numpy as np
 
+from rtforce.core.files import replace_atomically
 from rtforce.laws import MODE_NAMES
 from rtforce.protocol import SegmentResult
 
@@ -28,7 +28,6 @@ __all__ = [
     "PartialReport",
     "TraceStream",
     "samples_from_traces",
-    "write_atomic",
 ]
 
 FLUSH_S = 0.5  # s: the longest a row or a frame waits in a buffer before it reaches the file
@@ -47,13 +46,6 @@ TRACE_COLUMNS = (
     "fresh",
 )
 _TRACE_VALUES = ("reference", "force", "position", "command", "k_estimate", "k_estimate_std")
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Readers never see a half-written file: write a sibling, then rename it over ``path``."""
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text, encoding="utf-8")
-    os.replace(partial, path)
 
 
 class TraceStream:
@@ -172,4 +164,4 @@ class PartialReport:
 
     def _write(self) -> None:
         report = {"partial": True, **self._known(), "written_unix_s": time.time()}
-        write_atomic(self._path, json.dumps(report, indent=2, allow_nan=False, default=str) + "\n")
+        replace_atomically(self._path, json.dumps(report, indent=2, allow_nan=False, default=str) + "\n")

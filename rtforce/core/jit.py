@@ -25,7 +25,6 @@ a signature the module lacks. :func:`cache_state` answers without it.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import importlib.util
@@ -37,6 +36,8 @@ import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+from rtforce.core.files import replace_atomically
 
 __all__ = [
     "AOT_ENV",
@@ -219,17 +220,14 @@ def data_folder(name: str) -> Path | None:
 
 
 def write_atomically(path: Path, text: str) -> None:
-    """Write a data file under a temporary name and rename it into place (processes that write at
-    once never leave a torn file); a failure leaves no file and raises nothing: the data is then
-    made again by whoever reads it next."""
-    temporary = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    """Write a data file of the cache (:func:`rtforce.core.files.replace_atomically`), its folder
+    made if needed; a failure leaves no file and raises nothing: the data is then made again by
+    whoever reads it next."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        temporary.write_text(text, encoding="utf-8")
-        os.replace(temporary, path)
+        replace_atomically(path, text)
     except OSError:
-        with contextlib.suppress(OSError):
-            temporary.unlink(missing_ok=True)
+        pass
 
 
 def cache_state() -> str:

@@ -48,7 +48,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, fields, replace
@@ -58,6 +57,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rtforce.core.config import Config
+from rtforce.core.files import replace_atomically
 from rtforce.core.jit import data_folder, sources_digest
 from rtforce.stability.model import N_STATES
 from rtforce.stability.verdicts import REVERIFIED_SOURCE, STORED_REJECTION_SOURCE
@@ -207,14 +207,7 @@ class CertificateStore:
         try:
             text = json.dumps(entry)  # floats by repr: read back bit for bit
             self.folder.mkdir(parents=True, exist_ok=True)
-            handle, temporary = tempfile.mkstemp(dir=self.folder, prefix=".tmp-", suffix=".json")
-            try:
-                with os.fdopen(handle, "w") as file:
-                    file.write(text)
-                os.replace(temporary, self.path(key))
-            except BaseException:
-                Path(temporary).unlink(missing_ok=True)
-                raise
+            replace_atomically(self.path(key), text)
         except (OSError, TypeError, ValueError):
             return
         self._prune()
