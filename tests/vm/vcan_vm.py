@@ -79,6 +79,10 @@ NINEP = "trans=virtio,version=9p2000.L,msize=512000"
 XZ_MAGIC = b"\xfd7zXZ\x00"
 GZIP_MAGIC = b"\x1f\x8b\x08"
 RC_TIMEOUT = 124
+# A boot reaches the guest's command in 5-40 s here, 140 s when starved beside the CI tiers; once a
+# systemd guest had not reached it after 12 minutes, its emulated CPUs busy: killed and booted again.
+BOOT_TIMEOUT_S = 300.0
+BOOT_ATTEMPTS = 2
 RC_VM_BROKEN = 125
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -633,31 +637,50 @@ def run_vm(kdir: Path, initramfs: Path, args: argparse.Namespace) -> int:
         write_job(out, args, prepare_guest_numba(args.cache, args.cwd))
         if args.init == "systemd":
             write_systemd_overlay(out, kdir, args.vcan)
-        tail = Tail(out)
-        tail.start()
-        t0 = time.monotonic()
-        qemu = subprocess.Popen(qemu_argv(kdir, initramfs, out, args), stdin=subprocess.DEVNULL)
-        try:
-            qemu_rc = qemu.wait(timeout=args.timeout)
-        except subprocess.TimeoutExpired:
-            qemu.kill()
-            qemu.wait()
-            qemu_rc = None
-        finally:
-            tail.done.set()
-            tail.join()
-        t1 = time.monotonic()
-        boot = f"{tail.started_at - t0:.1f} s" if tail.started_at else "never"
-        log(f"VM ran {t1 - t0:.1f} s (boot to command: {boot}, qemu rc {qemu_rc})")
+        for attempt in range(1, BOOT_ATTEMPTS + 1):
+            qemu_rc, booted = boot(kdir, initramfs, out, args)
+            if booted or attempt == BOOT_ATTEMPTS:
+                break
+            log(f"the guest did not reach its command within {args.boot_timeout:g} s (a hung boot, "
+                f"its console below): booting again, attempt {attempt + 1} of {BOOT_ATTEMPTS}")  # fmt: skip
+            show_console(out)
         if args.console:
             shutil.copyfile(out / "console.log", args.console)
         return vm_result(out, qemu_rc, args.timeout)
 
 
+def boot(kdir: Path, initramfs: Path, out: Path, args: argparse.Namespace) -> tuple[int | None, bool]:
+    """One run of the VM: (qemu's exit code, None if it was killed; whether the guest reached its
+    command). A guest that has not reached it within ``--boot-timeout`` is killed."""
+    (out / "console.log").unlink(missing_ok=True)
+    tail = Tail(out)
+    tail.start()
+    t0 = time.monotonic()
+    qemu = subprocess.Popen(qemu_argv(kdir, initramfs, out, args), stdin=subprocess.DEVNULL)
+    qemu_rc: int | None = None
+    try:
+        while qemu_rc is None:
+            elapsed = time.monotonic() - t0
+            if elapsed >= args.timeout or (not tail.started_at and elapsed >= args.boot_timeout):
+                qemu.kill()
+                qemu.wait()
+                break
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                qemu_rc = qemu.wait(timeout=1.0)
+    finally:
+        tail.done.set()
+        tail.join()
+    t1 = time.monotonic()
+    boot = f"{tail.started_at - t0:.1f} s" if tail.started_at else "never"
+    log(f"VM ran {t1 - t0:.1f} s (boot to command: {boot}, qemu rc {qemu_rc})")
+    return qemu_rc, bool(tail.started_at)
+
+
 def vm_result(out: Path, qemu_rc: int | None, timeout: float) -> int:
     rc_file = out / "rc"
     if qemu_rc is None:
-        log(f"timed out after {timeout:g} s; console:")
+        when = f"after {timeout:g} s" if (out / "started").exists() else "before its command started"
+        log(f"timed out {when}; console:")
         show_console(out)
         return RC_TIMEOUT
     if rc_file.exists() and rc_file.read_text().strip().isdigit():
@@ -679,6 +702,8 @@ def show_console(out: Path) -> None:
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0])
     p.add_argument("--timeout", type=float, default=900, help="seconds for the whole VM run")
+    p.add_argument("--boot-timeout", type=float, default=BOOT_TIMEOUT_S,
+                   help="seconds for the guest to reach its command, else it boots again")  # fmt: skip
     p.add_argument("--cwd", type=Path, default=Path.cwd(), help="working dir of CMD (host path)")
     p.add_argument(
         "--share",
