@@ -25,6 +25,7 @@ a signature the module lacks. :func:`cache_state` answers without it.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import importlib.util
@@ -120,8 +121,7 @@ def ahead_of_time_folder() -> Path | None:
     """Where ``rtforce compile`` puts the module compiled ahead of time (None: cache off)."""
     from rtforce.core.aot import FOLDER
 
-    folder = _cache_location()
-    return None if folder is None else folder / FOLDER
+    return data_folder(FOLDER)
 
 
 @functools.cache
@@ -223,11 +223,9 @@ def write_atomically(path: Path, text: str) -> None:
     """Write a data file of the cache (:func:`rtforce.core.files.replace_atomically`), its folder
     made if needed; a failure leaves no file and raises nothing: the data is then made again by
     whoever reads it next."""
-    try:
+    with contextlib.suppress(OSError):
         path.parent.mkdir(parents=True, exist_ok=True)
         replace_atomically(path, text)
-    except OSError:
-        pass
 
 
 def cache_state() -> str:
