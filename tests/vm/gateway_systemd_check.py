@@ -52,6 +52,7 @@ CHANNEL = "vcan0"
 RATE_HZ = 100.0
 GAINS = "0.01,0.1,50"  # the committed 100 Hz certificate's gains (tests/data/gateway_gains_100hz.json)
 RUN_S = 3.0
+PROP_ATTEMPTS = 5  # systemctl show, when its call to systemd fails
 VM_STOP_TIMEOUT_S = 180  # the unit's 30 s is a deployment's; the emulated guest is starved at times
 START_TIMEOUT_S = 900.0  # Python and the gate re-check (cvxpy), emulated
 ETC = Path("/etc/rtforce")
@@ -86,7 +87,17 @@ def run(*argv: str) -> str:
 
 
 def prop(name: str) -> str:
-    return run("systemctl", "show", "-p", name, "--value", UNIT).strip()
+    """A property of the unit, "" if systemctl cannot tell. Under the emulated CPU systemctl's call
+    to systemd can time out ("Failed to get properties: Connection timed out", exit 1): it is asked
+    again, and its error is never taken for the value (a CI run once waited 15 minutes for a MainPID
+    named by that message)."""
+    for _ in range(PROP_ATTEMPTS):
+        argv = ["systemctl", "show", "-p", name, "--value", UNIT]
+        done = subprocess.run(argv, capture_output=True, text=True)
+        if done.returncode == 0:
+            return done.stdout.strip()
+        time.sleep(1.0)
+    return ""
 
 
 def wait_for(condition: Callable[[], bool], timeout: float, every: float = 0.5) -> bool:
