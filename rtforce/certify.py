@@ -287,5 +287,18 @@ def recheck(config: Config, gains: tuple[float, float, float]) -> dict[str, Any]
     in milliseconds)."""
     from rtforce.stability.screen import CertifiedGate
 
-    verdict = CertifiedGate(config).certify(gains)
+    return _recheck_json(CertifiedGate(config).certify(gains))
+
+
+def recheck_stored(config: Config, gains: tuple[float, float, float]) -> dict[str, Any] | None:
+    """:func:`recheck`'s verdict when the certificate store holds an accepted one for ``gains``
+    whose matrices prove it again; None when only a solve can decide. Never imports cvxpy, so the
+    gateway runs it in its own process and starts a one-shot process only to solve."""
+    from rtforce.stability.screen import CertifiedGate
+
+    verdict = CertifiedGate(config).stored_verdict(gains)
+    return None if verdict is None else _recheck_json(verdict)
+
+
+def _recheck_json(verdict: Any) -> dict[str, Any]:
     return {**verdict.to_json(), "certificate_source": verdict.certificate_source}

@@ -362,3 +362,20 @@ def test_the_gateways_recheck_solves_once_then_proves_the_stored_certificate(tmp
     path = _only_entry(tmp_path / "store")
     _edit(path, lambda e: e["verdict"].update(gamma=1.0))  # a better gamma claimed: solved again
     assert recheck(Config(), ACCEPTED)["certificate_source"] == SOLVED_SOURCE
+
+
+def test_the_gateways_in_process_recheck_proves_only_stored_accepted_matrices(tmp_path, monkeypatch):
+    """recheck_stored answers only from the store (what the gateway runs in its own process): None
+    before a solve, after an edit that breaks the matrices, and for a stored rejection."""
+    from rtforce.certify import recheck, recheck_stored
+
+    monkeypatch.setenv(STORE_VARIABLE, str(tmp_path / "store"))
+    assert recheck_stored(Config(), ACCEPTED) is None  # nothing stored: a solve must decide
+    solved = recheck(Config(), ACCEPTED)
+    stored = recheck_stored(Config(), ACCEPTED)
+    assert stored is not None and stored["certificate_source"] == REVERIFIED_SOURCE
+    assert _without_timings(stored) == {**_without_timings(solved), "certificate_source": REVERIFIED_SOURCE}
+    _edit(_only_entry(tmp_path / "store"), lambda e: _scale_matrix(e, "p", -1.0))  # P no longer positive
+    assert recheck_stored(Config(), ACCEPTED) is None
+    recheck(Config(), REFUSED)
+    assert recheck_stored(Config(), REFUSED) is None  # a stored rejection: the one-shot solve decides

@@ -43,7 +43,7 @@ import can
 from bus.errors import BusError
 from bus.transport import BusSpec, open_listener, parse_bus_spec
 from rtforce import __version__
-from rtforce.certify import CertifiedGains, load_certified, recheck
+from rtforce.certify import CertifiedGains, load_certified, recheck, recheck_stored
 from rtforce.core.bus_auth import authenticated, node_codec, require_authentication
 from rtforce.core.config import Config
 from rtforce.core.errors import UsageError
@@ -212,9 +212,12 @@ class Gateway:
         )
 
     def _gate_check(self) -> None:
-        """The stability gate re-run on the gains, in a one-shot process (cvxpy never stays here):
-        solved, or the certificate store's matrices for them proved again (:func:`recheck`)."""
-        verdict = _in_fresh_process(recheck, self.config, self.cert.gains)
+        """The stability gate re-run on the gains: the certificate store's matrices for them proved
+        again here (:func:`recheck_stored`; no cvxpy, no second interpreter: a restart re-checks in
+        milliseconds), or, when none prove them, solved in a one-shot process (:func:`recheck`), so
+        that cvxpy never stays in the service."""
+        gains = self.cert.gains
+        verdict = recheck_stored(self.config, gains) or _in_fresh_process(recheck, self.config, gains)
         if not verdict["accepted"]:
             raise UsageError(
                 f"gains {self.paths.gains_file}: the stability gate rejects them now: {verdict['reason']}"

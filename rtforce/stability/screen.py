@@ -210,6 +210,20 @@ class CertifiedGate:
             self._verdicts[key] = self._certify(key[:3])
         return self._verdicts[key]
 
+    def stored_verdict(self, gains: tuple[float, float, float]) -> Verdict | None:
+        """The accepted point verdict the store holds for ``gains``, its matrices proved again in
+        float64; None when a solve must decide (nothing stored, a stored rejection, matrices that
+        no longer prove it). Never solves, so never imports cvxpy."""
+        context = self.context
+        if context is None:
+            return None
+        exact = (float(gains[0]), float(gains[1]), float(gains[2]))
+        entry = self.store.read(point_key(context, exact, self.stiffnesses))
+        verdict = None if entry is None else stored_point(entry, self.gate, exact)
+        if verdict is None or not verdict.accepted:
+            return None
+        return self._count(verdict)
+
     def certify_interval(
         self, gains: tuple[float, float, float], k_lo: float, k_hi: float
     ) -> IntervalVerdict:
