@@ -24,7 +24,13 @@ lockstep_timeout = 30.0  # generous: the CI VM emulates its CPU
 """
 
 
-def rtforce(*args: str, timeout: float = 240, env: dict | None = None) -> subprocess.CompletedProcess:
+def rtforce(
+    *args: str, timeout: float = 240, env: dict | None = None, plot: bool = False
+) -> subprocess.CompletedProcess:
+    """``python -m rtforce.cli.main ARGS``. A ``hil`` run gets ``--no-plot`` unless ``plot``: its
+    force.png costs about 1 s of matplotlib per run, and the tests that look at it ask for it."""
+    if args[:1] == ("hil",) and not plot and "--no-plot" not in args:
+        args = (*args, "--no-plot")
     return subprocess.run(
         [sys.executable, "-m", "rtforce.cli.main", *args],
         capture_output=True,

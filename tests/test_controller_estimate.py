@@ -133,7 +133,7 @@ def test_a_lockstep_runs_bus_log_decodes_to_estimates_near_the_true_spring(tmp_p
     config_file.write_text(WIRE_TOML + "[plant]\nk_env = 2500.0\n[model]\nk_env = 1000.0\n")
     out = tmp_path / "run"
     result = rtforce("hil", "--mode", "lockstep", "--duration", "1", "--config", str(config_file),
-                     "--report", str(out), timeout=600)  # fmt: skip
+                     "--report", str(out), timeout=600, plot=True)  # fmt: skip
     assert result.returncode == 0, result.stderr
     lines = [line for line in cantools_decode(out / "bus.log").splitlines() if "ControllerEstimate(" in line]
     assert len(lines) >= 10  # 1 s at 10 Hz

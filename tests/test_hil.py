@@ -60,7 +60,7 @@ def test_lockstep_matches_the_simulator_sample_by_sample(bus, tmp_path):
     with candump_capture(tmp_path / "candump.log") if on_socketcan else contextlib.nullcontext() as capture:
         result = rtforce("hil", "--bus", bus, "--mode", "lockstep", "--gains", PAPER,
                          "--duration", str(seconds), "--report", str(out), "--config", str(config_file),
-                         *no_plot, timeout=900)  # fmt: skip
+                         *no_plot, timeout=900, plot=not no_plot)  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert (out / "force.png").exists() != bool(no_plot)
     if on_socketcan:  # the same run, as can-utils saw it on the wire, decodes with the DBC alone
