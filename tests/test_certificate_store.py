@@ -152,8 +152,6 @@ def test_the_default_store_is_in_the_compile_cache_folder(tmp_path, monkeypatch)
         pytest.param(lambda e: _set_matrix(e, "p", np.eye(7)), id="P = I"),
         pytest.param(lambda e: _scale_matrix(e, "p", 0.4 / _smallest_eigenvalue(e, "p")), id="P below I/2"),
         pytest.param(lambda e: _perturb_matrix(e, "p", 1e-2), id="P perturbed"),
-        pytest.param(lambda e: _scale_matrix(e, "q", 0.5), id="Q scaled: another bound"),
-        pytest.param(lambda e: e["verdict"].update(gamma=1.0), id="a better gamma claimed"),
         pytest.param(lambda e: e.update(matrices=[]), id="no matrices"),
         pytest.param(lambda e: e["matrices"][0].update(p=[[1.0]]), id="P of the wrong shape"),
         pytest.param(lambda e: e["verdict"].pop("reason"), id="a field missing"),
@@ -173,6 +171,29 @@ def test_a_tampered_certificate_is_not_accepted_but_solved_again(store, tamper):
     assert json.loads(path.read_text())["matrices"] == json.loads(original)["matrices"]  # rewritten
     again = CertifiedGate(config, store=store)
     assert again.certify(ACCEPTED).certificate_source == REVERIFIED_SOURCE and again.solved == 0
+
+
+def test_a_stored_verdict_counts_for_the_bound_its_matrices_prove_not_for_the_stored_number(store):
+    """A claimed gamma is only a claim: an entry that claims a better bound (1.0) is re-verified
+    with the one its matrices prove, the solved one; a Q halved still proves a bound, a looser one,
+    and that bound is the verdict's (a matrix that proves the LMIs is a proof, whoever changed it).
+    So another machine's check of the same matrices counts for what it proves there."""
+    config = Config()
+    solved = CertifiedGate(config, store=store).certify(ACCEPTED)
+    path = _only_entry(store.folder)
+    original = path.read_text()
+    _edit(path, lambda e: e["verdict"].update(gamma=1.0))
+    gate = CertifiedGate(config, store=store)
+    claimed = gate.certify(ACCEPTED)
+    assert (claimed.certificate_source, gate.solved) == (REVERIFIED_SOURCE, 0)
+    assert _without_timings(claimed.to_json()) == _without_timings(solved.to_json())
+    path.write_text(original)
+    _edit(path, lambda e: _scale_matrix(e, "q", 0.5))
+    gate = CertifiedGate(config, store=store)
+    halved = gate.certify(ACCEPTED)
+    assert (halved.certificate_source, gate.solved, halved.accepted) == (REVERIFIED_SOURCE, 0, True)
+    assert halved.gamma > solved.gamma  # the bound Q/2 proves, not the stored one
+    assert halved.modulus_margin == pytest.approx(1.0 / halved.gamma)
 
 
 def test_a_tampered_interval_piece_is_not_accepted_but_solved_again(store):
@@ -360,7 +381,10 @@ def test_the_gateways_recheck_solves_once_then_proves_the_stored_certificate(tmp
     assert _without_timings(first) == {**_without_timings(second), "certificate_source": SOLVED_SOURCE}
     assert first["accepted"] and first["gamma"] == second["gamma"]
     path = _only_entry(tmp_path / "store")
-    _edit(path, lambda e: e["verdict"].update(gamma=1.0))  # a better gamma claimed: solved again
+    _edit(path, lambda e: e["verdict"].update(gamma=1.0))  # a better gamma claimed: not believed
+    claimed = recheck(Config(), ACCEPTED)
+    assert (claimed["certificate_source"], claimed["gamma"]) == (REVERIFIED_SOURCE, first["gamma"])
+    _edit(path, lambda e: _scale_matrix(e, "p", -1.0))  # P no longer positive: solved again
     assert recheck(Config(), ACCEPTED)["certificate_source"] == SOLVED_SOURCE
 
 

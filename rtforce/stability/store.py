@@ -290,8 +290,11 @@ def interval_matrices(pieces: Sequence[tuple[float, float, Any]]) -> list[dict]:
 
 def stored_point(entry: dict, gate: StabilityGate, gains: tuple[float, float, float]) -> Verdict | None:
     """The verdict an ``entry`` read for ``gains`` stands for: a stored rejection as it is, an
-    accepted verdict only if its matrices prove it again (:meth:`StabilityGate.recheck`) and the
-    verdict so rebuilt is the one stored; None otherwise (solve)."""
+    accepted verdict only if its matrices prove it again (:meth:`StabilityGate.recheck`) for the
+    stored reason, solver, stiffness and rate, at the stored spectral radius; None otherwise
+    (solve). Its bound is the one the matrices prove here, never the stored number: another
+    machine's float64 check of a Q near the repair threshold can prove another gamma from the same
+    matrices (docs/stability.md), and a claimed gamma is only a claim."""
     from rtforce.stability.gate import Verdict
 
     stored = _verdict_from(Verdict, entry.get("verdict"))
@@ -314,7 +317,6 @@ def stored_point(entry: dict, gate: StabilityGate, gains: tuple[float, float, fl
         and verdict.solver == stored.solver
         and verdict.k_env == stored.k_env
         and verdict.rho == stored.rho
-        and _close(verdict.gamma, stored.gamma)
         and _close(verdict.spectral_radius, stored.spectral_radius)
     ):
         return None
