@@ -25,7 +25,9 @@ VM-only departures from the shipped unit, in one drop-in: ``--allow-unsafe`` (th
 stalls longer than a deployment's trip thresholds allow: tests/test_gateway_service.py's
 VM_TOLERANT), ``TimeoutStopSec=`` VM_STOP_TIMEOUT_S instead of 30 s (a guest starved by the CI's
 slow tier once took longer than 30 s to act on the SIGTERM, and systemd killed it) and the
-guest's numpy/PYTHONPATH environment.
+guest's numpy/PYTHONPATH environment. As the compiled code, the certificate store of the unit's
+CacheDirectory comes from the host (``--prepare-host``, run there before the VM: the gate's solve
+for the check's gains), so each start proves stored matrices instead of importing cvxpy emulated.
 """
 
 from __future__ import annotations
@@ -140,7 +142,15 @@ def install() -> None:
     )
     ETC.mkdir(exist_ok=True)
     config = ETC / "gateway.toml"
-    config.write_text(
+    config.write_text(gateway_config_text())
+    _certify(config, GAINS, ETC / "gains.json", f"socketcan:{CHANNEL}")
+    install_compiled_code()
+    subprocess.run(["systemctl", "daemon-reload"], check=True)
+
+
+def gateway_config_text() -> str:
+    """/etc/rtforce/gateway.toml of the check."""
+    return (
         VM_TOLERANT.replace("[runtime]\n", "[runtime]\ncpus = [1]\npriority = 80\n").replace(
             "_periods = 100\n", f"_periods = {STALL_PERIODS}\n"
         )
@@ -148,16 +158,36 @@ def install() -> None:
         f'bus = "socketcan:{CHANNEL}"\nbitrate = 500000\nbus_wait = 30.0\ngains_file = "gains.json"\n'
         f'log_dir = "{LOGS}"\nstatus_file = "{STATUS}"\nstatus_interval = 0.2\nrequire_rt = true\n'
     )
-    _certify(config, GAINS, ETC / "gains.json", f"socketcan:{CHANNEL}")
-    install_compiled_code()
-    subprocess.run(["systemctl", "daemon-reload"], check=True)
+
+
+def prepare_host() -> int:
+    """On the host, before the VM: the gate's certificate for the check's gains and configuration,
+    solved into the host's certificate store, which reaches the unit's CacheDirectory with the
+    compiled code (tests/vm/vcan_vm.py's HOST_BUILT, :func:`install_compiled_code`). The service
+    proves those matrices again at each start (docs/stability.md, the certificate store); without
+    them its first start would import cvxpy under the emulated CPU to solve (66-165 s of a starved
+    guest). The solve in the one-shot process is tests/test_gateway_service.py's, natively."""
+    import tempfile
+
+    from rtforce.certify import recheck
+    from rtforce.core.config import load_config
+
+    with tempfile.TemporaryDirectory(prefix="rtforce-systemd-prep-") as folder:
+        config_file = Path(folder) / "gateway.toml"
+        config_file.write_text(gateway_config_text())
+        config = load_config(config_file)
+    verdict = recheck(config, tuple(float(g) for g in GAINS.split(",")))
+    said = "certified" if verdict["accepted"] else "REJECTED"
+    print(f"systemd check: host certificate store: gains {GAINS} {said} ({verdict['certificate_source']})")
+    return 0 if verdict["accepted"] else 1
 
 
 def install_compiled_code() -> None:
     """/var/cache/rtforce as docs/deployment.md's install step (``rtforce compile`` as user
-    rtforce) leaves it. Under the emulated CPU that build takes minutes, so the code comes from the
-    host, which built it for a generic x86-64 from the same sources and packages into the guest's
-    NUMBA_CACHE_DIR (tests/vm/vcan_vm.py): the same digest folder (rtforce/core/jit.py)."""
+    rtforce) leaves it, and the certificate store :func:`prepare_host` filled. Under the emulated
+    CPU that build takes minutes, so the code comes from the host, which built it for a generic
+    x86-64 from the same sources and packages into the guest's NUMBA_CACHE_DIR
+    (tests/vm/vcan_vm.py): the same digest folder (rtforce/core/jit.py)."""
     source = Path(os.environ.get("NUMBA_CACHE_DIR", "/nonexistent")) / "rtforce"
     if not source.is_dir():  # the service then compiles at its first start, slowly: check_start says so
         print(f"systemd check: no compiled code at {source} to install", flush=True)
@@ -407,4 +437,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(prepare_host() if sys.argv[1:] == ["--prepare-host"] else main())

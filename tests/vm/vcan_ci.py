@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import re
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -104,13 +105,16 @@ def verdict(rc: int, counts: Counts | None) -> str | None:
 
 def prepare_systemd_vm() -> subprocess.Popen:
     """The systemd VM's host set-up (its apt packages, kernel, initramfs: ``vcan_vm.py
-    --prepare-only``), started in the background while the vcan tests run (their VM's own
-    set-up first, so that the two never run apt-get at once); its output comes with
-    ``communicate()``."""
+    --prepare-only``; then its gateway's certificate in the host's store, which the VM takes with
+    the compiled code: ``gateway_systemd_check.py --prepare-host``), started in the background
+    while the vcan tests run (their VM's own set-up first, so that the two never run apt-get at
+    once); its output comes with ``communicate()``."""
     vm = [sys.executable, str(ROOT / "tests/vm/vcan_vm.py")]
     if not have_vcan():
         subprocess.run([*vm, "--prepare-only"], cwd=ROOT, check=False)
-    return subprocess.Popen([*vm, "--init", "systemd", "--prepare-only"], cwd=ROOT,
+    store = [sys.executable, str(ROOT / "tests/vm/gateway_systemd_check.py"), "--prepare-host"]
+    script = f"{shlex.join([*vm, '--init', 'systemd', '--prepare-only'])} && {shlex.join(store)}"
+    return subprocess.Popen(["sh", "-c", script], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
 
 

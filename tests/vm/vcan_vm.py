@@ -72,9 +72,11 @@ GUEST_NUMPY = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"
 # whatever the module lacks, compiles for a generic x86-64 CPU instead of its own.
 GUEST_NUMBA_CPU = "generic"
 WARM_UP_COMMANDS = (("compile",),)  # rtforce compile: every njit function of JITTED_MODULES
-# what the guest takes from the host's compile cache folder: the module, the stored data (not
-# numba's code, which is for the host's CPU, nor the certificate store, written while the tiers run)
-HOST_BUILT = ("aot", "discretizations", "dbc-facts-*.json")
+# what the guest takes from the host's compile cache folder: the module, the stored data and the
+# certificate store (each entry is proved again where it is read), not numba's code, which is for
+# the host's CPU
+HOST_BUILT = ("aot", "discretizations", "dbc-facts-*.json", "certificates")
+IN_PROGRESS = shutil.ignore_patterns(".*")  # the temporary files of a write (.NAME.tmp)
 NINEP = "trans=virtio,version=9p2000.L,msize=512000"
 XZ_MAGIC = b"\xfd7zXZ\x00"
 GZIP_MAGIC = b"\x1f\x8b\x08"
@@ -517,7 +519,7 @@ def copy_host_module(cwd: Path, host_env: dict[str, str], guest_env: dict[str, s
     for pattern in HOST_BUILT:
         for item in host.glob(pattern):
             if item.is_dir():
-                shutil.copytree(item, guest / item.name, dirs_exist_ok=True)
+                shutil.copytree(item, guest / item.name, dirs_exist_ok=True, ignore=IN_PROGRESS)
             else:
                 shutil.copy2(item, guest / item.name)
     return True
