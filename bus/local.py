@@ -18,7 +18,9 @@ receive buffer overflows.
 Every frame is stamped by the kernel when it is queued to the reader (``SO_TIMESTAMPNS``,
 as SocketCAN does), so its timestamp is its send time however late it is read. A node that
 only listens (a bus logger) can therefore read in batches (``batch_ms``): it is not woken by
-each frame, and the loop's nodes are not preempted by it twice a cycle.
+each frame, and the loop's nodes are not preempted by it twice a cycle. A node that takes
+turns with another (lockstep) can poll for the answer before it blocks (``spin_us``): the
+answer comes within tens of microseconds, and a blocked process's wake-up costs as much.
 
 Python::
 
@@ -81,6 +83,7 @@ _SO_TIMESTAMPNS: Final = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC: Final = struct.Struct("qq")  # struct timespec: seconds, nanoseconds
 _ANCILLARY: Final = socket.CMSG_SPACE(_TIMESPEC.size)
 _BATCH_MAX_MS: Final = 1000.0
+_SPIN_MAX_US: Final = 10_000.0
 _BATCH_MAX_FRAMES: Final = 4096  # read from one connection at a time, at most
 #: Bytes queued towards one peer (the kernel doubles it): about 2,700 frames, over a
 #: second of a 1 kHz loop, before a peer that does not read loses any.
@@ -240,6 +243,9 @@ class LocalBus(can.BusABC):
         sleeps up to this long before it looks again, instead of being woken by the next
         frame (0: woken by each frame, as a loop's node must be). Timestamps stay the
         frames' send times.
+    :param spin_us: a receive that finds no frame waiting polls for up to this long before it
+        blocks; for a node in lockstep, whose answer comes within tens of microseconds, where a
+        wake-up from a block costs as much (0: block at once).
     Other keyword arguments (``bitrate``, ``fd``, ...) are accepted and ignored: the bus
     has no bit timing and carries CAN FD frames as they are.
     """
@@ -250,11 +256,15 @@ class LocalBus(can.BusABC):
         can_filters: can.typechecking.CanFilters | None = None,
         receive_own_messages: bool = False,
         batch_ms: float = 0.0,
+        spin_us: float = 0.0,
         **kwargs: Any,
     ) -> None:
         if not 0.0 <= float(batch_ms) <= _BATCH_MAX_MS:
             raise can.CanInitializationError(f"batch_ms must be within 0-{_BATCH_MAX_MS:g}, got {batch_ms!r}")
+        if not 0.0 <= float(spin_us) <= _SPIN_MAX_US:
+            raise can.CanInitializationError(f"spin_us must be within 0-{_SPIN_MAX_US:g}, got {spin_us!r}")
         self._batch_s = float(batch_ms) / 1e3
+        self._spin_s = float(spin_us) / 1e6
         self._directory = local_channel_path(str(channel))
         check_private_directory(self._directory)
         self.channel = str(channel)
@@ -367,6 +377,11 @@ class LocalBus(can.BusABC):
     # --- frames ---------------------------------------------------------------------------
 
     @property
+    def spin_us(self) -> float:
+        """How long a receive polls before it blocks (us; 0: it blocks at once)."""
+        return self._spin_s * 1e6
+
+    @property
     def peer_count(self) -> int:
         """Nodes this one sends to now."""
         self._accept_pending()
@@ -410,6 +425,9 @@ class LocalBus(can.BusABC):
             msg = self._read_ready()
             if msg is not None:
                 return msg, False
+            if self._spin_s and timeout != 0.0 and (events := self._spin(deadline)):
+                self._ready = [fd for fd, _ in events]
+                continue
             if deadline is None:
                 events = self._epoll.poll(-1)
             elif not self._wait_readable(max(0.0, deadline - time.monotonic())):
@@ -417,6 +435,18 @@ class LocalBus(can.BusABC):
             else:
                 events = self._epoll.poll(0)
             self._ready = [fd for fd, _ in events]
+
+    def _spin(self, deadline: float | None) -> list[tuple[int, int]]:
+        """Poll for up to ``spin_us`` (not past ``deadline``) for a readable socket; its events.
+        It does not yield the CPU between polls: with a low-priority job busy on every CPU, a
+        yield handed the CPU to that job for its whole time slice (lockstep at 6,000 cycles/s,
+        round trip p99 3.6 ms, against 11,400/s and 56 us without: docs/local-bus.md)."""
+        end = time.monotonic() + self._spin_s
+        if deadline is not None:
+            end = min(end, deadline)
+        while not (events := self._epoll.poll(0)) and time.monotonic() < end:
+            pass
+        return events
 
     def _recv_batched(self, timeout: float | None) -> can.Message | None:
         """``batch_ms``: every frame waiting on every connection is read at once and handed out

@@ -207,6 +207,27 @@ def open_bus(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
         ) from exc
 
 
+#: How long a node in lockstep polls the local bus for its answer before it blocks (bus.local's
+#: ``spin_us``): the answer is the other node's work away (some tens of us), and a wake-up from a
+#: block added 30-40 us to each of the cycle's two hops on this 2-core VM (docs/local-bus.md).
+LOCKSTEP_SPIN_US: Final = 200.0
+
+
+def open_loop_bus(spec: str | BusSpec, mode: str) -> can.BusABC:
+    """:func:`open_bus` for one of the loop's two nodes (the controller, the plant emulator) in
+    ``mode`` (realtime or lockstep). In lockstep the two take turns, so on the local bus a
+    receive polls for up to :data:`LOCKSTEP_SPIN_US` before it blocks, where this process may
+    run on more than one CPU (on one, the poll would only delay the node it waits for); in real
+    time a node blocks at once (its loop spins before its deadlines instead: ``[runtime]
+    spin_us``)."""
+    bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
+    if bus_spec.interface == AUTO:
+        bus_spec = _auto_spec_without_hub()
+    if mode == "lockstep" and bus_spec.interface == LOCAL and len(os.sched_getaffinity(0)) > 1:
+        return open_bus(bus_spec, spin_us=LOCKSTEP_SPIN_US)
+    return open_bus(bus_spec)
+
+
 #: How long a listening node on the local bus lets frames gather before it reads them.
 LISTENER_BATCH_MS: Final = 20.0
 #: A SocketCAN listener's receive buffer: a CAN frame takes ~1 kB of it in the kernel, so the

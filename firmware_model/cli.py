@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     if args.report_json:
         check_output_file(args.report_json, "--report-json")
-    bus, codec = open_node_bus(args.bus, args.dbc, args.faults)
+    bus, codec = open_node_bus(args.bus, args.dbc, args.faults, args.mode)
     try:
         clock = sys.stdin.fileno() if args.profile_clock else None
         report = PlantNode(config, bus, mode=args.mode, codec=codec, profile_clock=clock).run()

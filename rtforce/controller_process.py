@@ -80,16 +80,16 @@ class _EarlySignals:
             node.request_stop(self.pending[0])
 
 
-def _open_bus(spec: str, dbc: str | None, faults: str | None) -> tuple[Any, Any]:
-    """The codec and the bus (with the fault injector around it when ``faults`` is a SPEC);
-    raises :class:`bus.errors.BusError`."""
+def _open_bus(spec: str, dbc: str | None, faults: str | None, mode: str) -> tuple[Any, Any]:
+    """The codec and the bus for ``mode`` (:func:`bus.transport.open_loop_bus`), with the fault
+    injector around it when ``faults`` is a SPEC; raises :class:`bus.errors.BusError`."""
     from bus.codec import FrameCodec
     from bus.faults import FaultyBus, parse_fault_spec
-    from bus.transport import open_bus
+    from bus.transport import open_loop_bus
 
     codec = FrameCodec(dbc) if dbc else FrameCodec()
     injected = parse_fault_spec(faults) if faults else None
-    bus = open_bus(spec)
+    bus = open_loop_bus(spec, mode)
     return (FaultyBus(bus, injected, codec=codec) if injected is not None else bus), codec
 
 
@@ -173,7 +173,7 @@ def controller_main(
     from rtforce.protocol import ControllerReport, Ready, Refused
 
     try:
-        bus, codec = _open_bus(spec, dbc, faults)
+        bus, codec = _open_bus(spec, dbc, faults, mode)
     except BusError as err:
         if link is None:
             raise UsageError(str(err)) from err

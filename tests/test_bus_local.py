@@ -23,7 +23,7 @@ import pytest
 
 from bus.errors import BusUnavailableError
 from bus.local import SOCKET_SUFFIX, LocalBus, PrivateBus, check_private_directory, local_channel_path
-from bus.transport import open_bus, parse_bus_spec
+from bus.transport import LOCKSTEP_SPIN_US, open_bus, open_loop_bus, parse_bus_spec
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RECV_TIMEOUT_S = 3.0
@@ -520,3 +520,79 @@ def test_a_batching_listener_hands_out_two_senders_frames_in_bus_order(run_dir: 
     finally:
         for node in (*senders, listener):
             node.shutdown()
+
+
+# --- lockstep: a receive that polls before it blocks ------------------------------------------
+
+
+@pytest.mark.parametrize("spin_us", [-1, 20_000, float("nan")])
+def test_a_spin_outside_0_to_10_ms_is_refused(run_dir: Path, spin_us: float) -> None:
+    with pytest.raises(can.CanInitializationError, match="spin_us"):
+        LocalBus(str(run_dir), spin_us=spin_us)
+
+
+def test_a_spinning_receive_returns_a_frame_sent_while_it_polls(run_dir: Path) -> None:
+    sender, spinner = LocalBus(str(run_dir)), LocalBus(str(run_dir), spin_us=10_000)
+    try:
+        assert sender.peer_count == 1
+        timer = threading.Timer(0.002, sender.send, (frame(data=b"\x07"),))
+        timer.start()
+        msg = spinner.recv(RECV_TIMEOUT_S)
+        timer.join()
+        assert msg is not None and bytes(msg.data) == b"\x07"
+    finally:
+        sender.shutdown()
+        spinner.shutdown()
+
+
+def test_a_spin_never_outlasts_the_receive_timeout(run_dir: Path) -> None:
+    """recv(0) does not poll at all, and a spin longer than the timeout stops at the timeout."""
+    spinner = LocalBus(str(run_dir), spin_us=10_000)
+    try:
+        for timeout, bound in ((0.0, 0.002), (0.001, 0.009)):
+            times = []
+            for _ in range(5):
+                start = time.monotonic()
+                assert spinner.recv(timeout) is None
+                times.append(time.monotonic() - start)
+            assert min(times) < bound, (timeout, times)  # the best of 5: a stall is not the spin's
+    finally:
+        spinner.shutdown()
+
+
+def test_a_node_that_joins_during_a_spin_is_accepted_and_heard(run_dir: Path) -> None:
+    spinner = LocalBus(str(run_dir), spin_us=10_000)
+    late: list[LocalBus] = []
+
+    def join_and_send() -> None:
+        late.append(LocalBus(str(run_dir)))
+        late[0].send(frame(data=b"\x09"))
+
+    try:
+        timer = threading.Timer(0.001, join_and_send)
+        timer.start()
+        msg = spinner.recv(RECV_TIMEOUT_S)
+        timer.join()
+        assert msg is not None and bytes(msg.data) == b"\x09" and spinner.peer_count == 1
+    finally:
+        for node in (spinner, *late):
+            node.shutdown()
+
+
+@pytest.mark.parametrize(
+    ("mode", "cpus", "spin_us"),
+    [("lockstep", {0, 1}, LOCKSTEP_SPIN_US), ("realtime", {0, 1}, 0.0), ("lockstep", {1}, 0.0)],
+)
+def test_a_loop_node_polls_in_lockstep_on_more_than_one_cpu_only(
+    run_dir: Path, monkeypatch: pytest.MonkeyPatch, mode: str, cpus: set[int], spin_us: float
+) -> None:
+    """On one CPU the poll would only hold off the node it waits for."""
+    import bus.transport
+
+    monkeypatch.setattr(bus.transport.os, "sched_getaffinity", lambda _pid: cpus)
+    node = open_loop_bus(f"local:{run_dir}", mode)
+    try:
+        assert isinstance(node, LocalBus) and node.spin_us == pytest.approx(spin_us)
+    finally:
+        node.shutdown()
+    assert LOCKSTEP_SPIN_US > 0.0

@@ -71,19 +71,19 @@ def write_json(path: str, payload: dict[str, Any]) -> None:
         raise UsageError(f"cannot write {path}: {err.strerror}") from None
 
 
-def open_node_bus(spec: str, dbc: str | None, faults: str | None) -> tuple[Any, Any]:
+def open_node_bus(spec: str, dbc: str | None, faults: str | None, mode: str = "realtime") -> tuple[Any, Any]:
     """A node's bus and codec, as ``rtforce control`` and ``python -m firmware_model`` open them:
-    the DBC (default: the project's), the transport, and around it the fault injector when a SPEC
-    is given."""
+    the DBC (default: the project's), the transport for ``mode`` (:func:`bus.transport.open_loop_bus`),
+    and around it the fault injector when a SPEC is given."""
     from bus.codec import FrameCodec
     from bus.errors import BusError
     from bus.faults import FaultyBus, parse_fault_spec
-    from bus.transport import open_bus
+    from bus.transport import open_loop_bus
 
     try:
         codec = FrameCodec(dbc) if dbc else FrameCodec()
         injected = parse_fault_spec(faults) if faults else None
-        bus = open_bus(spec)
+        bus = open_loop_bus(spec, mode)
     except BusError as err:
         raise UsageError(str(err)) from err
     return (FaultyBus(bus, injected, codec=codec) if injected is not None else bus), codec
