@@ -80,19 +80,6 @@ class _EarlySignals:
             node.request_stop(self.pending[0])
 
 
-def _open_bus(spec: str, dbc: str | None, faults: str | None, mode: str) -> tuple[Any, Any]:
-    """The codec and the bus for ``mode`` (:func:`bus.transport.open_loop_bus`), with the fault
-    injector around it when ``faults`` is a SPEC; raises :class:`bus.errors.BusError`."""
-    from bus.codec import FrameCodec
-    from bus.faults import FaultyBus, parse_fault_spec
-    from bus.transport import open_loop_bus
-
-    codec = FrameCodec(dbc) if dbc else FrameCodec()
-    injected = parse_fault_spec(faults) if faults else None
-    bus = open_loop_bus(spec, mode)
-    return (FaultyBus(bus, injected, codec=codec) if injected is not None else bus), codec
-
-
 def _probe_and_wait_for_go(config: Config, link: Any, gains: tuple[float, float, float], dbc: str | None,
                            signals: _EarlySignals) -> bool:  # fmt: skip
     """The gateway's handshake up to :class:`Go`; False when the process must not run."""
@@ -170,10 +157,11 @@ def controller_main(
         return None
     from bus.errors import BusError
     from rtforce.controller_node import ControllerNode
+    from rtforce.core.node_io import node_bus
     from rtforce.protocol import ControllerReport, Ready, Refused
 
     try:
-        bus, codec = _open_bus(spec, dbc, faults, mode)
+        bus, codec = node_bus(spec, dbc, faults, mode)
     except BusError as err:
         if link is None:
             raise UsageError(str(err)) from err

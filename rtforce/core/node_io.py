@@ -16,7 +16,14 @@ from typing import Any
 
 from rtforce.core.errors import UsageError
 
-__all__ = ["check_output_file", "check_output_folder", "node_payload", "open_node_bus", "write_json"]
+__all__ = [
+    "check_output_file",
+    "check_output_folder",
+    "node_bus",
+    "node_payload",
+    "open_node_bus",
+    "write_json",
+]
 
 
 def check_output_file(path: str | None, option: str, suffixes: tuple[str, ...] | None = None) -> None:
@@ -71,22 +78,29 @@ def write_json(path: str, payload: dict[str, Any]) -> None:
         raise UsageError(f"cannot write {path}: {err.strerror}") from None
 
 
-def open_node_bus(spec: str, dbc: str | None, faults: str | None, mode: str = "realtime") -> tuple[Any, Any]:
-    """A node's bus and codec, as ``rtforce control`` and ``python -m firmware_model`` open them:
-    the DBC (default: the project's), the transport for ``mode`` (:func:`bus.transport.open_loop_bus`),
-    and around it the fault injector when a SPEC is given."""
+def node_bus(spec: str, dbc: str | None, faults: str | None, mode: str = "realtime") -> tuple[Any, Any]:
+    """A node's bus and codec: the DBC (default: the project's), the transport for ``mode``
+    (:func:`bus.transport.open_loop_bus`), and around it the fault injector when ``faults`` is a
+    SPEC; raises :class:`bus.errors.BusError`."""
     from bus.codec import FrameCodec
-    from bus.errors import BusError
     from bus.faults import FaultyBus, parse_fault_spec
     from bus.transport import open_loop_bus
 
+    codec = FrameCodec(dbc) if dbc else FrameCodec()
+    injected = parse_fault_spec(faults) if faults else None
+    bus = open_loop_bus(spec, mode)
+    return (FaultyBus(bus, injected, codec=codec) if injected is not None else bus), codec
+
+
+def open_node_bus(spec: str, dbc: str | None, faults: str | None, mode: str = "realtime") -> tuple[Any, Any]:
+    """:func:`node_bus`, as ``rtforce control`` and ``python -m firmware_model`` open it: a bus
+    that cannot be opened is a :class:`UsageError`."""
+    from bus.errors import BusError
+
     try:
-        codec = FrameCodec(dbc) if dbc else FrameCodec()
-        injected = parse_fault_spec(faults) if faults else None
-        bus = open_loop_bus(spec, mode)
+        return node_bus(spec, dbc, faults, mode)
     except BusError as err:
         raise UsageError(str(err)) from err
-    return (FaultyBus(bus, injected, codec=codec) if injected is not None else bus), codec
 
 
 def node_payload(report: Any, bus: Any) -> dict[str, Any]:
