@@ -220,9 +220,7 @@ def open_loop_bus(spec: str | BusSpec, mode: str) -> can.BusABC:
     run on more than one CPU (on one, the poll would only delay the node it waits for); in real
     time a node blocks at once (its loop spins before its deadlines instead: ``[runtime]
     spin_us``)."""
-    bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
-    if bus_spec.interface == AUTO:
-        bus_spec = _auto_spec_without_hub()
+    bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)  # auto is never local
     if mode == "lockstep" and bus_spec.interface == LOCAL and len(os.sched_getaffinity(0)) > 1:
         return open_bus(bus_spec, spin_us=LOCKSTEP_SPIN_US)
     return open_bus(bus_spec)
