@@ -214,12 +214,7 @@ class CertifiedGate:
         """The accepted point verdict the store holds for ``gains``, its matrices proved again in
         float64; None when a solve must decide (nothing stored, a stored rejection, matrices that
         no longer prove it). Never solves, so never imports cvxpy."""
-        context = self.context
-        if context is None:
-            return None
-        exact = (float(gains[0]), float(gains[1]), float(gains[2]))
-        entry = self.store.read(point_key(context, exact, self.stiffnesses))
-        verdict = None if entry is None else stored_point(entry, self.gate, exact)
+        verdict = self._read_stored((float(gains[0]), float(gains[1]), float(gains[2])))
         if verdict is None or not verdict.accepted:
             return None
         return self._count(verdict)
@@ -233,17 +228,22 @@ class CertifiedGate:
             self._verdicts[key] = self._certify_interval(key[:3], float(k_lo), float(k_hi))
         return self._verdicts[key]
 
+    def _read_stored(self, gains: tuple[float, float, float]) -> Verdict | None:
+        """What the store holds for ``gains`` (:func:`stored_point`); None: nothing usable."""
+        if self.context is None:
+            return None
+        entry = self.store.read(point_key(self.context, gains, self.stiffnesses))
+        return None if entry is None else stored_point(entry, self.gate, gains)
+
     def _certify(self, gains: tuple[float, float, float]) -> Verdict:
-        context = self.context
-        store_key = None if context is None else point_key(context, gains, self.stiffnesses)
-        if store_key is not None and (entry := self.store.read(store_key)) is not None:
-            verdict = stored_point(entry, self.gate, gains)
-            if verdict is not None:
-                return self._count(verdict)
+        verdict = self._read_stored(gains)
+        if verdict is not None:
+            return self._count(verdict)
         self.solved += 1
         verdict, certificates = self.gate.check_with_certificates(*gains, cross_check=False)
-        if store_key is not None:
-            self.store.write(store_key, verdict, point_matrices(certificates))
+        if self.context is not None:
+            key = point_key(self.context, gains, self.stiffnesses)
+            self.store.write(key, verdict, point_matrices(certificates))
         return verdict
 
     def _certify_interval(
