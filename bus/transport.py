@@ -236,12 +236,15 @@ LISTENER_RCVBUF_BYTES: Final = 4 * 1024 * 1024
 
 def open_listener(spec: str | BusSpec, **kwargs: Any) -> can.BusABC:
     """:func:`open_bus` for a node that only listens (a bus logger, a monitor). On the local bus
-    it reads in batches (``batch_ms``, :data:`LISTENER_BATCH_MS`) instead of being woken by each
-    frame: on two CPUs those wake-ups preempted the loop's nodes twice a cycle (a lockstep cycle
-    took 150 us instead of 45). The frames keep their send times, stamped by the kernel."""
+    it is a listen-only node (``listen_only``: the others write their frames to it over one
+    stream each, read many frames to a system call; it cannot send) and reads in batches
+    (``batch_ms``, :data:`LISTENER_BATCH_MS`) instead of being woken by each frame: on two CPUs
+    those wake-ups preempted the loop's nodes twice a cycle (a lockstep cycle took 150 us
+    instead of 45). The frames keep their send times."""
     bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
     if bus_spec.interface == LOCAL:
         kwargs.setdefault("batch_ms", LISTENER_BATCH_MS)
+        kwargs.setdefault("listen_only", True)
     bus = open_bus(bus_spec, **kwargs)
     if bus_spec.interface == "socketcan":
         enlarge_receive_buffer(bus, LISTENER_RCVBUF_BYTES)

@@ -33,7 +33,6 @@ from typing import Any
 import can
 import numpy as np
 
-from bus.logging import open_bus_log
 from bus.transport import log_channel_name, parse_bus_spec, resolve_auto
 from rtforce.controller_process import controller_main
 from rtforce.core.config import Config, render_config
@@ -42,7 +41,7 @@ from rtforce.core.files import replace_atomically
 from rtforce.metrics import metrics_to_json, tracking_metrics_of
 from rtforce.plant_process import start_plant_process, stop_plant_process, tell_profile_clock
 from rtforce.protocol import ControllerReport, SegmentResult
-from rtforce.run_record import FlushingLog, PartialReport, TraceStream, samples_from_traces
+from rtforce.run_record import BusRecorder, PartialReport, TraceStream, samples_from_traces
 from rtforce.supervisor import ControllerGone, OnlineTuneResult, Supervisor
 
 __all__ = ["HilOptions", "run_hil"]
@@ -200,7 +199,9 @@ class _PlantWatch(can.Listener):
     def __init__(self, config: Config) -> None:
         from rtforce.core.bus_auth import node_codec, node_receiver
 
-        self._rx = node_receiver(config, ["PlantStatus"], node_codec(config))  # SecOC-checked if on
+        codec = node_codec(config)
+        self._rx = node_receiver(config, ["PlantStatus"], codec)  # SecOC-checked if on
+        self.frame_ids = frozenset({getattr(codec, "plain", codec).message("PlantStatus").frame_id})
         self._changed = threading.Condition()
         self._seen = 0
         self.status: dict[str, Any] = {}
@@ -237,14 +238,16 @@ def _bus_log(spec: str, path: Path, config: Config) -> Iterator[_PlantWatch]:
 
     watch = _PlantWatch(config)  # first: a bad [bus] key_file stops the run before the bus opens
     bus = open_listener(spec)
-    writer = FlushingLog(open_bus_log(path, channel=log_channel_name(spec)))
-    notifier = can.Notifier(bus, [writer, watch], timeout=0.1)
     try:
-        yield watch
+        recorder = BusRecorder(
+            bus, path, channel=log_channel_name(spec), watch_ids=watch.frame_ids, watcher=watch
+        ).start()
+        try:
+            yield watch
+        finally:
+            time.sleep(0.2)  # let the last safe-state frames arrive
+            recorder.stop()
     finally:
-        time.sleep(0.2)  # let the last safe-state frames arrive
-        notifier.stop()
-        writer.stop()
         bus.shutdown()
 
 

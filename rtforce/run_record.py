@@ -5,9 +5,11 @@ and a partial report.json rewritten in the background until the final one replac
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -17,6 +19,8 @@ from typing import Any
 import can
 import numpy as np
 
+from bus.local import LocalBus, candump_lines, decode_frame, packet_id
+from bus.logging import open_bus_log
 from rtforce.core.files import replace_atomically
 from rtforce.laws import MODE_NAMES
 from rtforce.protocol import SegmentResult
@@ -24,13 +28,19 @@ from rtforce.protocol import SegmentResult
 __all__ = [
     "FLUSH_S",
     "TRACE_COLUMNS",
+    "BusRecorder",
     "FlushingLog",
     "PartialReport",
     "TraceStream",
     "samples_from_traces",
 ]
 
+_log = logging.getLogger(__name__)
+
 FLUSH_S = 0.5  # s: the longest a row or a frame waits in a buffer before it reaches the file
+#: how long the raw recorder sleeps when it finds no frame waiting (the local bus queues about
+#: 2,700 frames per sender: 80 ms of the fastest lockstep)
+RECORD_BATCH_S = 0.02
 TRACE_COLUMNS = (
     "sample",
     "time_s",
@@ -132,6 +142,105 @@ class FlushingLog(can.Listener):
 
     def stop(self) -> None:
         self._writer.stop()
+
+
+class BusRecorder:
+    """Every frame of ``bus`` into the bus log ``path`` (python-can's format by suffix), from a
+    thread of its own, the file flushed at least every ``flush_s``; the frames whose identifier
+    is in ``watch_ids`` also go, as ``can.Message``, to ``watcher``. :meth:`start`, then
+    :meth:`stop`, which reads what is still waiting before it closes the file.
+
+    On a listen-only local bus writing candump -L (``.log``) it reads the frames' raw records
+    (:meth:`bus.local.LocalBus.drain`) and writes the lines python-can's writer would write
+    (:func:`bus.local.candump_line`) without a ``can.Message`` per frame: in lockstep this
+    recorder reads 30,000 frames a second, and a can.Notifier with python-can's writer spent
+    about 6 us of Python on each, a CPU the loop's two nodes needed (docs/local-bus.md).
+    Elsewhere: a can.Notifier with python-can's writer.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        path: Path,
+        *,
+        channel: str,
+        watch_ids: frozenset[int] = frozenset(),
+        watcher: can.Listener | None = None,
+        flush_s: float = FLUSH_S,
+    ) -> None:
+        self._bus = bus
+        self._watch_ids = watch_ids
+        self._watcher = watcher
+        self._flush_s = flush_s
+        self._raw = isinstance(bus, LocalBus) and bus.listen_only and path.suffix.lower() == ".log"
+        # python-can's candump writer names a numbered channel canN
+        self._channel = f"can{channel}" if channel.isdigit() else channel
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._notifier: can.Notifier | None = None
+        self._first: float | None = None
+        self.frames = 0
+        self.error: OSError | None = None
+        if self._raw:
+            self._file = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed by stop)
+        else:
+            self._writer = FlushingLog(open_bus_log(path, channel=channel), flush_s=flush_s)
+
+    def start(self) -> BusRecorder:
+        if not self._raw:
+            listeners: list[Any] = [self._writer]
+            if self._watcher is not None:
+                listeners.append(self._watched)
+            self._notifier = can.Notifier(self._bus, listeners, timeout=0.1)
+        else:
+            self._thread = threading.Thread(target=self._record_raw, name="bus-recorder", daemon=True)
+            self._thread.start()
+        return self
+
+    def _watched(self, msg: can.Message) -> None:
+        if msg.arbitration_id in self._watch_ids and self._watcher is not None:
+            self._watcher.on_message_received(msg)
+
+    def stop(self) -> None:
+        """Read what is waiting, then close the log."""
+        if self._notifier is not None:
+            self._notifier.stop()
+            self._writer.stop()
+            return
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join()
+        with contextlib.suppress(OSError):
+            if self.error is None:
+                self._write(self._bus.drain())
+            self._file.close()
+
+    def _record_raw(self) -> None:
+        flushed = time.monotonic()
+        try:
+            while not self._stopping.is_set():
+                records = self._bus.drain()
+                if records:
+                    self._write(records)
+                now = time.monotonic()
+                if now - flushed >= self._flush_s:
+                    self._file.flush()
+                    flushed = now
+                if not records:
+                    self._stopping.wait(RECORD_BATCH_S)
+        except OSError as err:  # the disk is full, the folder was removed: the run goes on
+            self.error = err
+            _log.error("bus log %s: %s; frames from now on are not recorded", self._file.name, err)
+
+    def _write(self, records: list[tuple[float, bytes]]) -> None:
+        if self._first is None:
+            self._first = records[0][0]
+        self._file.writelines(candump_lines(records, self._channel, self._first))
+        self.frames += len(records)
+        if self._watcher is not None and self._watch_ids:
+            for timestamp, packet in records:
+                if packet_id(packet) in self._watch_ids:
+                    self._watcher.on_message_received(decode_frame(packet, timestamp=timestamp))
 
 
 class PartialReport:

@@ -3,6 +3,7 @@ python-can's tools on it through the ``rtforce_local`` entry point."""
 
 from __future__ import annotations
 
+import copy
 import itertools
 import os
 import shutil
@@ -22,7 +23,18 @@ import can
 import pytest
 
 from bus.errors import BusUnavailableError
-from bus.local import SOCKET_SUFFIX, LocalBus, PrivateBus, check_private_directory, local_channel_path
+from bus.local import (
+    FEED_SUFFIX,
+    SOCKET_SUFFIX,
+    TAP_SUFFIX,
+    LocalBus,
+    PrivateBus,
+    candump_line,
+    candump_lines,
+    check_private_directory,
+    encode_frame,
+    local_channel_path,
+)
 from bus.transport import LOCKSTEP_SPIN_US, open_bus, open_loop_bus, parse_bus_spec
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -158,6 +170,7 @@ def test_a_killed_node_leaves_a_stale_socket_that_the_next_node_clears(run_dir: 
     with LocalBus(str(run_dir)) as node:
         assert node.peer_count == 0
         assert len(sockets_in(run_dir)) == 1  # its own
+        assert len([name for name in os.listdir(run_dir) if name.endswith(FEED_SUFFIX)]) == 1
 
 
 def test_fileno_is_readable_when_a_frame_waits(nodes: list[LocalBus]) -> None:
@@ -520,6 +533,159 @@ def test_a_batching_listener_hands_out_two_senders_frames_in_bus_order(run_dir: 
     finally:
         for node in (*senders, listener):
             node.shutdown()
+
+
+# --- listen-only nodes: frames over one stream per sender -------------------------------------
+
+
+def test_a_listen_only_node_hears_nodes_that_joined_before_and_after_it_in_bus_order(run_dir: Path) -> None:
+    early = LocalBus(str(run_dir))
+    listener = LocalBus(str(run_dir), listen_only=True)
+    late = LocalBus(str(run_dir))
+    try:
+        assert listener.listen_only and listener.peer_count == 2
+        assert early.tap_count == late.tap_count == 1 and early.peer_count == late.peer_count == 1
+        sent = []
+        for i in range(200):
+            sent.append(time.time())
+            (early, late)[i % 3 == 0].send(frame(data=i.to_bytes(2, "little")))
+        got = [listener.recv(RECV_TIMEOUT_S) for _ in range(200)]
+        assert [int.from_bytes(m.data, "little") for m in got] == list(range(200))
+        assert all(abs(m.timestamp - t) < 0.002 for m, t in zip(got, sent, strict=True))
+        assert listener.recv(0.05) is None
+        assert late.recv(RECV_TIMEOUT_S) is not None  # the two nodes still hear each other
+    finally:
+        for node in (early, listener, late):
+            node.shutdown()
+
+
+def test_a_listen_only_node_carries_every_kind_of_frame(run_dir: Path) -> None:
+    kinds = [
+        frame(0x123, b""),
+        can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\x01\x02\x03"),
+        can.Message(arbitration_id=0x55, is_extended_id=False, is_remote_frame=True, dlc=4),
+        can.Message(arbitration_id=0x1, is_error_frame=True, data=b"\x00\x04"),
+        can.Message(arbitration_id=0x42, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                    error_state_indicator=True, data=bytes(range(64))),
+    ]  # fmt: skip
+    with LocalBus(str(run_dir), listen_only=True, batch_ms=5) as listener, LocalBus(str(run_dir)) as node:
+        for msg in kinds:
+            node.send(msg)
+        got = [listener.recv(RECV_TIMEOUT_S) for _ in kinds]
+    assert [fields(m) for m in got] == [fields(m) for m in kinds]
+
+
+def test_a_listen_only_node_does_not_send_and_drain_hands_out_raw_records(run_dir: Path) -> None:
+    with LocalBus(str(run_dir), listen_only=True) as listener, LocalBus(str(run_dir)) as node:
+        with pytest.raises(can.CanOperationError, match="listen-only"):
+            listener.send(frame())
+        before = time.time()
+        node.send(frame(0x110, b"\x07"))
+        node.send(frame(0x111, b"\x08"))
+        deadline = time.monotonic() + RECV_TIMEOUT_S
+        records: list[tuple[float, bytes]] = []
+        while len(records) < 2 and time.monotonic() < deadline:
+            records += listener.drain()
+        expected = [encode_frame(frame(0x110, b"\x07")), encode_frame(frame(0x111, b"\x08"))]
+        assert [packet for _, packet in records] == expected
+        assert all(before - 0.001 <= stamp <= time.time() for stamp, _ in records)
+        assert listener.drain() == []
+
+
+def test_nodes_and_listeners_forget_each_other_when_one_leaves(run_dir: Path) -> None:
+    node = LocalBus(str(run_dir))
+    listener = LocalBus(str(run_dir), listen_only=True)
+    assert node.tap_count == 1
+    listener.shutdown()
+    node.send(frame())  # finds the closed stream, never raises
+    node.send(frame())
+    assert node.tap_count == 0 and not [n for n in os.listdir(run_dir) if n.endswith(TAP_SUFFIX)]
+    listener = LocalBus(str(run_dir), listen_only=True)
+    assert listener.peer_count == 1
+    node.shutdown()
+    assert listener.recv(0.1) is None and listener.peer_count == 0  # the end of its stream
+    assert not [n for n in os.listdir(run_dir) if n.endswith((SOCKET_SUFFIX, FEED_SUFFIX))]
+    listener.shutdown()
+
+
+def test_a_malformed_record_closes_that_feed_and_is_counted(run_dir: Path) -> None:
+    import socket
+
+    with LocalBus(str(run_dir), listen_only=True) as listener, LocalBus(str(run_dir)) as node:
+        tap = next(name for name in os.listdir(run_dir) if name.endswith(TAP_SUFFIX))
+        rogue = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)  # our uid: admitted, then caught
+        rogue.connect(str(run_dir / tap))
+        rogue.sendall(b"\x00" * 8 + b"\xff" + b"\x00" * 16)  # a record longer than any frame
+        node.send(frame(0x120))
+        msg = listener.recv(RECV_TIMEOUT_S)
+        assert msg is not None and msg.arbitration_id == 0x120
+        assert listener.recv(0.1) is None
+        assert listener.malformed == 1 and listener.peer_count == 1  # the node's feed is kept
+        rogue.close()
+
+
+@requires_setpriv
+def test_a_feed_from_another_uid_is_refused_by_its_credentials(run_dir: Path) -> None:
+    with LocalBus(str(run_dir), listen_only=True) as listener:
+        os.chmod(run_dir, 0o711)
+        target = run_dir / next(name for name in os.listdir(run_dir) if name.endswith(TAP_SUFFIX))
+        os.chmod(target, 0o666)
+        script = CONNECT_AS_OTHER_UID.replace("SOCK_SEQPACKET", "SOCK_STREAM")
+        with subprocess.Popen(
+            [*AS_NOBODY, SYSTEM_PYTHON, "-c", script, str(target)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        ) as intruder:  # fmt: skip
+            received = []
+            deadline = time.monotonic() + 10
+            while intruder.poll() is None and time.monotonic() < deadline:
+                if (msg := listener.recv(0.05)) is not None:
+                    received.append(msg)
+            out, err = intruder.communicate(timeout=10)
+        assert out.strip() == "closed", err
+        assert received == [] and listener.refused == 1 and listener.peer_count == 0
+
+
+CANDUMP_CASES = [
+    frame(0x7FF, bytes(range(8))),
+    frame(0x000, b""),
+    can.Message(arbitration_id=0x1FFFFFFF, is_extended_id=True, data=b"\xde\xad"),
+    can.Message(arbitration_id=0x12, is_extended_id=False, is_remote_frame=True, dlc=3),
+    can.Message(arbitration_id=0x12345, is_extended_id=True, is_remote_frame=True),
+    can.Message(arbitration_id=0x0, is_error_frame=True, data=b"\x00\x04\x00\x00"),
+    can.Message(arbitration_id=0x42, is_extended_id=False, is_fd=True, data=bytes(12)),
+    can.Message(arbitration_id=0x42, is_extended_id=False, is_fd=True, bitrate_switch=True, data=b"\x01"),
+    can.Message(arbitration_id=0x42, is_extended_id=True, is_fd=True, bitrate_switch=True,
+                error_state_indicator=True, data=bytes(range(64))),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("channel", ["can0", "vcan0", "3"])
+def test_candump_lines_are_python_cans_own(tmp_path: Path, channel: str) -> None:
+    """The raw fast path writes exactly what python-can's CanutilsLogWriter writes, older stamps
+    included, and python-can's reader reads the frames back."""
+    from can.io.canutils import CanutilsLogWriter
+
+    stamps = [1798093838.885405 + 0.000137 * i for i in range(len(CANDUMP_CASES))]
+    stamps[4] = stamps[0] - 1.0  # older than the first: python-can writes the first's time
+    path = tmp_path / "reference.log"
+    writer = CanutilsLogWriter(path, channel=channel)
+    for stamp, msg in zip(stamps, CANDUMP_CASES, strict=True):
+        received = copy.copy(msg)
+        received.timestamp, received.is_rx = stamp, True
+        writer.on_message_received(received)
+    writer.stop()
+    records = [(stamp, encode_frame(msg)) for stamp, msg in zip(stamps, CANDUMP_CASES, strict=True)]
+    name = f"can{channel}" if channel.isdigit() else channel
+    lines = candump_lines(records, name, not_before=stamps[0])
+    assert "".join(lines) == path.read_text()
+    assert lines[0] == candump_line(stamps[0], records[0][1], name)
+    fast = tmp_path / "fast.log"
+    fast.write_text("".join(lines))
+    read = list(can.LogReader(str(fast)))
+    assert [m.is_error_frame for m in read] == [m.is_error_frame for m in CANDUMP_CASES]
+    assert [fields(m) for m in read if not m.is_error_frame and not m.is_remote_frame] == [
+        fields(m) for m in CANDUMP_CASES if not m.is_error_frame and not m.is_remote_frame
+    ]
 
 
 # --- lockstep: a receive that polls before it blocks ------------------------------------------

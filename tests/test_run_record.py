@@ -6,10 +6,11 @@ import json
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 
 from rtforce.protocol import Segment, SegmentResult
-from rtforce.run_record import PartialReport, TraceStream, samples_from_traces
+from rtforce.run_record import BusRecorder, PartialReport, TraceStream, samples_from_traces
 from rtforce.supervisor import without_samples
 
 
@@ -119,3 +120,94 @@ def test_a_supervisor_without_samples_keeps_a_killed_controllers_pieces_with_the
     (kept,) = supervisor.collected.segments
     assert kept.segment.samples == 1000 and len(kept.force) == 0 and kept.start_sample == 0
     assert [len(s.force) for s in seen] == [500, 500]  # the stream got every sample
+
+
+# --- the bus recorder ---------------------------------------------------------------------------
+
+
+class _Collect(can.Listener):
+    def __init__(self) -> None:
+        self.frames: list[can.Message] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.frames.append(msg)
+
+
+def _read_back_through_python_can(path: Path, channel: str) -> str:
+    """The log's frames written again by python-can's own candump writer."""
+    from can.io.canutils import CanutilsLogWriter
+
+    again = path.with_name("again.log")
+    writer = CanutilsLogWriter(again, channel=channel)
+    for msg in can.LogReader(str(path)):
+        msg.channel = None
+        writer.on_message_received(msg)
+    writer.stop()
+    return again.read_text()
+
+
+def test_the_recorder_logs_every_frame_of_the_local_bus_as_python_can_would(tmp_path: Path) -> None:
+    from bus.local import LocalBus, PrivateBus
+
+    sent = [can.Message(arbitration_id=0x100 + i % 3, is_extended_id=False, data=bytes([i % 256, 1, 2]))
+            for i in range(3000)]  # fmt: skip
+    sent.insert(1500, can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, is_fd=True, data=bytes(12)))
+    watched = _Collect()
+    with PrivateBus() as private:
+        listener = LocalBus(str(private.path), listen_only=True, batch_ms=20)
+        nodes = [LocalBus(str(private.path)) for _ in range(2)]
+        recorder = BusRecorder(
+            listener, tmp_path / "bus.log", channel="can0", watch_ids=frozenset({0x101}), watcher=watched
+        ).start()
+        for i, msg in enumerate(sent):
+            nodes[i % 2].send(msg)
+        recorder.stop()
+        for bus in (*nodes, listener):
+            bus.shutdown()
+    logged = list(can.LogReader(str(tmp_path / "bus.log")))
+    assert [(m.arbitration_id, m.is_fd, bytes(m.data)) for m in logged] == [
+        (m.arbitration_id, m.is_fd, bytes(m.data)) for m in sent
+    ]
+    assert recorder.frames == len(sent) and recorder.error is None
+    assert [m.data for m in watched.frames] == [m.data for m in sent if m.arbitration_id == 0x101]
+    assert (tmp_path / "bus.log").read_text() == _read_back_through_python_can(tmp_path / "bus.log", "can0")
+
+
+def test_the_recorder_reaches_the_file_within_its_flush_interval(tmp_path: Path) -> None:
+    from bus.local import LocalBus, PrivateBus
+
+    with PrivateBus() as private:
+        listener = LocalBus(str(private.path), listen_only=True, batch_ms=20)
+        node = LocalBus(str(private.path))
+        recorder = BusRecorder(listener, tmp_path / "bus.log", channel="can0", flush_s=0.2).start()
+        try:
+            node.send(can.Message(arbitration_id=0x110, is_extended_id=False, data=b"\x01"))
+            deadline = time.monotonic() + 3.0
+            while not (tmp_path / "bus.log").read_text() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert (tmp_path / "bus.log").read_text().endswith("can0 110#01 R\n")
+        finally:
+            recorder.stop()
+            node.shutdown()
+            listener.shutdown()
+
+
+def test_the_recorder_writes_other_buses_and_formats_with_python_cans_writer(tmp_path: Path) -> None:
+    channel = f"recorder-{time.monotonic_ns()}"
+    sender = can.Bus(interface="virtual", channel=channel)
+    listener = can.Bus(interface="virtual", channel=channel)
+    watched = _Collect()
+    recorder = BusRecorder(
+        listener, tmp_path / "bus.asc", channel="1", watch_ids=frozenset({0x7}), watcher=watched
+    ).start()
+    try:
+        for i in range(20):
+            sender.send(can.Message(arbitration_id=i % 8, is_extended_id=False, data=bytes([i])))
+        time.sleep(0.3)
+    finally:
+        recorder.stop()
+        sender.shutdown()
+        listener.shutdown()
+    logged = can.LogReader(str(tmp_path / "bus.asc"))
+    assert [bytes(m.data) for m in logged] == [bytes([i]) for i in range(20)]
+    assert [m.arbitration_id for m in watched.frames] == [7, 7]
