@@ -46,6 +46,7 @@ from cantools.database.can.formats.arxml import (
     AutosarMessageSpecifics,
 )
 from cantools.database.can.message import Message as DbcMessage
+from cantools.database.conversion import IdentityConversion, LinearConversion
 from cantools.database.namedsignalvalue import NamedSignalValue
 
 from bus.errors import BusSpecError, DbcError, FrameEncodeError, UnknownMessageError
@@ -178,21 +179,69 @@ class _FastSignal:
         )
 
 
+# how the fast path turns one signal's value into its raw integer (and back): cantools' own
+# arithmetic for its plain conversions, inlined; anything else calls the conversion
+_GENERIC, _IDENTITY, _LINEAR = range(3)
+_INF: Final = math.inf
+
+
+def _conversion_kind(conversion: Any) -> int:
+    if type(conversion) is IdentityConversion and not conversion.is_float:
+        return _IDENTITY
+    if type(conversion) is LinearConversion and not conversion.is_float:
+        return _LINEAR
+    return _GENERIC
+
+
 class _FastLayout:
     """Precomputed packing of one message (fast path), derived from its cantools Signals.
 
-    Scaling and enumerations stay cantools' (each signal's ``conversion``); only the bit
+    Scaling and enumerations stay cantools': a signal with an identity or a linear conversion
+    is scaled by the same arithmetic as cantools' own (``round((value - offset) / scale)``,
+    ``raw * scale + offset``), inlined; any other calls its ``conversion``. Only the bit
     packing and the strict checks are done here, as one integer, in place of cantools'
     generic bitstruct round trip. ``pack`` returns None for anything it does not handle
-    plainly (missing/extra signals, out of range, odd types): the caller then asks
-    cantools, which encodes it or raises its usual error.
+    plainly (missing/extra signals, out of range, not finite, odd types): the caller then
+    asks cantools, which encodes it or raises its usual error. tests/test_bus_codec.py holds
+    both directions equal to cantools on random values and payloads.
     """
 
-    __slots__ = ("length", "signals")
+    __slots__ = ("_decode_plan", "_encode_plan", "length", "signals")
 
     def __init__(self, message: DbcMessage) -> None:
         self.length: int = message.length
         self.signals = tuple(_FastSignal.from_dbc(signal) for signal in message.signals)
+        self._encode_plan = tuple(
+            (
+                signal.name,
+                _conversion_kind(signal.conversion),
+                signal.conversion,
+                signal.conversion.scale,
+                signal.conversion.offset,
+                -_INF if signal.minimum is None else signal.minimum - signal.tolerance,
+                _INF if signal.maximum is None else signal.maximum + signal.tolerance,
+                signal.choices or None,
+                {str(name): raw for raw, name in signal.choices.items()} if signal.choices else None,
+                signal.raw_min,
+                signal.raw_max,
+                signal.mask,
+                signal.start,
+            )
+            for signal in self.signals
+        )
+        self._decode_plan = tuple(
+            (
+                signal.name,
+                signal.start,
+                signal.mask,
+                signal.sign_bit,
+                _conversion_kind(signal.conversion) if not signal.choices else _GENERIC,
+                signal.conversion,
+                signal.conversion.scale,
+                signal.conversion.offset,
+            )
+            for signal in self.signals
+        )
 
     @staticmethod
     def supports(message: DbcMessage) -> bool:
@@ -206,38 +255,59 @@ class _FastLayout:
         )
 
     def pack(self, values: Mapping[str, Any]) -> bytearray | None:
-        if len(values) != len(self.signals):
+        if len(values) != len(self._encode_plan):
             return None
         word = 0
-        for signal in self.signals:
-            value = values.get(signal.name)
+        for (
+            name,
+            kind,
+            conversion,
+            scale,
+            offset,
+            low,
+            high,
+            choices,
+            numbers,
+            raw_min,
+            raw_max,
+            mask,
+            start,
+        ) in self._encode_plan:
+            value = values.get(name)
             if isinstance(value, str):
-                try:
-                    raw = signal.conversion.choice_to_number(value)
-                except KeyError:
+                if numbers is None or (raw := numbers.get(value)) is None:
                     return None
             elif isinstance(value, int | float):
-                raw = signal.conversion.numeric_scaled_to_raw(value)
-                if not (signal.choices and raw in signal.choices) and (
-                    (signal.minimum is not None and value < signal.minimum - signal.tolerance)
-                    or (signal.maximum is not None and value > signal.maximum + signal.tolerance)
-                ):
+                if not -_INF < value < _INF:
+                    return None  # NaN or infinite: refused with its reason by the caller
+                if kind == _LINEAR:
+                    raw = round((value - offset) / scale)
+                elif kind == _IDENTITY:
+                    raw = round(value)
+                else:
+                    raw = conversion.numeric_scaled_to_raw(value)
+                if (value < low or value > high) and not (choices and raw in choices):
                     return None
             else:
                 return None
-            if not signal.raw_min <= raw <= signal.raw_max:
+            if not raw_min <= raw <= raw_max:
                 return None
-            word |= (raw & signal.mask) << signal.start
+            word |= (raw & mask) << start
         return bytearray(word.to_bytes(self.length, "little"))
 
     def unpack(self, data: bytes | bytearray) -> dict[str, Any]:
         word = int.from_bytes(data, "little")
         decoded = {}
-        for signal in self.signals:
-            raw = (word >> signal.start) & signal.mask
-            if raw & signal.sign_bit:
-                raw -= signal.mask + 1
-            decoded[signal.name] = signal.conversion.raw_to_scaled(raw)
+        for name, start, mask, sign_bit, kind, conversion, scale, offset in self._decode_plan:
+            raw = (word >> start) & mask
+            if raw & sign_bit:
+                raw -= mask + 1
+            if kind == _LINEAR:
+                decoded[name] = raw * scale + offset
+            elif kind == _IDENTITY:
+                decoded[name] = raw
+            else:
+                decoded[name] = conversion.raw_to_scaled(raw)
         return decoded
 
 

@@ -12,6 +12,7 @@ import json
 import logging
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ FLUSH_S = 0.5  # s: the longest a row or a frame waits in a buffer before it rea
 #: how long the raw recorder sleeps when it finds no frame waiting (the local bus queues about
 #: 2,700 frames per sender: 80 ms of the fastest lockstep)
 RECORD_BATCH_S = 0.02
+_READ_BLOCK_ROWS = 65_536
 TRACE_COLUMNS = (
     "sample",
     "time_s",
@@ -76,16 +78,26 @@ class TraceStream:
 
     def write(self, result: SegmentResult) -> None:
         """Append the samples of ``result`` (a finished segment or a piece of a running one)."""
-        seg, ts = result.segment, self._ts
-        for i in range(len(result.force)):
-            k = result.start_sample + i
-            self._writer.writerow(
-                [k, f"{k * ts:.6f}", seg.kind, seg.tag]
-                + [repr(float(getattr(result, name)[i])) for name in _TRACE_VALUES]
-                + [MODE_NAMES[int(result.mode[i])], int(bool(result.fresh[i]))]
+        seg, ts, count = result.segment, self._ts, len(result.force)
+        if count:
+            first = result.start_sample
+            # column by column, each row one %-format (tolist, map and repr run in C): the csv
+            # module, a row at a time, cost the supervisor 5 us a sample in lockstep, CPU time
+            # the loop's nodes need. The fields hold no comma or quote, so no quoting is lost.
+            columns = [np.asarray(getattr(result, name), float).tolist() for name in _TRACE_VALUES]
+            rows = zip(
+                range(first, first + count),
+                [k * ts for k in range(first, first + count)],
+                *columns,
+                map(MODE_NAMES.__getitem__, result.mode.tolist()),
+                map(int, result.fresh.astype(bool).tolist()),
+                strict=True,
             )
-            self.last_sample = k
-        self.rows += len(result.force)
+            kind = str(seg.kind).replace("%", "%%")
+            row = f"%d,%.6f,{kind},{int(seg.tag)},%r,%r,%r,%r,%r,%r,%s,%d\r\n"
+            self._handle.write("".join([row % values for values in rows]))
+            self.last_sample = first + count - 1
+        self.rows += count
         if time.monotonic() - self._flushed >= self._flush_s:
             self.flush()
 
@@ -102,15 +114,10 @@ def samples_from_traces(path: Path, segments: list[SegmentResult]) -> list[Segme
     """``segments`` (in sample order, as the supervisor kept them, without samples) with their
     samples read back from the traces.csv that :class:`TraceStream` wrote: each one's rows run
     from its ``start_sample`` to the next one's."""
-    mode_of = {name: raw for raw, name in enumerate(MODE_NAMES)}
-    columns: dict[str, list] = {name: [] for name in ("sample", *_TRACE_VALUES, "mode", "fresh")}
-    with path.open(newline="", encoding="utf-8") as handle:
-        for row in csv.DictReader(handle):
-            columns["sample"].append(int(row["sample"]))
-            for name in _TRACE_VALUES:
-                columns[name].append(float(row[name]))
-            columns["mode"].append(mode_of[row["mode"]])
-            columns["fresh"].append(row["fresh"] == "1")
+    with path.open(encoding="utf-8") as handle:
+        if handle.readline().rstrip("\r\n").split(",") != list(TRACE_COLUMNS):
+            raise ValueError(f"{path}: not a traces.csv of this version (its header differs)")
+    columns = _read_columns(path)
     samples = np.asarray(columns["sample"], dtype=np.int64)
     starts = [int(np.searchsorted(samples, result.start_sample)) for result in segments]
     filled = []
@@ -121,6 +128,25 @@ def samples_from_traces(path: Path, segments: list[SegmentResult]) -> list[Segme
         arrays["fresh"] = np.asarray(columns["fresh"][rows], dtype=result.fresh.dtype)
         filled.append(dataclasses.replace(result, **arrays))
     return filled
+
+
+def _read_columns(path: Path) -> dict[str, np.ndarray]:
+    """The columns of traces.csv, parsed by numpy's C reader: the csv module
+    took 2.8 s for the 940,000 rows of the paper's online PSO, numpy 0.9 s."""
+    numeric = ("sample", *_TRACE_VALUES, "fresh")
+    index = {name: i for i, name in enumerate(TRACE_COLUMNS)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # a run that recorded no sample: no rows
+        values = np.loadtxt(
+            path, delimiter=",", skiprows=1, usecols=[index[name] for name in numeric], ndmin=2, dtype=float
+        )
+        modes = np.loadtxt(path, delimiter=",", skiprows=1, usecols=index["mode"], ndmin=1, dtype=str)
+    columns = {name: values[:, i] for i, name in enumerate(numeric)}
+    code_of = {name: code for code, name in enumerate(MODE_NAMES)}
+    columns["mode"] = np.fromiter(map(code_of.__getitem__, modes.tolist()), np.int64, len(modes))
+    columns["sample"] = columns["sample"].astype(np.int64)
+    columns["fresh"] = columns["fresh"] == 1
+    return columns
 
 
 class FlushingLog(can.Listener):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+import pytest
 
 from rtforce.protocol import Segment, SegmentResult
 from rtforce.run_record import BusRecorder, PartialReport, TraceStream, samples_from_traces
@@ -211,3 +212,18 @@ def test_the_recorder_writes_other_buses_and_formats_with_python_cans_writer(tmp
     logged = can.LogReader(str(tmp_path / "bus.asc"))
     assert [bytes(m.data) for m in logged] == [bytes([i]) for i in range(20)]
     assert [m.arbitration_id for m in watched.frames] == [7, 7]
+
+
+def test_traces_of_a_run_without_samples_or_of_another_layout_read_back_as_such(tmp_path: Path) -> None:
+    path = tmp_path / "traces.csv"
+    TraceStream(path, 0.001).close()
+    (empty,) = samples_from_traces(path, [_result("run", 1, 0, 0)])
+    assert len(empty.force) == 0 and len(empty.mode) == 0
+    one = TraceStream(path, 0.001)
+    one.write(_result("run", 1, 0, 1, seed=7))
+    one.close()
+    (single,) = samples_from_traces(path, [_result("run", 1, 0, 0)])
+    np.testing.assert_array_equal(single.force, _result("run", 1, 0, 1, seed=7).force)
+    path.write_text("sample,force\n0,1.0\n")
+    with pytest.raises(ValueError, match="header"):
+        samples_from_traces(path, [])
