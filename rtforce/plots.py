@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -18,6 +19,51 @@ __all__ = ["plot_adaptation", "plot_comparison", "plot_convergence", "plot_respo
 
 #: (time in s, label): a fault, a stop or a divergence, drawn as a vertical line on the force plot
 PlotEvent = tuple[float, str]
+
+#: a trace of more samples than this is drawn as its envelope over ENVELOPE_BINS bins: a figure
+#: is 1,320 pixels wide, and matplotlib spent 1.7 s drawing the 940,000 samples of the paper's
+#: online PSO run sample by sample, for the same picture
+PLOT_MAX_SAMPLES = 100_000
+ENVELOPE_BINS = 20_000
+
+
+def _bins(t: np.ndarray, *columns: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]] | None:
+    """``t`` and ``columns`` cut into ENVELOPE_BINS equal bins (a short tail dropped), or None
+    when the trace is short enough to draw as it is."""
+    if len(t) <= PLOT_MAX_SAMPLES:
+        return None
+    size = len(t) // ENVELOPE_BINS
+    cut = size * ENVELOPE_BINS
+    return t[:cut:size], [np.asarray(column[:cut]).reshape(ENVELOPE_BINS, size) for column in columns]
+
+
+def _drawn(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t, y) as a line draws them: each bin's minimum then maximum, where the trace is long
+    (:data:`PLOT_MAX_SAMPLES`); a bin of no finite sample stays a gap."""
+    binned = _bins(t, y)
+    if binned is None:
+        return t, y
+    starts, (values,) = binned
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN bin: a gap, as before
+        low, high = np.nanmin(values, axis=1), np.nanmax(values, axis=1)
+    width = starts[1] - starts[0]
+    return np.column_stack([starts, starts + width / 2]).ravel(), np.column_stack([low, high]).ravel()
+
+
+def _drawn_band(
+    t: np.ndarray, lower: np.ndarray, upper: np.ndarray, where: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """(t, lower, upper, where) of a shaded band as it is drawn: per bin the lowest lower, the
+    highest upper, and shaded where any of its samples is, where the trace is long."""
+    mask = np.ones(len(t), bool) if where is None else where
+    binned = _bins(t, lower, upper, mask)
+    if binned is None:
+        return t, lower, upper, where
+    starts, (low, high, inside) = binned
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return starts, np.nanmin(low, axis=1), np.nanmax(high, axis=1), inside.any(axis=1)
 
 
 def response_title(
@@ -73,9 +119,10 @@ def plot_response(
     fig, (ax_f, ax_k, ax_u) = plt.subplots(3, 1, sharex=True, figsize=(11, 8.5), height_ratios=[2, 1.2, 1])
     ref = traces.reference
     force = traces.force[row]
-    ax_f.fill_between(t, ref - band, ref + band, color="tab:green", alpha=0.15, label=f"±{band:g} N band")
-    ax_f.plot(t, ref, "k--", lw=1, label="reference")
-    ax_f.plot(t, force, lw=1.2, label="force")
+    band_t, below, above, _ = _drawn_band(t, ref - band, ref + band)
+    ax_f.fill_between(band_t, below, above, color="tab:green", alpha=0.15, label=f"±{band:g} N band")
+    ax_f.plot(*_drawn(t, ref), "k--", lw=1, label="reference")
+    ax_f.plot(*_drawn(t, force), lw=1.2, label="force")
     excursion = beyond_band_after_entry(np.abs(ref - force), ref, band)[0] & np.isfinite(force)
     if excursion.any():  # shaded where they last, dotted so that a single sample shows too
         ax_f.fill_between(
@@ -98,7 +145,7 @@ def plot_response(
     _draw_estimate(
         ax_k, t, _recorded(traces.k_estimate, row, t), _recorded(traces.k_estimate_std, row, t), model
     )
-    ax_u.plot(t, traces.command[row], lw=0.8, label="command")
+    ax_u.plot(*_drawn(t, traces.command[row]), lw=0.8, label="command")
     bang = (traces.mode[row] == MODE_BANG_UP) | (traces.mode[row] == MODE_BANG_DOWN)
     ax_u.plot(t[bang], traces.command[row][bang], ".", ms=2, color="tab:red", label="bang-bang")
     ax_u.set_ylabel("voltage (V)")
@@ -135,11 +182,12 @@ def _draw_estimate(
     if std is not None:
         finite = np.isfinite(std) & np.isfinite(k)
         spread = UPPER_SIGMAS * np.where(finite, std, 0.0)
+        band_t, below, above, shaded = _drawn_band(t, np.maximum(k - spread, 1e-3), k + spread, finite)
         ax.fill_between(
-            t, np.maximum(k - spread, 1e-3), k + spread, where=finite, color="tab:purple", alpha=0.2,
-            lw=0, label=f"±{UPPER_SIGMAS:g} std",
+            band_t, below, above, where=shaded, color="tab:purple", alpha=0.2, lw=0,
+            label=f"±{UPPER_SIGMAS:g} std",
         )  # fmt: skip
-    ax.plot(t, k, lw=1.2, color="tab:purple", label="estimate")
+    ax.plot(*_drawn(t, k), lw=1.2, color="tab:purple", label="estimate")
     if model is not None or np.any(k > 0):
         ax.set_yscale("log")
     if model is not None:
