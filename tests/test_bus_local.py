@@ -356,24 +356,27 @@ def tool_env(tmp_path: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
 
 
-def _wait_for_sockets(directory: Path, count: int, timeout: float = 30.0) -> None:
+def _wait_for_sockets(directory: Path, count: int, *, suffix: str = SOCKET_SUFFIX) -> None:
+    timeout = 30.0
     deadline = time.monotonic() + timeout
-    while len(sockets_in(directory)) < count:
+    while len([name for name in os.listdir(directory) if name.endswith(suffix)]) < count:
         assert time.monotonic() < deadline, f"no {count} nodes in {directory} after {timeout} s"
         time.sleep(0.05)
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("listen_only", [False, True])
 def test_can_logger_records_and_can_player_replays(
-    run_dir: Path, tmp_path: Path, tool_env: dict[str, str]
+    run_dir: Path, tmp_path: Path, tool_env: dict[str, str], listen_only: bool
 ) -> None:
     log = tmp_path / "x.log"
     sent = [frame(0x100 + index, bytes([index, 0xAA])) for index in range(20)]
+    extra = ["--bus-kwargs", "listen_only=True"] if listen_only else []
     with subprocess.Popen(
-        [sys.executable, "-m", "can.logger", "-i", ENTRY_POINT, "-c", str(run_dir), "-f", str(log)],
+        [sys.executable, "-m", "can.logger", "-i", ENTRY_POINT, "-c", str(run_dir), *extra, "-f", str(log)],
         env=tool_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     ) as logger:  # fmt: skip
-        _wait_for_sockets(run_dir, 1)
+        _wait_for_sockets(run_dir, 1, suffix=TAP_SUFFIX if listen_only else SOCKET_SUFFIX)
         with LocalBus(str(run_dir)) as node:
             for msg in sent:
                 node.send(msg)
