@@ -1,6 +1,7 @@
 """A private local CAN bus: Unix-domain sockets in a 0700 run directory, no broker.
 
-Every node binds one ``SOCK_SEQPACKET`` listener in the run directory and, when it
+Every node binds one ``SOCK_SEQPACKET`` listener in the run directory (and one stream
+listener for listen-only nodes) and, when it
 opens, connects to each listener already there: one connection per pair of nodes,
 used both ways. A frame sent by one node goes straight to every other node, as on a
 CAN bus (not back to the sender unless ``receive_own_messages=True``). No process
@@ -18,7 +19,10 @@ receive buffer overflows.
 Every frame is stamped by the kernel when it is queued to the reader (``SO_TIMESTAMPNS``,
 as SocketCAN does), so its timestamp is its send time however late it is read. A node that
 only listens (a bus logger) can therefore read in batches (``batch_ms``): it is not woken by
-each frame, and the loop's nodes are not preempted by it twice a cycle. A node that takes
+each frame, and the loop's nodes are not preempted by it twice a cycle. A listen-only node
+(``listen_only=True``) goes further: the others write each frame to it, stamped with its send
+time, over one stream per sender, which it reads many frames to a system call
+(:meth:`LocalBus.drain`, :func:`candump_lines` for a log without a ``can.Message`` a frame). A node that takes
 turns with another (lockstep) can poll for the answer before it blocks (``spin_us``): the
 answer comes within tens of microseconds, and a blocked process's wake-up costs as much.
 
@@ -277,7 +281,7 @@ def candump_lines(records: Iterable[tuple[float, bytes]], channel: str, not_befo
     """:func:`candump_line` of each (timestamp, packet) record, a time before ``not_before``
     written as ``not_before`` (as python-can's writer does with frames older than its first)."""
     lines = []
-    unpack = _HEADER.unpack_from
+    unpack, data = _HEADER.unpack_from, _HEADER.size
     for timestamp, packet in records:
         arbitration_id, flags, _dlc = unpack(packet)
         if timestamp < not_before:
@@ -285,7 +289,7 @@ def candump_lines(records: Iterable[tuple[float, bytes]], channel: str, not_befo
         if flags:
             lines.append(candump_line(timestamp, packet, channel))
         else:  # a classic frame with a standard ID: nearly every frame (inlined for speed)
-            lines.append(f"({timestamp:f}) {channel} {arbitration_id:03X}#{packet[6:].hex().upper()} R\n")
+            lines.append(f"({timestamp:f}) {channel} {arbitration_id:03X}#{packet[data:].hex().upper()} R\n")
     return lines
 
 
