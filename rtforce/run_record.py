@@ -40,9 +40,8 @@ _log = logging.getLogger(__name__)
 
 FLUSH_S = 0.5  # s: the longest a row or a frame waits in a buffer before it reaches the file
 #: how long the raw recorder sleeps when it finds no frame waiting (the local bus queues about
-#: 2,700 frames per sender: 80 ms of the fastest lockstep)
+#: 2,700 frames per sender: 150 ms of the fastest lockstep)
 RECORD_BATCH_S = 0.02
-_READ_BLOCK_ROWS = 65_536
 TRACE_COLUMNS = (
     "sample",
     "time_s",
@@ -69,8 +68,7 @@ class TraceStream:
         self._ts = ts
         self._flush_s = flush_s
         self._handle = path.open("w", newline="", encoding="utf-8")
-        self._writer = csv.writer(self._handle)
-        self._writer.writerow(TRACE_COLUMNS)
+        csv.writer(self._handle).writerow(TRACE_COLUMNS)  # the rows: one %-format each (write)
         self._handle.flush()
         self._flushed = time.monotonic()
         self.rows = 0  # read by the partial report's thread (an int: no lock needed)
@@ -131,8 +129,8 @@ def samples_from_traces(path: Path, segments: list[SegmentResult]) -> list[Segme
 
 
 def _read_columns(path: Path) -> dict[str, np.ndarray]:
-    """The columns of traces.csv, parsed by numpy's C reader: the csv module
-    took 2.8 s for the 940,000 rows of the paper's online PSO, numpy 0.9 s."""
+    """The columns of traces.csv, parsed by numpy's C reader: the csv module took 2.8 s for the
+    940,000 rows of the paper's online PSO, numpy 1.1 s."""
     numeric = ("sample", *_TRACE_VALUES, "fresh")
     index = {name: i for i, name in enumerate(TRACE_COLUMNS)}
     with warnings.catch_warnings():
@@ -178,7 +176,7 @@ class BusRecorder:
 
     On a listen-only local bus writing candump -L (``.log``) it reads the frames' raw records
     (:meth:`bus.local.LocalBus.drain`) and writes the lines python-can's writer would write
-    (:func:`bus.local.candump_line`) without a ``can.Message`` per frame: in lockstep this
+    (:func:`bus.local.candump_lines`) without a ``can.Message`` per frame: in lockstep this
     recorder reads 30,000 frames a second, and a can.Notifier with python-can's writer spent
     about 6 us of Python on each, a CPU the loop's two nodes needed (docs/local-bus.md).
     Elsewhere: a can.Notifier with python-can's writer.
@@ -224,7 +222,7 @@ class BusRecorder:
         return self
 
     def _watched(self, msg: can.Message) -> None:
-        if msg.arbitration_id in self._watch_ids and self._watcher is not None:
+        if self._watcher is not None and msg.arbitration_id in self._watch_ids:
             self._watcher.on_message_received(msg)
 
     def stop(self) -> None:
@@ -237,8 +235,8 @@ class BusRecorder:
         if self._thread is not None:
             self._thread.join()
         with contextlib.suppress(OSError):
-            if self.error is None:
-                self._write(self._bus.drain())
+            if self.error is None and (records := self._bus.drain()):
+                self._write(records)
             self._file.close()
 
     def _record_raw(self) -> None:

@@ -227,3 +227,14 @@ def test_traces_of_a_run_without_samples_or_of_another_layout_read_back_as_such(
     path.write_text("sample,force\n0,1.0\n")
     with pytest.raises(ValueError, match="header"):
         samples_from_traces(path, [])
+
+
+def test_a_recorder_that_heard_nothing_leaves_an_empty_log(tmp_path: Path) -> None:
+    from bus.local import LocalBus, PrivateBus
+
+    with PrivateBus() as private:
+        listener = LocalBus(str(private.path), listen_only=True, batch_ms=20)
+        recorder = BusRecorder(listener, tmp_path / "bus.log", channel="can0").start()
+        recorder.stop()
+        listener.shutdown()
+    assert (tmp_path / "bus.log").read_text() == "" and recorder.frames == 0 and recorder.error is None
