@@ -515,7 +515,7 @@ class LocalBus(can.BusABC):
         with self._peers_lock:
             self._accept_pending()
             peers = list(self._peers.items())
-            taps = list(self._taps.items()) if self._taps else ()
+            taps = list(self._taps.items())
         for fd, sock in peers:
             try:
                 sock.send(packet, _SEND_FLAGS)
@@ -530,7 +530,7 @@ class LocalBus(can.BusABC):
             echo.is_rx = False
             self._own.append(echo)
 
-    def _feed(self, taps: list[tuple[int, socket.socket]] | tuple, record: bytes) -> None:
+    def _feed(self, taps: list[tuple[int, socket.socket]], record: bytes) -> None:
         """Write one frame's record (send time, length, packet) to every listener."""
         for fd, sock in taps:
             try:
@@ -560,7 +560,7 @@ class LocalBus(can.BusABC):
     def drain(self) -> list[tuple[float, bytes]]:
         """Every frame waiting now (none waited for), oldest first, as (send time in seconds
         since the epoch, packet) pairs, without a ``can.Message`` each: a bus logger's fast path
-        (:func:`candump_line`, :func:`decode_frame`). Frames of ``receive_own_messages`` are left
+        (:func:`candump_lines`, :func:`decode_frame`). Frames of ``receive_own_messages`` are left
         to :meth:`recv`."""
         records = list(self._batch)
         self._batch.clear()
