@@ -206,11 +206,11 @@ class _FastLayout:
     both directions equal to cantools on random values and payloads.
     """
 
-    __slots__ = ("_decode_plan", "_encode_plan", "length", "signals")
+    __slots__ = ("_decode_plan", "_encode_plan", "length")
 
     def __init__(self, message: DbcMessage) -> None:
         self.length: int = message.length
-        self.signals = tuple(_FastSignal.from_dbc(signal) for signal in message.signals)
+        signals = tuple(_FastSignal.from_dbc(signal) for signal in message.signals)
         self._encode_plan = tuple(
             (
                 signal.name,
@@ -227,7 +227,7 @@ class _FastLayout:
                 signal.mask,
                 signal.start,
             )
-            for signal in self.signals
+            for signal in signals
         )
         self._decode_plan = tuple(
             (
@@ -240,7 +240,7 @@ class _FastLayout:
                 signal.conversion.scale,
                 signal.conversion.offset,
             )
-            for signal in self.signals
+            for signal in signals
         )
 
     @staticmethod
