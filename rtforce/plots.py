@@ -125,8 +125,9 @@ def plot_response(
     ax_f.plot(*_drawn(t, force), lw=1.2, label="force")
     excursion = beyond_band_after_entry(np.abs(ref - force), ref, band)[0] & np.isfinite(force)
     if excursion.any():  # shaded where they last, dotted so that a single sample shows too
+        shade_t, bottom, top, shaded = _drawn_band(t, np.zeros(len(t)), np.ones(len(t)), excursion)
         ax_f.fill_between(
-            t, 0, 1, where=excursion, transform=ax_f.get_xaxis_transform(),
+            shade_t, bottom, top, where=shaded, transform=ax_f.get_xaxis_transform(),
             color="tab:red", alpha=0.2, lw=0,
         )  # fmt: skip
         ax_f.plot(t[excursion], force[excursion], ".", ms=3, color="tab:red", label="band excursion")
